@@ -1,0 +1,51 @@
+"""The system protocol: what PILCO needs of the "physical world".
+
+A MuJoCo simulation implements it (:mod:`core.systems.mujoco_system`), and so can a user's own
+class that talks to a real machine (``system.kind = "python"`` in the config).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["System"]
+
+
+@runtime_checkable
+class System(Protocol):
+    """A controlled dynamical system sampled at a fixed control period.
+
+    Attributes
+    ----------
+    dt : float
+        Control period in seconds; the control is held constant over each period.
+    state_names : tuple of str
+        Names of the D state dimensions, in the order of the state vector.
+    control_names : tuple of str
+        Names of the F control dimensions.
+    angle_indices : tuple of int
+        Indices of state dimensions that are angles (augmented with sin/cos by PILCO).
+    u_max : ndarray of shape (F,)
+        Symmetric control bounds: every applied control lies in ``[-u_max, u_max]``.
+    """
+
+    dt: float
+    state_names: tuple[str, ...]
+    control_names: tuple[str, ...]
+    angle_indices: tuple[int, ...]
+    u_max: np.ndarray
+
+    def reset(self, rng: np.random.Generator) -> np.ndarray:
+        """Start a new trial and return its first measured state, of shape (D,).
+
+        ``rng`` draws the initial state and every measurement noise of this trial; the system
+        keeps it until the next ``reset``, so a trial is a function of the generator alone.
+        """
+        ...
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Apply control ``u`` (shape (F,), clipped to the bounds) for one period ``dt``;
+        return the next measured state, of shape (D,)."""
+        ...
