@@ -1,0 +1,550 @@
+"""The run configuration: one pydantic model per section, loaded from TOML.
+
+A configuration file (``configs/*.toml``) and the snapshot in a run directory
+(``RUN/config.toml``) share this schema. Every section forbids unknown keys; values are checked
+strictly (TOML types are not coerced: ``restarts = "3"`` is an error, ``dt = 1`` is a float).
+Every field's description states its meaning and unit; :func:`to_toml` writes them back as
+comments.
+
+Errors a user can make (a missing file, bad TOML, an unknown or misspelled key, a bad value,
+a malformed ``--set``) raise :class:`~pilco_cli.errors.UserError` with one message naming the
+file (or the ``--set`` item), the key path, the bad value and what is allowed.
+
+Checks that need the system (vector lengths against the state dimension, state names) are in
+:func:`pilco_cli.systems.check_config_against_system`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import math
+import re
+import textwrap
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
+
+from pilco_cli.errors import UserError
+
+__all__ = [
+    "Config",
+    "CostConfig",
+    "LoopConfig",
+    "ModelConfig",
+    "OptimizerConfig",
+    "PolicyConfig",
+    "RunConfig",
+    "SuccessConfig",
+    "SystemConfig",
+    "apply_overrides",
+    "config_hash",
+    "load_config",
+    "parse_override",
+    "to_toml",
+    "validate_config",
+]
+
+PosFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+# Relative tolerance for horizon / dt being a whole number of steps.
+_STEPS_RTOL = 1e-9
+_ENTRY_RE = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
+
+
+class _Section(BaseModel):
+    """Base of every section: unknown keys are errors, values strict, finite and frozen."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+def _nonneg_number_or_list(value: Any) -> float | list[float]:
+    """Validate a non-negative finite number or a non-empty list of them."""
+    items = value if isinstance(value, list) else [value]
+    ok = bool(items) and all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+        for v in items
+    )
+    if not ok:
+        raise ValueError("must be a non-negative number or a list of non-negative numbers")
+    return [float(v) for v in items] if isinstance(value, list) else float(value)
+
+
+class SystemConfig(_Section):
+    """[system]: where the trials come from and how they are sampled."""
+
+    kind: Literal["mujoco", "python"] = Field(
+        "mujoco",
+        description="where trials come from: 'mujoco' (a packaged MuJoCo scenario, see name) "
+        "or 'python' (your own class implementing core.systems.base.System, see entry)",
+    )
+    name: Literal["cartpole", "pendulum"] | None = Field(
+        None, description="packaged MuJoCo scenario (kind = 'mujoco')"
+    )
+    entry: str | None = Field(
+        None,
+        description="'package.module:Class' of your own system (kind = 'python'); it is called "
+        "with the keywords dt, init_mean, init_std, noise_std",
+    )
+    dt: PosFloat = Field(description="control period, s (the control is held for dt)")
+    horizon: PosFloat = Field(
+        description="duration of one trial, s (a whole number of dt: T = horizon / dt steps)"
+    )
+    init_mean: list[float] = Field(
+        description="mean of the initial state x0, one entry per state dimension (state units)"
+    )
+    init_std: list[NonNegFloat] = Field(
+        description="standard deviation of x0, one entry per state dimension (state units)"
+    )
+    noise_std: float | list[float] = Field(
+        0.01,
+        description="standard deviation of the measurement noise on every state (state "
+        "units): one number for all dimensions, or one per dimension",
+    )
+
+    @field_validator("noise_std", mode="plain")
+    @classmethod
+    def _noise_form(cls, v: Any) -> float | list[float]:
+        return _nonneg_number_or_list(v)
+
+    @field_validator("entry")
+    @classmethod
+    def _entry_form(cls, v: str | None) -> str | None:
+        if v is not None and not _ENTRY_RE.match(v):
+            raise ValueError("must have the form 'package.module:Class'")
+        return v
+
+    @model_validator(mode="after")
+    def _cross_fields(self) -> SystemConfig:
+        if self.kind == "mujoco" and self.name is None:
+            raise ValueError("kind = 'mujoco' needs system.name ('cartpole' or 'pendulum')")
+        if self.kind == "mujoco" and self.entry is not None:
+            raise ValueError("system.entry only applies to kind = 'python'")
+        if self.kind == "python" and self.entry is None:
+            raise ValueError("kind = 'python' needs system.entry = 'package.module:Class'")
+        if self.kind == "python" and self.name is not None:
+            raise ValueError("system.name only applies to kind = 'mujoco'")
+        D = len(self.init_mean)
+        if D == 0:
+            raise ValueError("system.init_mean must have one entry per state dimension")
+        if len(self.init_std) != D:
+            raise ValueError(
+                f"system.init_std has {len(self.init_std)} entries but system.init_mean has {D}"
+            )
+        if isinstance(self.noise_std, list) and len(self.noise_std) != D:
+            raise ValueError(
+                f"system.noise_std has {len(self.noise_std)} entries but system.init_mean "
+                f"has {D} (or give one number for all dimensions)"
+            )
+        T = self.horizon / self.dt
+        if round(T) < 1 or abs(T - round(T)) > _STEPS_RTOL * T:
+            raise ValueError(
+                f"system.horizon = {self.horizon} s is not a whole number of steps of "
+                f"system.dt = {self.dt} s (horizon / dt = {T:g})"
+            )
+        return self
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps T of one trial (``horizon / dt``)."""
+        return round(self.horizon / self.dt)
+
+
+class ModelConfig(_Section):
+    """[model]: the GP dynamics model."""
+
+    propagation: Literal["moment_matching", "linearization", "mean"] = Field(
+        "moment_matching",
+        description="how a Gaussian state is pushed through the GP: exact 'moment_matching', "
+        "'linearization' of the GP mean, or 'mean' (deterministic model, no model uncertainty)",
+    )
+    restarts: int = Field(
+        2, ge=0, description="extra GP trainings from perturbed starts; the best is kept"
+    )
+    max_iter: int = Field(
+        300, ge=1, description="line searches of one GP training (L-BFGS-B iterations)"
+    )
+    snr_max: PosFloat = Field(
+        500.0,
+        description="soft upper bound on each output's signal-to-noise ratio alpha / sigma_eps "
+        "(dimensionless)",
+    )
+    lengthscale_max_factor: PosFloat = Field(
+        100.0,
+        description="soft upper bound on each length scale, as a multiple of the training "
+        "inputs' standard deviation (dimensionless)",
+    )
+    targets: list[str] | None = Field(
+        None,
+        description="state names whose differences x[t+1] - x[t] the GP predicts "
+        "(not set: every state)",
+    )
+
+    @field_validator("targets")
+    @classmethod
+    def _unique_targets(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and (not v or len(set(v)) != len(v)):
+            raise ValueError("must be a non-empty list of distinct state names")
+        return v
+
+
+class PolicyConfig(_Section):
+    """[policy]: the controller being learned."""
+
+    kind: Literal["rbf", "linear"] = Field(
+        "rbf", description="'rbf' (radial-basis-function network) or 'linear' (u = A x + b)"
+    )
+    n_basis: int = Field(50, ge=1, description="number of basis functions of the RBF policy")
+    init_log_lengthscales: list[float] | None = Field(
+        None,
+        description="initial log length scales of the RBF policy, one per policy input "
+        "(non-angle states, then sin and cos of each angle; log of the input's unit) "
+        "(not set: 0, i.e. unit length scales)",
+    )
+    init_target_std: PosFloat = Field(
+        0.1,
+        description="standard deviation of the random initial pseudo-targets of the RBF "
+        "policy (dimensionless, before squashing)",
+    )
+
+
+class CostConfig(_Section):
+    """[cost]: the immediate cost c(x) whose expected sum J the policy minimises."""
+
+    kind: Literal["saturating", "quadratic"] = Field(
+        "saturating",
+        description="'saturating' 1 - exp(-d^2 / (2 width^2)) or 'quadratic' d^2 / width^2",
+    )
+    form: Literal["cartpole_tip", "pendulum_tip", "state"] = Field(
+        "cartpole_tip",
+        description="what the distance d measures: the pole tip from the upright target "
+        "('cartpole_tip', 'pendulum_tip') or the weighted state from cost.target ('state')",
+    )
+    width: PosFloat = Field(
+        0.25, description="cost width sigma_c, in the unit of d (m for the tip forms)"
+    )
+    length: PosFloat | None = Field(
+        None, description="pole length used by the tip forms, m (tip forms only)"
+    )
+    target: list[float] | None = Field(
+        None, description="target state z, one entry per state (form 'state'; state units)"
+    )
+    weights: list[NonNegFloat] | None = Field(
+        None,
+        description="diagonal of W for form 'state', one per state (1 / state unit^2) "
+        "(not set: all 1)",
+    )
+    exploration: float = Field(
+        0.0,
+        description="b in E[c] + b std[c]: b < 0 seeks uncertainty, b > 0 avoids it "
+        "(dimensionless)",
+    )
+
+    @model_validator(mode="after")
+    def _form_fields(self) -> CostConfig:
+        if self.form in ("cartpole_tip", "pendulum_tip"):
+            if self.length is None:
+                raise ValueError(f"cost.form = '{self.form}' needs cost.length (m)")
+            if self.target is not None or self.weights is not None:
+                raise ValueError("cost.target and cost.weights only apply to form = 'state'")
+        else:
+            if self.target is None:
+                raise ValueError("cost.form = 'state' needs cost.target (one entry per state)")
+            if self.weights is not None and len(self.weights) != len(self.target):
+                raise ValueError(
+                    f"cost.weights has {len(self.weights)} entries but cost.target has "
+                    f"{len(self.target)}"
+                )
+        return self
+
+
+class OptimizerConfig(_Section):
+    """[optimizer]: policy optimisation."""
+
+    method: Literal["L-BFGS-B", "CG"] = Field(
+        "L-BFGS-B", description="scipy.optimize.minimize method"
+    )
+    max_iter: int = Field(
+        150, ge=1, description="line searches (optimizer iterations) per policy optimisation"
+    )
+    max_evals: int | None = Field(
+        None,
+        ge=1,
+        description="evaluations of J and dJ/dtheta per policy optimisation "
+        "(not set: 30 per line search, as the MATLAB reference)",
+    )
+    tol: PosFloat = Field(
+        1e-8, description="convergence tolerance passed to scipy (relative decrease of J)"
+    )
+
+
+class SuccessConfig(_Section):
+    """[loop.success]: when a trial counts as solving the task."""
+
+    window_s: PosFloat = Field(1.0, description="the last window_s of each trial is judged, s")
+    threshold: PosFloat = Field(
+        0.2,
+        description="a trial succeeds when every immediate cost in the window is below this "
+        "(dimensionless)",
+    )
+    consecutive: int = Field(
+        3, ge=1, description="learning stops once this many consecutive trials succeeded"
+    )
+
+
+class LoopConfig(_Section):
+    """[loop]: the learning loop."""
+
+    initial_random_trials: int = Field(
+        1, ge=1, description="trials with uniformly random controls before learning starts"
+    )
+    iterations: int = Field(
+        15, ge=0, description="learning iterations (fit, optimize, rollout) at most"
+    )
+    success: SuccessConfig = SuccessConfig()
+
+
+class RunConfig(_Section):
+    """[run]: reproducibility."""
+
+    seed: int = Field(
+        0,
+        ge=0,
+        description="seed of every random generator of the run (numpy SeedSequence entropy)",
+    )
+
+
+class Config(_Section):
+    """A whole run configuration."""
+
+    system: SystemConfig
+    model: ModelConfig = ModelConfig()
+    policy: PolicyConfig = PolicyConfig()
+    cost: CostConfig = CostConfig(length=0.5)
+    optimizer: OptimizerConfig = OptimizerConfig()
+    loop: LoopConfig = LoopConfig()
+    run: RunConfig = RunConfig()
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
+    """Parse one ``--set section.key=value`` item.
+
+    The value is read as a TOML value (``3``, ``0.5``, ``true``, ``[0, 0.1]``, ``"text"``);
+    anything that is not valid TOML is taken as a plain string (``--set system.name=pendulum``).
+
+    Returns
+    -------
+    key : tuple of str
+        The key path, e.g. ``("model", "restarts")``.
+    value : object
+    """
+    key, sep, raw = item.partition("=")
+    parts = tuple(p.strip() for p in key.split("."))
+    if not sep or len(parts) < 2 or not all(re.fullmatch(r"[A-Za-z_]\w*", p) for p in parts):
+        raise UserError(f"--set {item!r}: expected section.key=value, e.g. --set model.restarts=3")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return parts, value
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict[tuple[str, ...], str]:
+    """Apply ``--set`` items to the raw TOML ``data`` in place.
+
+    Returns
+    -------
+    dict
+        Each overridden key path mapped to the ``--set`` item that set it (for error messages).
+    """
+    origins: dict[tuple[str, ...], str] = {}
+    for item in overrides:
+        parts, value = parse_override(item)
+        table = data
+        for i, part in enumerate(parts[:-1]):
+            table = table.setdefault(part, {})
+            if not isinstance(table, dict):
+                where = ".".join(parts[: i + 1])
+                raise UserError(f"--set {item!r}: {where} is a value, not a section")
+        table[parts[-1]] = value
+        origins[parts] = item
+    return origins
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Read, override and validate a TOML configuration file.
+
+    Steps
+    -----
+    1. Read the file and parse it as TOML.
+    2. Apply the ``--set`` overrides to the raw tables.
+    3. Validate with :class:`Config`, turning errors into one :class:`UserError`.
+
+    Raises
+    ------
+    UserError
+        For a missing or unreadable file, invalid TOML, a malformed override or an invalid
+        configuration.
+    """
+    path = Path(path)
+    # 1) read and parse
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"config file {path} not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"cannot read config file {path}: {e}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML: {e}") from None
+    # 2) overrides
+    origins = apply_overrides(data, overrides)
+    # 3) validate
+    return validate_config(data, source=str(path), origins=origins)
+
+
+def validate_config(
+    data: dict, *, source: str, origins: dict[tuple[str, ...], str] | None = None
+) -> Config:
+    """Validate raw tables as a :class:`Config`; errors name ``source`` or the ``--set`` item."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise UserError(_format_errors(e, source, origins or {})) from None
+
+
+def _field_at(loc: tuple) -> tuple[type[BaseModel] | None, FieldInfo | None]:
+    """The section class holding the key at ``loc`` and that key's field (None if unknown)."""
+    cls: type[BaseModel] | None = Config
+    keys = [part for part in loc if isinstance(part, str)]
+    for i, key in enumerate(keys):
+        field = cls.model_fields.get(key) if cls is not None else None
+        if field is None or i == len(keys) - 1:
+            return cls, field
+        ann = field.annotation
+        cls = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return cls, None
+
+
+def _key_path(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
+    return out
+
+
+def _show(value: Any) -> str:
+    text = json.dumps(value) if isinstance(value, str | list | bool | int | float) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _format_errors(err: ValidationError, source: str, origins: dict[tuple, str]) -> str:
+    """One line per problem: where it comes from, the key path, the value, what is allowed."""
+    lines = []
+    for e in err.errors(include_url=False):
+        loc = tuple(e["loc"])
+        path = _key_path(loc) or "(top level)"
+        origin = next(
+            (f"--set {item}" for key, item in origins.items() if loc[: len(key)] == key), source
+        )
+        cls, field = _field_at(loc)
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            parent = loc[:-1]
+            allowed = list(cls.model_fields) if cls is not None else []
+            close = difflib.get_close_matches(str(loc[-1]), allowed, n=1, cutoff=0.6)
+            hint = f"; did you mean {_key_path((*parent, close[0]))}?" if close else ""
+            where = f"in [{_key_path(parent)}]" if parent else "at the top level"
+            lines.append(
+                f"{origin}: unknown key {path}{hint} (keys allowed {where}: {', '.join(allowed)})"
+            )
+        elif e["type"] == "missing":
+            what = f" ({field.description})" if field is not None and field.description else ""
+            lines.append(f"{origin}: required key {path} is missing{what}")
+        elif e["type"] in ("model_type", "dict_type"):
+            lines.append(f"{origin}: {path} = {_show(e['input'])}: must be a table [{path}]")
+        elif field is None or _is_section(field):
+            # a cross-field check of a whole section
+            lines.append(f"{origin}: [{path}]: {msg}")
+        else:
+            what = "" if e["type"] == "literal_error" else f" ({path}: {field.description})"
+            lines.append(f"{origin}: {path} = {_show(e['input'])}: {msg}{what}")
+    if len(lines) == 1:
+        return lines[0]
+    return f"invalid configuration ({len(lines)} problems):\n  " + "\n  ".join(lines)
+
+
+def _is_section(field: FieldInfo) -> bool:
+    ann = field.annotation
+    return isinstance(ann, type) and issubclass(ann, BaseModel)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def config_hash(config: Config) -> str:
+    """SHA-256 (hex) of the canonical JSON of the validated config (defaults included)."""
+    text = json.dumps(
+        config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"), allow_nan=False
+    )
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")
+
+
+def _toml_section(model: BaseModel, prefix: str, out: list[str]) -> None:
+    out.append(f"\n[{prefix}]")
+    subsections = []
+    for name, field in type(model).model_fields.items():
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            subsections.append((name, value))
+            continue
+        if field.description:
+            out.extend(
+                textwrap.wrap(field.description, 98, initial_indent="# ", subsequent_indent="# ")
+            )
+        if value is None:
+            out.append(f"# {name}: not set")
+        else:
+            out.append(f"{name} = {_toml_value(value)}")
+    for name, value in subsections:
+        _toml_section(value, f"{prefix}.{name}", out)
+
+
+def to_toml(config: Config, header: str = "") -> str:
+    """Write a validated config as TOML, every key preceded by its description as a comment.
+
+    Reading the result back with :func:`load_config` gives an equal config (same hash).
+    """
+    out = [f"# {line}" if line else "#" for line in header.splitlines()]
+    for name in type(config).model_fields:
+        _toml_section(getattr(config, name), name, out)
+    return "\n".join(out).lstrip("\n") + "\n"

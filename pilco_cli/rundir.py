@@ -1,0 +1,349 @@
+"""The run directory: paths, the ``run.json`` ledger, atomic writes and per-stage generators.
+
+Layout of a run directory ``RUN``::
+
+    RUN/config.toml           validated config snapshot (pilco init)
+    RUN/run.json              the ledger (this module's :class:`Ledger`)
+    RUN/trials/trial-KKK.mcap one MCAP file per trial (pilco_cli.trials)
+    RUN/iter-III/             artifacts of learning iteration III (model, policy, ...)
+
+Every file is written atomically (:func:`atomic_open`): to a temporary name in the same
+directory, flushed and fsynced, then renamed into place, so an interrupted stage never leaves a
+half-written artifact; completion is recorded in run.json only after the rename.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import secrets
+import shutil
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any, BinaryIO, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pilco_cli.config import Config, config_hash, load_config
+from pilco_cli.errors import UserError
+
+__all__ = [
+    "IterationRecord",
+    "Ledger",
+    "RunDir",
+    "StageRecord",
+    "TrialRecord",
+    "atomic_open",
+    "atomic_savez",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "now",
+    "package_versions",
+]
+
+LEDGER_FORMAT = 1
+#: Packages whose versions the ledger records.
+VERSIONED_PACKAGES = ("pilco", "numpy", "scipy", "mujoco", "mcap", "pydantic", "typer", "rerun-sdk")
+
+
+# ----------------------------------------------------------------------------- atomic files
+
+
+def _fsync_dir(path: Path) -> None:
+    with suppress(OSError):  # not every platform can open a directory
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextmanager
+def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
+    """Open ``path`` for binary writing so that it appears complete or not at all.
+
+    Steps
+    -----
+    1. Create a hidden temporary file in the same directory (same file system).
+    2. Yield it for writing; on success flush and fsync it.
+    3. Rename it over ``path`` and fsync the directory; on any exception remove it instead.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # 1) temporary file beside the target (mode 0o666 less the umask, like open())
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        # 2) write, flush, fsync
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        # 3) rename into place
+        os.replace(tmp, path)
+    except BaseException:
+        with suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_open`)."""
+    with atomic_open(path) as f:
+        f.write(data)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_open`)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_savez(path: str | Path, **arrays: np.ndarray) -> None:
+    """``numpy.savez`` to ``path`` atomically (see :func:`atomic_open`)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# ----------------------------------------------------------------------------- the ledger
+
+
+def now() -> str:
+    """The current UTC time as ISO 8601 with seconds, e.g. ``2025-01-31T12:00:00+00:00``."""
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and of :data:`VERSIONED_PACKAGES` (``"not installed"`` if absent)."""
+    out = {"python": sys.version.split()[0]}
+    for name in VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class StageRecord(_Record):
+    """State of one stage: ``pending`` (not run or interrupted), ``running``, ``done``."""
+
+    state: Literal["pending", "running", "done"] = "pending"
+    started: str | None = None
+    finished: str | None = None
+    figures: dict[str, Any] = Field(default_factory=dict)
+
+
+class TrialRecord(_Record):
+    """One trial file of the run, relative to the run directory."""
+
+    index: int
+    file: str
+    source: Literal["random", "policy", "imported"]
+    iteration: int | None = None
+    steps: int
+    recorded: str
+    figures: dict[str, Any] = Field(default_factory=dict)
+
+
+class IterationRecord(_Record):
+    """Stages and key figures (train NLL, J before/after, trial cost, ...) of one iteration."""
+
+    stages: dict[str, StageRecord] = Field(default_factory=dict)
+    figures: dict[str, Any] = Field(default_factory=dict)
+
+
+class Ledger(_Record):
+    """The content of run.json."""
+
+    format_version: int = LEDGER_FORMAT
+    created: str
+    config_source: str | None = None
+    config_hash: str
+    seed: int
+    versions: dict[str, str]
+    stages: dict[str, StageRecord] = Field(default_factory=dict)
+    trials: list[TrialRecord] = Field(default_factory=list)
+    iterations: dict[int, IterationRecord] = Field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- the directory
+
+
+def _stage_key(stage: str) -> int:
+    """A stable 64-bit integer for a stage name (Python's ``hash`` is salted per process)."""
+    return int.from_bytes(hashlib.sha256(stage.encode("utf-8")).digest()[:8], "little")
+
+
+class RunDir:
+    """One run directory: its paths, its ledger (``self.ledger``) and its generators.
+
+    Parameters
+    ----------
+    path : path-like
+        The run directory. :meth:`open` checks it is one and loads the ledger.
+    """
+
+    LEDGER = "run.json"
+    CONFIG = "config.toml"
+    #: What :meth:`clear` removes: pilco's own files and directories in a run directory.
+    ARTIFACTS = ("run.json", "config.toml", "trials", "report")
+    ARTIFACT_GLOBS = ("iter-[0-9][0-9][0-9]*", "*.rrd", ".*.tmp")
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.ledger: Ledger | None = None
+
+    # paths
+    @property
+    def ledger_path(self) -> Path:
+        return self.path / self.LEDGER
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / self.CONFIG
+
+    @property
+    def trials_dir(self) -> Path:
+        return self.path / "trials"
+
+    def iter_dir(self, iteration: int) -> Path:
+        """Directory of learning iteration ``iteration``, e.g. ``RUN/iter-001``."""
+        return self.path / f"iter-{iteration:03d}"
+
+    def trial_path(self, index: int) -> Path:
+        """File of trial ``index``, e.g. ``RUN/trials/trial-000.mcap``."""
+        return self.trials_dir / f"trial-{index:03d}.mcap"
+
+    def relative(self, path: Path) -> str:
+        """``path`` relative to the run directory, with forward slashes (for the ledger)."""
+        return Path(path).relative_to(self.path).as_posix()
+
+    def clear(self) -> list[str]:
+        """Delete everything pilco writes in the run directory (for ``pilco init --force``).
+
+        Returns
+        -------
+        list of str
+            The names removed. Files pilco does not write are left alone.
+        """
+        removed = []
+        for p in sorted(self.path.iterdir()) if self.path.is_dir() else []:
+            if p.name in self.ARTIFACTS or any(p.match(g) for g in self.ARTIFACT_GLOBS):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+                removed.append(p.name)
+        return removed
+
+    # ledger and config
+    @classmethod
+    def open(cls, path: str | Path) -> RunDir:
+        """Open an existing run directory and load its ledger.
+
+        Raises
+        ------
+        UserError
+            If ``path`` is not a run directory or its run.json is unreadable.
+        """
+        run = cls(path)
+        if not run.ledger_path.is_file():
+            what = "does not exist" if not run.path.exists() else "has no run.json"
+            raise UserError(
+                f"{run.path} is not a run directory ({what}); create one with "
+                f"`pilco init CONFIG --run {run.path}`"
+            )
+        run.ledger = run.load_ledger()
+        return run
+
+    def load_ledger(self) -> Ledger:
+        """Read and validate run.json (raises :class:`UserError` naming the file if corrupt)."""
+        try:
+            return Ledger.model_validate_json(self.ledger_path.read_bytes())
+        except (OSError, ValidationError) as e:
+            raise UserError(
+                f"{self.ledger_path}: unreadable run ledger ({str(e).splitlines()[0]}); "
+                "restore it from a copy or start a new run with `pilco init --force`"
+            ) from None
+
+    def save_ledger(self) -> None:
+        """Write ``self.ledger`` to run.json atomically."""
+        text = json.dumps(self.ledger.model_dump(mode="json"), indent=2, allow_nan=False)
+        atomic_write_text(self.ledger_path, text + "\n")
+
+    def load_config(self) -> Config:
+        """The run's validated config snapshot, checked against the hash in the ledger.
+
+        Raises
+        ------
+        UserError
+            If config.toml is invalid or was edited after ``pilco init``.
+        """
+        config = load_config(self.config_path)
+        if config_hash(config) != self.ledger.config_hash:
+            raise UserError(
+                f"{self.config_path} was changed after `pilco init` (its hash no longer "
+                f"matches {self.ledger_path}); restore it, or edit the source config and run "
+                f"`pilco init CONFIG --run {self.path} --force`"
+            )
+        return config
+
+    # randomness
+    def rng(self, stage: str, iteration: int, extra: int = 0) -> np.random.Generator:
+        """The generator of one stage, derived from the run seed alone.
+
+        ``SeedSequence(entropy=seed, spawn_key=(key(stage), iteration, extra))`` where
+        ``key`` is a SHA-256-derived integer of the stage name: the same stage, iteration and
+        ``extra`` always give the same stream, so a resumed run reproduces an uninterrupted one.
+        """
+        if iteration < 0 or extra < 0:
+            raise ValueError("iteration and extra must be non-negative")
+        key = (_stage_key(stage), iteration, extra)
+        return np.random.default_rng(np.random.SeedSequence(self.ledger.seed, spawn_key=key))
+
+    # stages
+    def stage_record(self, name: str, iteration: int | None = None) -> StageRecord:
+        """The record of stage ``name`` (of ``iteration``, or of the run), created pending."""
+        if iteration is None:
+            stages = self.ledger.stages
+        else:
+            stages = self.ledger.iterations.setdefault(iteration, IterationRecord()).stages
+        return stages.setdefault(name, StageRecord())
+
+    @contextmanager
+    def stage(self, name: str, iteration: int | None = None) -> Iterator[StageRecord]:
+        """Mark a stage running for the ``with`` body, then done (pending again on error).
+
+        The ledger is saved at each transition; a process killed inside the body leaves the
+        stage ``running``, which every stage treats as not done.
+        """
+        rec = self.stage_record(name, iteration)
+        rec.state, rec.started, rec.finished = "running", now(), None
+        self.save_ledger()
+        try:
+            yield rec
+        except BaseException:
+            rec.state = "pending"
+            self.save_ledger()
+            raise
+        rec.state, rec.finished = "done", now()
+        self.save_ledger()
+
+    # trials
+    def next_trial_index(self) -> int:
+        """Index of the next trial to record."""
+        return max((t.index for t in self.ledger.trials), default=-1) + 1
+
+    def add_trial(self, record: TrialRecord) -> None:
+        """Record a trial whose file is already in place, and save the ledger."""
+        self.ledger.trials.append(record)
+        self.save_ledger()

@@ -1,0 +1,196 @@
+"""From the ``[system]`` config section to a :class:`core.systems.base.System` object.
+
+* ``kind = "mujoco"``: a packaged scenario, built by :func:`core.systems.make_system`.
+* ``kind = "python"``: ``entry = "package.module:Class"``, a class of your own (e.g. one that
+  drives a real machine). It must be importable (installed, or on ``PYTHONPATH``) and is
+  called as ``Class(dt=..., init_mean=..., init_std=..., noise_std=...)`` with the config's
+  values (arrays of shape (D,), ``noise_std`` a float or an array); the object must implement
+  the protocol of :mod:`core.systems.base`.
+
+Either way the built system is checked against the whole config
+(:func:`check_config_against_system`), so vector lengths, state names and ``dt`` mismatches
+are reported as configuration errors before any trial runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import math
+
+import numpy as np
+
+from core.systems.base import System
+from pilco_cli.config import Config
+from pilco_cli.errors import UserError
+
+__all__ = ["build_system", "check_config_against_system", "policy_input_dim", "scenario_name"]
+
+# Relative tolerance between the config's dt and the system's dt.
+_DT_RTOL = 1e-9
+
+
+def scenario_name(config: Config) -> str:
+    """The scenario's name for trial metadata: the MuJoCo name or the python entry."""
+    return config.system.name if config.system.kind == "mujoco" else config.system.entry
+
+
+def policy_input_dim(system: System) -> int:
+    """Dimension of the policy input: non-angle states, then (sin, cos) per angle."""
+    return len(system.state_names) + len(system.angle_indices)
+
+
+def _load_entry(entry: str, source: str) -> type:
+    module_name, _, class_name = entry.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise UserError(
+            f"{source}: system.entry = {entry!r}: cannot import module {module_name!r} ({e}); "
+            "install it or put its directory on PYTHONPATH"
+        ) from None
+    cls = getattr(module, class_name, None)
+    if cls is None:
+        raise UserError(
+            f"{source}: system.entry = {entry!r}: module {module_name!r} has no {class_name!r}"
+        )
+    return cls
+
+
+def _check_protocol(system: object, what: str) -> None:
+    """Check that ``system`` implements :class:`System` with consistent attribute values."""
+    missing = [
+        name
+        for name in (
+            "dt",
+            "state_names",
+            "control_names",
+            "angle_indices",
+            "u_max",
+            "reset",
+            "step",
+        )
+        if not hasattr(system, name)
+    ]
+    if missing:
+        raise UserError(
+            f"{what} does not implement the system protocol (core.systems.base.System): it "
+            f"lacks {', '.join(missing)}"
+        )
+    problems = []
+    if not callable(system.reset) or not callable(system.step):
+        problems.append("reset and step must be methods")
+    names = (system.state_names, system.control_names)
+    if not all(isinstance(n, tuple) and n and all(isinstance(s, str) for s in n) for n in names):
+        problems.append("state_names and control_names must be non-empty tuples of str")
+    elif len(set(system.state_names)) != len(system.state_names):
+        problems.append(f"state_names {system.state_names} are not distinct")
+    else:
+        D, F = len(system.state_names), len(system.control_names)
+        if not all(isinstance(i, int) and 0 <= i < D for i in system.angle_indices):
+            problems.append(f"angle_indices {system.angle_indices} must index the {D} states")
+        u_max = np.asarray(system.u_max)
+        if u_max.shape != (F,) or not np.all(np.isfinite(u_max)) or not np.all(u_max > 0):
+            problems.append(f"u_max must be {F} positive finite bounds, got {system.u_max!r}")
+    if not (isinstance(system.dt, int | float) and math.isfinite(system.dt) and system.dt > 0):
+        problems.append(f"dt must be a positive number of seconds, got {system.dt!r}")
+    if problems:
+        raise UserError(f"{what} breaks the system protocol: {'; '.join(problems)}")
+
+
+def check_config_against_system(config: Config, system: System, source: str) -> None:
+    """Check the config's vectors and names against the built system.
+
+    Raises
+    ------
+    UserError
+        Naming every key whose length or names do not fit the system's D states, F controls
+        and policy input dimension.
+    """
+    names = system.state_names
+    D = len(names)
+    sc, problems = config.system, []
+    if len(sc.init_mean) != D:  # init_std and noise_std lengths equal init_mean's (config)
+        problems.append(
+            f"system.init_mean and system.init_std have {len(sc.init_mean)} entries but the "
+            f"system has {D} states [{', '.join(names)}]"
+        )
+    if not math.isclose(system.dt, sc.dt, rel_tol=_DT_RTOL):
+        problems.append(f"system.dt = {sc.dt} s but the system runs at dt = {system.dt} s")
+    if config.model.targets is not None:
+        unknown = [n for n in config.model.targets if n not in names]
+        if unknown:
+            problems.append(
+                f"model.targets names unknown states {unknown}; states are [{', '.join(names)}]"
+            )
+    lls = config.policy.init_log_lengthscales
+    if lls is not None and len(lls) != policy_input_dim(system):
+        problems.append(
+            f"policy.init_log_lengthscales has {len(lls)} entries but the policy input has "
+            f"{policy_input_dim(system)} (non-angle states, then sin and cos of each angle)"
+        )
+    if config.cost.form == "state" and len(config.cost.target) != D:
+        problems.append(
+            f"cost.target has {len(config.cost.target)} entries but the system has {D} states"
+        )
+    if problems:
+        raise UserError(f"{source}: the config does not fit the system: " + "; ".join(problems))
+
+
+def build_system(config: Config, source: str = "config") -> System:
+    """Build the configured system and check it against the config.
+
+    Steps
+    -----
+    1. Build it: ``core.systems.make_system`` for ``kind = "mujoco"``, the entry's class for
+       ``kind = "python"``, with dt, init_mean, init_std and noise_std from the config.
+    2. Check it implements the protocol (:func:`_check_protocol`).
+    3. Check the config against it (:func:`check_config_against_system`).
+
+    Parameters
+    ----------
+    config : Config
+    source : str
+        Where the config came from (a file name), for error messages.
+
+    Raises
+    ------
+    UserError
+        If the system cannot be built, breaks the protocol, or does not fit the config.
+    """
+    sc = config.system
+    kwargs = dict(
+        dt=sc.dt,
+        init_mean=np.asarray(sc.init_mean, dtype=np.float64),
+        init_std=np.asarray(sc.init_std, dtype=np.float64),
+        noise_std=(
+            np.asarray(sc.noise_std, dtype=np.float64)
+            if isinstance(sc.noise_std, list)
+            else sc.noise_std
+        ),
+    )
+    # 1) build
+    if sc.kind == "mujoco":
+        from core.systems import make_system
+
+        what = f"MuJoCo system {sc.name!r}"
+        try:
+            system = make_system(sc.name, **kwargs)
+        except ValueError as e:  # the scenario rejects a setting (documented in make_system)
+            raise UserError(f"{source}: {what} rejects the [system] settings: {e}") from None
+    else:
+        what = f"system.entry = {sc.entry!r}"
+        cls = _load_entry(sc.entry, source)
+        try:
+            inspect.signature(cls).bind(**kwargs)
+        except (TypeError, ValueError) as e:
+            raise UserError(
+                f"{source}: {what} cannot be called as {sc.entry.partition(':')[2]}(dt=..., "
+                f"init_mean=..., init_std=..., noise_std=...): {e}"
+            ) from None
+        system = cls(**kwargs)
+    # 2) protocol
+    _check_protocol(system, what)
+    # 3) config against system
+    check_config_against_system(config, system, source)
+    return system

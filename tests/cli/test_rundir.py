@@ -1,0 +1,123 @@
+"""Run directory: atomic writes, the ledger, stage states and per-stage generators."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pilco_cli.errors import UserError
+from pilco_cli.rundir import (
+    Ledger,
+    RunDir,
+    TrialRecord,
+    atomic_open,
+    atomic_savez,
+    atomic_write_text,
+    now,
+    package_versions,
+)
+
+
+def make_run(tmp_path, seed=0) -> RunDir:
+    rd = RunDir(tmp_path / "run")
+    rd.path.mkdir(parents=True)
+    rd.ledger = Ledger(created=now(), config_hash="0" * 64, seed=seed, versions={})
+    rd.save_ledger()
+    return RunDir.open(rd.path)
+
+
+def test_paths(tmp_path):
+    rd = RunDir(tmp_path)
+    assert rd.iter_dir(1) == tmp_path / "iter-001"
+    assert rd.trial_path(12) == tmp_path / "trials" / "trial-012.mcap"
+    assert rd.relative(rd.trial_path(0)) == "trials/trial-000.mcap"
+
+
+def test_atomic_write_replaces_whole_or_not_at_all(tmp_path):
+    path = tmp_path / "sub" / "a.txt"
+    atomic_write_text(path, "old")
+    with pytest.raises(RuntimeError), atomic_open(path) as f:
+        f.write(b"half of the new")
+        raise RuntimeError("crash while writing")
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in path.parent.iterdir()) == ["a.txt"]  # no temporary left
+    atomic_write_text(path, "new")
+    assert path.read_text() == "new"
+
+
+def test_atomic_savez(tmp_path):
+    a = np.arange(6.0).reshape(2, 3)
+    atomic_savez(tmp_path / "x.npz", a=a)
+    with np.load(tmp_path / "x.npz") as z:
+        assert np.array_equal(z["a"], a)
+
+
+def test_ledger_round_trip_and_versions(tmp_path):
+    rd = make_run(tmp_path, seed=5)
+    rd.add_trial(
+        TrialRecord(
+            index=0, file="trials/trial-000.mcap", source="random", steps=25, recorded=now()
+        )
+    )
+    rd.stage_record("fit", 1).figures["nll"] = -3.5
+    rd.save_ledger()
+    again = RunDir.open(rd.path)
+    assert again.ledger == rd.ledger and again.ledger.seed == 5
+    assert again.ledger.iterations[1].stages["fit"].figures == {"nll": -3.5}
+    assert json.loads(rd.ledger_path.read_text())["iterations"]["1"]["stages"]["fit"]
+    assert again.next_trial_index() == 1
+    v = package_versions()
+    assert {"python", "pilco", "numpy", "scipy", "mujoco", "mcap"} <= set(v)
+
+
+def test_not_a_run_and_corrupt_ledger(tmp_path):
+    with pytest.raises(UserError, match="does not exist.*pilco init"):
+        RunDir.open(tmp_path / "nope")
+    with pytest.raises(UserError, match="has no run.json"):
+        RunDir.open(tmp_path)
+    rd = make_run(tmp_path)
+    rd.ledger_path.write_text('{"format_version": 1, "seed": "x"')
+    with pytest.raises(UserError, match="run.json: unreadable run ledger"):
+        RunDir.open(rd.path)
+
+
+def test_stage_states(tmp_path):
+    rd = make_run(tmp_path)
+    with rd.stage("collect") as rec:
+        assert RunDir.open(rd.path).ledger.stages["collect"].state == "running"
+        assert rec.started and rec.finished is None
+    assert RunDir.open(rd.path).ledger.stages["collect"].state == "done"
+    with pytest.raises(KeyboardInterrupt), rd.stage("fit", iteration=2):
+        raise KeyboardInterrupt
+    assert RunDir.open(rd.path).ledger.iterations[2].stages["fit"].state == "pending"
+
+
+def test_rng_is_a_function_of_seed_stage_iteration_extra(tmp_path):
+    a, b = make_run(tmp_path / "a", seed=1), make_run(tmp_path / "b", seed=1)
+    c = make_run(tmp_path / "c", seed=2)
+    draw = lambda rd, *key: rd.rng(*key).standard_normal(8)  # noqa: E731
+    assert np.array_equal(draw(a, "collect-random", 0), draw(b, "collect-random", 0))
+    assert np.array_equal(draw(a, "collect-random", 0), draw(a, "collect-random", 0, 0))
+    others = [
+        draw(a, "collect-random", 1),
+        draw(a, "collect-random", 0, 1),
+        draw(a, "rollout", 0),
+        draw(c, "collect-random", 0),
+    ]
+    for x in others:
+        assert not np.allclose(x, draw(a, "collect-random", 0))
+    with pytest.raises(ValueError):
+        a.rng("fit", -1)
+
+
+def test_clear_removes_only_pilco_artifacts(tmp_path):
+    rd = make_run(tmp_path)
+    (rd.trials_dir).mkdir()
+    rd.trial_path(0).write_bytes(b"x")
+    rd.iter_dir(3).mkdir()
+    atomic_write_text(rd.config_path, "x")
+    (rd.path / "notes.txt").write_text("mine")
+    assert sorted(rd.clear()) == ["config.toml", "iter-003", "run.json", "trials"]
+    assert [p.name for p in rd.path.iterdir()] == ["notes.txt"]
