@@ -172,3 +172,64 @@ def assert_psd(S: np.ndarray, tol: float = 1e-10) -> None:
     assert np.allclose(S, S.T, atol=tol * max(1.0, np.abs(S).max()))
     w = np.linalg.eigvalsh(0.5 * (S + S.T))
     assert w.min() >= -tol * max(1.0, np.abs(w).max()), w
+
+
+def _d5(f: Callable[[float], dict[str, np.ndarray]], h: float) -> dict[str, np.ndarray]:
+    """Five-point central difference ``f'(0)`` (error O(h^4)) of each array ``f(t)`` returns.
+
+    Written as ``(8 (f(h) - f(-h)) - (f(2h) - f(-2h))) / (12 h)`` so that an array that does
+    not depend on ``t`` gives exactly zero.
+    """
+    v = {t: f(t) for t in (2 * h, h, -h, -2 * h)}
+    return {
+        key: (8 * (v[h][key] - v[-h][key]) - (v[2 * h][key] - v[-2 * h][key])) / (12 * h)
+        for key in v[h]
+    }
+
+
+def fd_block_5pt(
+    f: Callable[[np.ndarray, np.ndarray], Moments],
+    m: np.ndarray,
+    s: np.ndarray,
+    d,
+    h: float = 3e-3,
+) -> dict[str, float]:
+    """Like :func:`fd_block`, with five-point central differences (truncation error O(h^4)).
+
+    Plain central differences carry an O(h^2) truncation error that, for entries much smaller
+    than the largest of their array, exceeds a 1e-6 relative tolerance at any step that still
+    keeps round-off small; the five-point stencil meets it with ``h ~ 1e-3``.
+    """
+    D = m.size
+    base = _flat(f(m, s))
+    num = {}
+    for key, val in base.items():
+        num[f"d{key}dm"] = np.zeros(val.shape + (D,))
+        num[f"d{key}ds"] = np.zeros(val.shape + (D, D))
+    for k in range(D):
+        e = np.zeros(D)
+        e[k] = 1.0
+        g = _d5(lambda t, e=e: _flat(f(m + t * e, s)), h)
+        for key in base:
+            num[f"d{key}dm"][..., k] = g[key]
+    for i, j, E in sym_directions(D):
+        g = _d5(lambda t, E=E: _flat(f(m, s + t * E)), h)
+        for key in base:
+            num[f"d{key}ds"][..., i, j] = g[key]
+            num[f"d{key}ds"][..., j, i] = g[key]
+    return {name: max_rel_err(getattr(d, name), val) for name, val in num.items()}
+
+
+def fd_params_5pt(
+    f: Callable[[np.ndarray], Moments], p: np.ndarray, d, h: float = 3e-3
+) -> dict[str, float]:
+    """Like :func:`fd_params`, with five-point central differences (see :func:`fd_block_5pt`)."""
+    base = _flat(f(p))
+    num = {f"d{k}dp": np.zeros(v.shape + (p.size,)) for k, v in base.items()}
+    for k in range(p.size):
+        e = np.zeros(p.size)
+        e[k] = 1.0
+        g = _d5(lambda t, e=e: _flat(f(p + t * e)), h)
+        for key in base:
+            num[f"d{key}dp"][..., k] = g[key]
+    return {name: max_rel_err(getattr(d, name), val) for name, val in num.items()}

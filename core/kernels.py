@@ -1,0 +1,405 @@
+"""Squared-exponential kernel expectations under a Gaussian input (MATH.md §2, §3, §6b).
+
+One implementation serves the GP dynamics model (full moment matching, with the model
+variance term) and the RBF policy (the moments of the deterministic function
+``f_a(x) = sum_i beta_ai k_a(x_i, x)``). For output ``a`` the kernel is
+
+    k_a(x, x') = alpha_a^2 exp(-1/2 (x - x')^T Lambda_a^{-1} (x - x')),
+    Lambda_a = diag(ell_a^2),
+
+and the input is ``x ~ N(m, s)``. Every covariance derivative follows the symmetric convention
+of :mod:`core.moments`.
+
+Numerics
+--------
+* ``s`` is never inverted (it may be singular, e.g. ``s = 0``). The two small matrices that are
+  inverted are written in a scaled symmetric form whose eigenvalues are all >= 1:
+  ``B_a = ell_a^{-1} s ell_a^{-1} + I`` (so ``(s + Lambda_a)^{-1} = ell_a^{-1} B_a^{-1}
+  ell_a^{-1}`` and ``|s Lambda_a^{-1} + I| = |B_a|``) and, per output pair with
+  ``T = Lambda_a^{-1} + Lambda_b^{-1}`` and ``t = T^{1/2}``, ``B_ab = t s t + I`` (so
+  ``R = s T + I = t^{-1} B_ab t``, ``R^{-T} = t B_ab^{-1} t^{-1}``, ``R^{-T} T = t B_ab^{-1} t``
+  and ``G = R^{-1} s = t^{-1} B_ab^{-1} (t s t) t^{-1}``).
+* ``log Q^{ab}_ij`` is assembled in log space, all exponents combined, and exponentiated once:
+  with ``a_i = Lambda_a^{-1} nu_i`` and ``b_j = Lambda_b^{-1} nu_j`` the separable form of
+  MATH.md §6b gives ``log Q_ij = kappa^a_i + kappa^b_j + a_i^T G b_j``, i.e. one matrix product
+  of the augmented rows ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``.
+
+Cost per output pair: one n x n product and exponential, plus (derivatives only) one or two
+n x n x (D + 1) products. Nothing of size n x n x D x D is formed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.moments import Derivatives, Moments, symmetrize
+
+__all__ = ["se_kernel", "se_moments"]
+
+
+def se_kernel(x: np.ndarray, X: np.ndarray, log_ell: np.ndarray, sf2: float = 1.0) -> np.ndarray:
+    """Squared-exponential (ARD) kernel matrix ``k(x_r, X_i)`` (MATH.md §1).
+
+    Parameters
+    ----------
+    x : ndarray of shape (N, D)
+    X : ndarray of shape (n, D)
+    log_ell : ndarray of shape (D,)
+        Log length scales.
+    sf2 : float
+        Signal variance ``alpha^2``.
+
+    Returns
+    -------
+    ndarray of shape (N, n)
+        ``alpha^2 exp(-1/2 (x_r - X_i)^T Lambda^{-1} (x_r - X_i))``.
+
+    Steps
+    -----
+    1) scale both sets of points by ``1 / ell``;
+    2) squared distances by the expansion ``|x|^2 + |X|^2 - 2 x X^T``, clipped at 0;
+    3) exponentiate.
+    """
+    # 1) scaled points
+    il = np.exp(-np.asarray(log_ell, dtype=float))
+    xs = np.asarray(x, dtype=float) * il
+    Xs = np.asarray(X, dtype=float) * il
+    # 2) squared scaled distances
+    d2 = (xs * xs).sum(1)[:, None] + (Xs * Xs).sum(1)[None, :] - 2.0 * (xs @ Xs.T)
+    np.maximum(d2, 0.0, out=d2)
+    # 3) kernel
+    return sf2 * np.exp(-0.5 * d2)
+
+
+def _sym_inv_logdet(B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse and log-determinant of a stack of symmetric positive-definite matrices.
+
+    Parameters
+    ----------
+    B : ndarray of shape (K, D, D)
+        Symmetric, eigenvalues >= 1 (the scaled forms of the module docstring).
+
+    Returns
+    -------
+    Binv : ndarray of shape (K, D, D)
+    logdet : ndarray of shape (K,)
+    """
+    L = np.linalg.cholesky(B)
+    logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(1)
+    eye = np.broadcast_to(np.eye(B.shape[-1]), B.shape)
+    Binv = symmetrize(np.linalg.solve(B, eye))
+    return Binv, logdet
+
+
+def se_moments(
+    X: np.ndarray,
+    beta: np.ndarray,
+    log_ell: np.ndarray,
+    sf2: np.ndarray,
+    m: np.ndarray,
+    s: np.ndarray,
+    *,
+    iK: np.ndarray | None = None,
+    grad: bool = False,
+    param_grad: bool = False,
+) -> Moments:
+    """Moments of ``f_a(x) = sum_i beta_ai k_a(x_i, x)`` (+ GP variance) at ``x ~ N(m, s)``.
+
+    MATH.md §2 (mean, covariance, input-output covariance), §3 (RBF policy: no ``iK``) and
+    §6b (derivatives and the separable evaluation).
+
+    * ``M_a = beta_a^T r_a``, ``r_ai = alpha_a^2 |s Lambda_a^{-1} + I|^{-1/2}
+      exp(-1/2 nu_i^T (s + Lambda_a)^{-1} nu_i)``, ``nu_i = x_i - m``;
+    * ``S_ab = beta_a^T Q^{ab} beta_b - M_a M_b``, plus, only when ``iK`` is given (GP moment
+      matching), ``delta_ab (alpha_a^2 - tr(iK_a Q^{aa}))``;
+    * ``C_a = s^{-1} cov[x, f_a] = P_a u_a`` with ``P_a = (s + Lambda_a)^{-1}`` and
+      ``u_a = sum_i beta_ai r_ai nu_i``.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, D)
+        Training inputs (GP) or centres (RBF policy).
+    beta : ndarray of shape (E, n)
+        Weights per output.
+    log_ell : ndarray of shape (E, D)
+        Log length scales per output.
+    sf2 : ndarray of shape (E,)
+        Signal variances ``alpha_a^2``.
+    m : ndarray of shape (D,)
+        Input mean.
+    s : ndarray of shape (D, D)
+        Input covariance (symmetric positive semi-definite; may be singular).
+    iK : ndarray of shape (E, n, n), optional
+        Inverse noisy Gram matrices ``(K_a + sigma_a^2 I)^{-1}``. When given, the GP model
+        variance term is included. It is an independent input: parameter derivatives hold it
+        fixed.
+    grad : bool
+        Fill ``dMdm`` (E, D), ``dMds`` (E, D, D), ``dSdm`` (E, E, D), ``dSds`` (E, E, D, D),
+        ``dCdm`` (D, E, D), ``dCds`` (D, E, D, D).
+    param_grad : bool
+        Also fill ``dMdp`` (E, P), ``dSdp`` (E, E, P), ``dCdp`` (D, E, P) for
+        ``p = concat(X.ravel(), beta.ravel(), log_ell.ravel())``, ``P = nD + En + ED``.
+        Implies ``grad`` (the parameter derivatives reuse the input derivatives).
+
+    Returns
+    -------
+    Moments
+        ``M`` (E,), ``S`` (E, E), ``C`` (D, E) and, when asked, the derivatives.
+
+    Steps
+    -----
+    1) per output: ``P_a``, ``r_a``, ``w_a = beta_a * r_a``, ``M`` and ``C``;
+    2) per output pair ``a <= b``: ``R``, ``R^{-T}``, ``R^{-T} T``, ``G`` and the separable
+       log-space factors of ``log Q^{ab}``;
+    3) per output pair: ``Q^{ab}`` (one n x n exponential), ``sum_ij W_ij`` and, for
+       derivatives, the row/column sums ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A``
+       of the weight matrix ``W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa}``;
+    4) assemble ``S``;
+    5) (grad) input derivatives of M, C (per output) and S (per pair), MATH.md §6b;
+    6) (param_grad) parameter derivatives; ``nu_i = x_i - m`` so ``d/dx_i`` is ``-d/dm``
+       restricted to term ``i``, and ``Lambda_a`` enters ``M_a``, ``C_a`` only through
+       ``s + Lambda_a`` and ``|Lambda_a|``.
+    """
+    X = np.asarray(X, dtype=float)
+    beta = np.atleast_2d(np.asarray(beta, dtype=float))
+    log_ell = np.atleast_2d(np.asarray(log_ell, dtype=float))
+    sf2 = np.atleast_1d(np.asarray(sf2, dtype=float))
+    m = np.asarray(m, dtype=float)
+    s = np.asarray(s, dtype=float)
+    n, D = X.shape
+    E = beta.shape[0]
+    if beta.shape != (E, n) or log_ell.shape != (E, D) or sf2.shape != (E,):
+        raise ValueError(
+            f"inconsistent shapes: X {X.shape}, beta {beta.shape}, log_ell {log_ell.shape}, "
+            f"sf2 {sf2.shape}"
+        )
+    if m.shape != (D,) or s.shape != (D, D):
+        raise ValueError(f"m {m.shape} / s {s.shape} do not match D = {D}")
+    if iK is not None:
+        iK = np.asarray(iK, dtype=float)
+        if iK.shape != (E, n, n):
+            raise ValueError(f"iK has shape {iK.shape}, expected {(E, n, n)}")
+    grad = grad or param_grad
+    eye = np.eye(D)
+    log_sf2 = np.log(sf2)
+
+    # 1) per output: P_a = (s + Lambda_a)^{-1}, r_a, w_a, M, C
+    nu = X - m  # (n, D)
+    il = np.exp(-log_ell)  # (E, D)  1 / ell
+    lam = il * il  # (E, D)  diagonal of Lambda^{-1}
+    Ba = s[None] * il[:, :, None] * il[:, None, :] + eye
+    Bainv, logdet_Ba = _sym_inv_logdet(Ba)  # |B_a| = |s Lambda_a^{-1} + I|
+    P = Bainv * il[:, :, None] * il[:, None, :]  # (E, D, D)
+    nuP = nu[None] @ P  # (E, n, D), rows P_a nu_i
+    log_r = (log_sf2 - 0.5 * logdet_Ba)[:, None] - 0.5 * np.einsum("eni,ni->en", nuP, nu)
+    r = np.exp(log_r)  # (E, n)
+    w = beta * r
+    M = w.sum(1)
+    wnuP = w[:, :, None] * nuP  # (E, n, D)
+    C = wnuP.sum(1).T  # (D, E)  C_a = P_a u_a
+
+    # 2) per output pair a <= b: R = s T + I, G = R^{-1} s and the log-space factors
+    ia, ib = np.triu_indices(E)
+    Np = ia.size
+    T = lam[ia] + lam[ib]  # (Np, D)
+    t = np.sqrt(T)
+    tst = s[None] * t[:, :, None] * t[:, None, :]
+    Bpinv, logdet_R = _sym_inv_logdet(tst + eye)
+    G = symmetrize((Bpinv @ tst) / (t[:, :, None] * t[:, None, :]))  # (Np, D, D)
+    Lnu = nu[None] * lam[:, None, :]  # (E, n, D), rows a_i = Lambda_a^{-1} nu_i
+    half_nLn = 0.5 * np.einsum("eni,ni->en", Lnu, nu)  # (E, n)
+    A_p, B_p = Lnu[ia], Lnu[ib]  # (Np, n, D)
+    AG = A_p @ G  # rows G a_i
+    BG = B_p @ G  # rows G b_j
+    kap_a = (
+        (log_sf2[ia] + log_sf2[ib] - 0.5 * logdet_R)[:, None]
+        - half_nLn[ia]
+        + 0.5 * np.einsum("pni,pni->pn", AG, A_p)
+    )
+    kap_b = -half_nLn[ib] + 0.5 * np.einsum("pni,pni->pn", BG, B_p)
+    ones = np.ones((Np, n, 1))
+    left = np.concatenate([AG, kap_a[:, :, None], ones], axis=2)  # (Np, n, D + 2)
+    right = np.concatenate([B_p, ones, kap_b[:, :, None]], axis=2)
+    if grad:
+        A1 = np.concatenate([ones, A_p], axis=2)  # (Np, n, D + 1)
+        B1 = np.concatenate([ones, B_p], axis=2)
+
+    # 3) per output pair: Q^{ab} and the sums of W^{ab}
+    sumW = np.empty(Np)
+    Q = np.empty((n, n))  # one buffer for every pair (fewer page faults than a fresh array)
+    if grad:
+        W1 = np.empty((Np, n))  # W 1
+        Wt1 = np.empty((Np, n))  # W^T 1
+        WB = np.empty((Np, n, D))  # W B
+        q = np.empty((Np, n))  # Q beta_b
+        qt = np.empty((Np, n))  # Q^T beta_a
+        if param_grad:
+            WtA = np.empty((Np, n, D))  # W^T A
+        if iK is not None:
+            iKQ = np.empty((n, n))
+    for p in range(Np):
+        a, b = ia[p], ib[p]
+        np.matmul(left[p], right[p].T, out=Q)  # log Q^{ab}, (n, n)
+        np.exp(Q, out=Q)
+        if not grad:
+            sumW[p] = beta[a] @ (Q @ beta[b])
+            if a == b and iK is not None:
+                sumW[p] -= np.vdot(iK[a], Q)
+            continue
+        Y = Q @ (beta[b][:, None] * B1[p])  # [Q beta_b, Q diag(beta_b) B]
+        q[p] = Y[:, 0]
+        W1[p] = beta[a] * Y[:, 0]
+        WB[p] = beta[a][:, None] * Y[:, 1:]
+        if a == b:
+            qt[p] = q[p]  # Q^{aa} is symmetric
+            if iK is not None:
+                H = np.multiply(iK[a], Q, out=iKQ) @ A1[p]
+                W1[p] -= H[:, 0]
+                WB[p] -= H[:, 1:]
+            Wt1[p] = W1[p]
+            if param_grad:
+                WtA[p] = WB[p]
+        elif param_grad:
+            Yt = Q.T @ (beta[a][:, None] * A1[p])
+            qt[p] = Yt[:, 0]
+            Wt1[p] = beta[b] * Yt[:, 0]
+            WtA[p] = beta[b][:, None] * Yt[:, 1:]
+        else:
+            qt[p] = Q.T @ beta[a]
+            Wt1[p] = beta[b] * qt[p]
+        sumW[p] = W1[p].sum()
+
+    # 4) S
+    S_p = sumW - M[ia] * M[ib]
+    if iK is not None:
+        S_p = S_p + np.where(ia == ib, sf2[ia], 0.0)
+    S = np.empty((E, E))
+    S[ia, ib] = S_p
+    S[ib, ia] = S_p
+    if not grad:
+        return Moments(M=M, S=S, C=C)
+
+    # 5) input derivatives (MATH.md §6b)
+    # mean: dM/dm = C^T, dM/ds = 1/2 (sum_i w_i (P nu_i)(P nu_i)^T - M P)
+    Vw = np.swapaxes(wnuP, 1, 2) @ nuP  # (E, D, D)
+    dCdm_e = symmetrize(Vw) - M[:, None, None] * P  # (E, D, D), also 2 dM/ds
+    dMdm = C.T.copy()
+    dMds = 0.5 * dCdm_e
+    dCdm = np.transpose(dCdm_e, (1, 0, 2))
+    # input-output covariance: d(C_a)_k/ds_pq
+    outer = nuP[:, :, :, None] * nuP[:, :, None, :]  # (E, n, D, D)
+    trip = (np.swapaxes(wnuP, 1, 2) @ outer.reshape(E, n, D * D)).reshape(E, D, D, D)
+    PC = P[:, :, :, None] * C.T[:, None, None, :]  # P_kp C_q, (E, k, p, q)
+    dCds_e = (
+        -0.5 * (PC + np.swapaxes(PC, 2, 3))
+        + 0.5 * trip
+        - 0.5 * C.T[:, :, None, None] * P[:, None, :, :]
+    )
+    dCds = np.transpose(dCds_e, (1, 0, 2, 3))
+    # covariance, per pair
+    Rt = Bpinv * t[:, :, None] / t[:, None, :]  # R^{-T}
+    RtT = Bpinv * t[:, :, None] * t[:, None, :]  # R^{-T} T (symmetric)
+    zsum = (W1[:, None, :] @ A_p)[:, 0] + (Wt1[:, None, :] @ B_p)[:, 0]  # sum_ij W_ij z_ij
+    AWB = np.swapaxes(A_p, 1, 2) @ WB
+    Z = (
+        np.swapaxes(A_p * W1[:, :, None], 1, 2) @ A_p
+        + np.swapaxes(B_p * Wt1[:, :, None], 1, 2) @ B_p
+        + AWB
+        + np.swapaxes(AWB, 1, 2)
+    )  # sum_ij W_ij z_ij z_ij^T
+    dSdm_p = (Rt @ zsum[:, :, None])[:, :, 0] - M[ib, None] * dMdm[ia] - M[ia, None] * dMdm[ib]
+    dSds_p = (
+        0.5 * (Rt @ Z @ np.swapaxes(Rt, 1, 2))
+        - 0.5 * sumW[:, None, None] * RtT
+        - M[ib, None, None] * dMds[ia]
+        - M[ia, None, None] * dMds[ib]
+    )
+    dSds_p = symmetrize(dSds_p)
+    dSdm = np.empty((E, E, D))
+    dSds = np.empty((E, E, D, D))
+    dSdm[ia, ib], dSdm[ib, ia] = dSdm_p, dSdm_p
+    dSds[ia, ib], dSds[ib, ia] = dSds_p, dSds_p
+    if not param_grad:
+        return Moments(
+            M=M,
+            S=S,
+            C=C,
+            d=Derivatives(dMdm=dMdm, dMds=dMds, dSdm=dSdm, dSds=dSds, dCdm=dCdm, dCds=dCds),
+        )
+
+    # 6) parameter derivatives, p = [X (n D), beta (E n), log_ell (E D)]
+    nD, En = n * D, E * n
+    Ptot = nD + En + E * D
+    oB, oL = nD, nD + En
+    ell2 = np.exp(2.0 * log_ell)  # (E, D) diagonal of Lambda
+    diag_dMds = np.diagonal(dMds, axis1=1, axis2=2)  # (E, D)
+    # mean: dM_a/dx_i = -w_ai P_a nu_i, dM_a/dbeta_ai = r_ai,
+    #       dM_a/dlog ell_ad = 2 Lambda_ad (dM_a/ds)_dd + M_a
+    dMdX = -wnuP  # (E, n, D)
+    dMdl = 2.0 * ell2 * diag_dMds + M[:, None]  # (E, D)
+    dMdp = np.zeros((E, Ptot))
+    dMdp[:, :nD] = dMdX.reshape(E, nD)
+    for a in range(E):
+        dMdp[a, oB + a * n : oB + (a + 1) * n] = r[a]
+        dMdp[a, oL + a * D : oL + (a + 1) * D] = dMdl[a]
+    # input-output covariance: d(C_a)_k/dx_il = w_ai (P_kl - (P nu_i)_k (P nu_i)_l),
+    #       d(C_a)_k/dbeta_ai = r_ai (P nu_i)_k,
+    #       d(C_a)/dlog ell_ad = 2 Lambda_ad dC_a/ds_dd + C_a
+    dCdX = w[:, :, None, None] * P[:, None] - wnuP[:, :, :, None] * nuP[:, :, None, :]
+    diag_dCds = np.diagonal(dCds_e, axis1=2, axis2=3)  # (E, k, d)
+    dCdl = 2.0 * ell2[:, None, :] * diag_dCds + C.T[:, :, None]  # (E, k, d)
+    dCdp = np.zeros((D, E, Ptot))
+    dCdp[:, :, :nD] = np.transpose(dCdX, (2, 0, 1, 3)).reshape(D, E, nD)
+    for a in range(E):
+        dCdp[:, a, oB + a * n : oB + (a + 1) * n] = (r[a][:, None] * nuP[a]).T
+        dCdp[:, a, oL + a * D : oL + (a + 1) * D] = dCdl[a]
+    # covariance: d log Q_ij / d nu_i = -lam_a (ea_i - G b_j),  ea_i = nu_i - G a_i,
+    #             d log Q_ij / d nu_j = -lam_b (eb_j - G a_i),  eb_j = nu_j - G b_j,
+    #             d log Q_ij / d log ell_ad = lam_ad ((ea_i - G b_j)_d^2 + G_dd), same for b
+    ea = nu[None] - AG
+    eb = nu[None] - BG
+    WBG = WB @ G  # rows (W G B)_i = sum_j W_ij G b_j
+    WtAG = WtA @ G  # rows sum_i W_ij G a_i
+    dSX_p = -lam[ia][:, None, :] * (W1[:, :, None] * ea - WBG) - lam[ib][:, None, :] * (
+        Wt1[:, :, None] * eb - WtAG
+    )  # (Np, n, D)
+    diagG = np.diagonal(G, axis1=1, axis2=2)
+    dSla_p = lam[ia] * (
+        np.einsum("pn,pnd->pd", W1, ea * ea)
+        + np.einsum("pn,pnd->pd", Wt1, BG * BG)
+        - 2.0 * (ea * WBG).sum(1)
+        + sumW[:, None] * diagG
+    )
+    dSlb_p = lam[ib] * (
+        np.einsum("pn,pnd->pd", Wt1, eb * eb)
+        + np.einsum("pn,pnd->pd", W1, AG * AG)
+        - 2.0 * (eb * WtAG).sum(1)
+        + sumW[:, None] * diagG
+    )
+    dSdp = np.zeros((E, E, Ptot))
+    for p in range(Np):
+        a, b = ia[p], ib[p]
+        g = np.zeros(Ptot)
+        g[:nD] = (dSX_p[p] - M[b] * dMdX[a] - M[a] * dMdX[b]).ravel()
+        g[oB + a * n : oB + (a + 1) * n] += q[p] - M[b] * r[a]
+        g[oB + b * n : oB + (b + 1) * n] += qt[p] - M[a] * r[b]
+        g[oL + a * D : oL + (a + 1) * D] += dSla_p[p] - M[b] * dMdl[a]
+        g[oL + b * D : oL + (b + 1) * D] += dSlb_p[p] - M[a] * dMdl[b]
+        dSdp[a, b] = g
+        dSdp[b, a] = g
+    return Moments(
+        M=M,
+        S=S,
+        C=C,
+        d=Derivatives(
+            dMdm=dMdm,
+            dMds=dMds,
+            dSdm=dSdm,
+            dSds=dSds,
+            dCdm=dCdm,
+            dCds=dCds,
+            dMdp=dMdp,
+            dSdp=dSdp,
+            dCdp=dCdp,
+        ),
+    )

@@ -1,0 +1,272 @@
+"""Tests of core.kernels: SE-kernel expectations under a Gaussian input (MATH.md §2, §6b)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.kernels import se_kernel, se_moments
+from tests.blockcheck import (
+    assert_psd,
+    fd_block_5pt,
+    fd_params_5pt,
+    mc_check,
+    random_gaussian,
+)
+
+TOL = 1e-6
+
+
+def _kern(x: np.ndarray, X: np.ndarray, log_ell: np.ndarray, sf2: float) -> np.ndarray:
+    """SE kernel k(x_r, X_i) written out by broadcasting (independent of core.kernels)."""
+    d = (x[:, None, :] - X[None, :, :]) / np.exp(log_ell)
+    return sf2 * np.exp(-0.5 * (d * d).sum(-1))
+
+
+def _problem(rng: np.random.Generator, n: int, D: int, E: int, sn2: float = 0.05):
+    """A random GP-like problem: inputs, weights beta = iK y, iK of the noisy Gram matrix."""
+    X = rng.normal(size=(n, D))
+    log_ell = np.log(rng.uniform(0.8, 1.6, size=(E, D)))
+    sf2 = rng.uniform(0.5, 1.5, size=E)
+    iK = np.stack(
+        [np.linalg.inv(_kern(X, X, log_ell[a], sf2[a]) + sn2 * np.eye(n)) for a in range(E)]
+    )
+    Y = rng.normal(size=(E, n))
+    beta = np.einsum("eij,ej->ei", iK, Y)
+    m, s = random_gaussian(rng, D, scale=0.4)
+    m = 0.5 * m
+    return X, beta, log_ell, sf2, iK, m, s
+
+
+def _gp_mean_var(x, X, beta, log_ell, sf2, iK):
+    """GP posterior mean and latent variance at deterministic inputs x (N, D) -> (N, E) each."""
+    means, vars_ = [], []
+    for a in range(beta.shape[0]):
+        k = _kern(x, X, log_ell[a], sf2[a])  # (N, n)
+        means.append(k @ beta[a])
+        vars_.append(sf2[a] - np.einsum("ri,ij,rj->r", k, iK[a], k))
+    return np.stack(means, 1), np.stack(vars_, 1)
+
+
+def _reference(X, beta, log_ell, sf2, m, s, iK=None):
+    """M, S, C straight from the MATH.md §2 formulas (n x n x D arrays; small problems only)."""
+    n, D = X.shape
+    E = beta.shape[0]
+    nu = X - m
+    Lam = [np.diag(np.exp(2 * log_ell[a])) for a in range(E)]
+    M = np.zeros(E)
+    C = np.zeros((D, E))
+    for a in range(E):
+        Pa = np.linalg.inv(s + Lam[a])
+        r = (
+            sf2[a]
+            / np.sqrt(np.linalg.det(s @ np.linalg.inv(Lam[a]) + np.eye(D)))
+            * np.exp(-0.5 * np.einsum("ni,ij,nj->n", nu, Pa, nu))
+        )
+        M[a] = beta[a] @ r
+        C[:, a] = np.linalg.solve(s, s @ Pa @ (nu.T @ (beta[a] * r)))
+    S = np.zeros((E, E))
+    for a in range(E):
+        for b in range(E):
+            iLa, iLb = np.linalg.inv(Lam[a]), np.linalg.inv(Lam[b])
+            R = s @ (iLa + iLb) + np.eye(D)
+            ka = sf2[a] * np.exp(-0.5 * np.einsum("ni,ij,nj->n", nu, iLa, nu))
+            kb = sf2[b] * np.exp(-0.5 * np.einsum("ni,ij,nj->n", nu, iLb, nu))
+            z = (nu @ iLa)[:, None, :] + (nu @ iLb)[None, :, :]  # (n, n, D)
+            RS = np.linalg.solve(R, s)
+            Q = (
+                ka[:, None]
+                * kb[None, :]
+                / np.sqrt(np.linalg.det(R))
+                * np.exp(0.5 * np.einsum("ijk,kl,ijl->ij", z, RS, z))
+            )
+            S[a, b] = beta[a] @ Q @ beta[b] - M[a] * M[b]
+            if iK is not None and a == b:
+                S[a, a] += sf2[a] - np.trace(iK[a] @ Q)
+    return M, S, C
+
+
+CASES = [  # (n, D, E, seed)
+    (15, 3, 2, 0),
+    (15, 3, 1, 1),
+    (12, 1, 2, 2),
+    (10, 1, 1, 3),
+    (9, 2, 3, 4),
+]
+
+
+@pytest.mark.parametrize("with_iK", [False, True])
+@pytest.mark.parametrize("n, D, E, seed", CASES)
+def test_input_derivatives_fd(n, D, E, seed, with_iK):
+    rng = np.random.default_rng(seed)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, n, D, E)
+    iK = iK if with_iK else None
+    mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, grad=True)
+    assert mom.d.dMdp is None
+    err = fd_block_5pt(lambda a, b: se_moments(X, beta, log_ell, sf2, a, b, iK=iK), m, s, mom.d)
+    assert max(err.values()) <= TOL, err
+    for G in (mom.d.dMds, mom.d.dSds, mom.d.dCds):  # symmetric convention
+        np.testing.assert_allclose(G, np.swapaxes(G, -1, -2), rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("with_iK", [False, True])
+@pytest.mark.parametrize("n, D, E, seed", CASES)
+def test_param_derivatives_fd(n, D, E, seed, with_iK):
+    """p = concat(X.ravel(), beta.ravel(), log_ell.ravel()); iK is held fixed."""
+    rng = np.random.default_rng(100 + seed)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, n, D, E)
+    iK = iK if with_iK else None
+    mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, param_grad=True)
+    P = n * D + E * n + E * D
+    assert mom.d.dMdp.shape == (E, P)
+    assert mom.d.dSdp.shape == (E, E, P)
+    assert mom.d.dCdp.shape == (D, E, P)
+
+    def f(p):
+        Xp = p[: n * D].reshape(n, D)
+        bp = p[n * D : n * D + E * n].reshape(E, n)
+        lp = p[n * D + E * n :].reshape(E, D)
+        return se_moments(Xp, bp, lp, sf2, m, s, iK=iK)
+
+    p = np.concatenate([X.ravel(), beta.ravel(), log_ell.ravel()])
+    err = fd_params_5pt(f, p, mom.d)
+    assert max(err.values()) <= TOL, err
+    # the input derivatives of the param_grad call are those of the grad call (up to the
+    # rounding of W^T 1, computed by a different product there)
+    ref = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, grad=True).d
+    for name in ("dMdm", "dMds", "dSdm", "dSds", "dCdm", "dCds"):
+        a, b = getattr(mom.d, name), getattr(ref, name)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("with_iK", [False, True])
+@pytest.mark.parametrize("n, D, E, seed", CASES)
+def test_matches_direct_formulas(n, D, E, seed, with_iK):
+    """The separable log-space evaluation equals MATH.md §2 written out naively."""
+    rng = np.random.default_rng(200 + seed)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, n, D, E)
+    iK = iK if with_iK else None
+    M, S, C = _reference(X, beta, log_ell, sf2, m, s, iK)
+    for kw in ({}, {"grad": True}, {"param_grad": True}):
+        mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, **kw)
+        np.testing.assert_allclose(mom.M, M, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(mom.S, S, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(mom.C, C, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("n, D, E, seed", [(15, 3, 2, 10), (12, 1, 1, 11), (10, 2, 3, 12)])
+def test_gp_moments_mc(n, D, E, seed):
+    """With iK: M ≈ mean m(q), S ≈ cov m(q) + diag(mean v(q)), s C ≈ cov[q, m(q)]."""
+    rng = np.random.default_rng(seed)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, n, D, E)
+    mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
+    assert_psd(mom.S)
+
+    def mean(x):
+        return _gp_mean_var(x, X, beta, log_ell, sf2, iK)[0]
+
+    def var(x):
+        return _gp_mean_var(x, X, beta, log_ell, sf2, iK)[1]
+
+    mc_check(mom, m, s, mean, rng, n=100_000, extra_var=var)
+
+
+@pytest.mark.parametrize("n, D, E, seed", [(15, 3, 2, 20), (8, 1, 2, 21)])
+def test_function_moments_mc(n, D, E, seed):
+    """Without iK: the moments of the deterministic function sum_i beta_ai k_a(x_i, .)."""
+    rng = np.random.default_rng(seed)
+    X, beta, log_ell, sf2, _, m, s = _problem(rng, n, D, E)
+    mom = se_moments(X, beta, log_ell, sf2, m, s)
+    assert_psd(mom.S)
+
+    def f(x):
+        return np.stack([_kern(x, X, log_ell[a], sf2[a]) @ beta[a] for a in range(E)], 1)
+
+    mc_check(mom, m, s, f, rng, n=100_000)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_covariance_symmetric_psd(seed):
+    rng = np.random.default_rng(300 + seed)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, 20, 4, 4)
+    s = 3.0 * s  # wide input: strong correlations between the outputs
+    for K in (None, iK):
+        mom = se_moments(X, beta, log_ell, sf2, m, s, iK=K)
+        np.testing.assert_array_equal(mom.S, mom.S.T)
+        assert_psd(mom.S)
+
+
+def test_singular_input_covariance():
+    """A rank-deficient s (e.g. an input that is a deterministic function of another): s is
+    never inverted, the derivatives still match finite differences and the moments Monte
+    Carlo."""
+    rng = np.random.default_rng(30)
+    n, D, E = 12, 3, 2
+    X, beta, log_ell, sf2, iK, m, _ = _problem(rng, n, D, E)
+    v = rng.normal(size=(D, 2)) * 0.5
+    s = v @ v.T  # rank 2
+    mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, param_grad=True)
+    err = fd_block_5pt(lambda a, b: se_moments(X, beta, log_ell, sf2, a, b, iK=iK), m, s, mom.d)
+    assert max(err.values()) <= TOL, err
+    assert_psd(mom.S)
+
+    def mean(x):
+        return _gp_mean_var(x, X, beta, log_ell, sf2, iK)[0]
+
+    def var(x):
+        return _gp_mean_var(x, X, beta, log_ell, sf2, iK)[1]
+
+    mc_check(mom, m, s, mean, rng, n=100_000, extra_var=var)
+
+
+def test_deterministic_input_limit():
+    """s = 0: M = f(m), C = df/dm, S = 0 without iK and diag(v(m)) with iK (GP at a point)."""
+    rng = np.random.default_rng(7)
+    n, D, E = 12, 3, 2
+    X, beta, log_ell, sf2, iK, m, _ = _problem(rng, n, D, E)
+    s = np.zeros((D, D))
+    mean, var = _gp_mean_var(m[None], X, beta, log_ell, sf2, iK)
+    grad_f = np.stack(
+        [
+            ((X - m) * np.exp(-2 * log_ell[a])).T
+            @ (beta[a] * _kern(m[None], X, log_ell[a], sf2[a])[0])
+            for a in range(E)
+        ],
+        1,
+    )
+    mom = se_moments(X, beta, log_ell, sf2, m, s)
+    np.testing.assert_allclose(mom.M, mean[0], rtol=1e-12)
+    np.testing.assert_allclose(mom.S, 0.0, atol=1e-12)
+    np.testing.assert_allclose(mom.C, grad_f, rtol=1e-11, atol=1e-13)
+    mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
+    np.testing.assert_allclose(mom.S, np.diag(var[0]), rtol=1e-8, atol=1e-12)
+
+
+def test_far_from_data_is_finite():
+    """Far from every training input: M -> 0, S -> diag(alpha^2) with iK, no overflow."""
+    rng = np.random.default_rng(8)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, 15, 3, 2)
+    m = m + 60.0
+    mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, param_grad=True)
+    for a in (mom.M, mom.S, mom.C, mom.d.dSds, mom.d.dSdp, mom.d.dCdp):
+        assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(mom.M, 0.0, atol=1e-300)
+    np.testing.assert_allclose(mom.S, np.diag(sf2), rtol=1e-14)
+
+
+def test_se_kernel_matches_broadcast_formula():
+    rng = np.random.default_rng(9)
+    x, X = rng.normal(size=(7, 4)), rng.normal(size=(5, 4))
+    log_ell = rng.normal(size=4) * 0.3
+    np.testing.assert_allclose(se_kernel(x, X, log_ell, 1.7), _kern(x, X, log_ell, 1.7), rtol=1e-12)
+
+
+def test_shape_errors():
+    rng = np.random.default_rng(10)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, 6, 2, 2)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        se_moments(X, beta[:, :-1], log_ell, sf2, m, s)
+    with pytest.raises(ValueError, match="do not match"):
+        se_moments(X, beta, log_ell, sf2, np.zeros(3), s)
+    with pytest.raises(ValueError, match="iK"):
+        se_moments(X, beta, log_ell, sf2, m, s, iK=iK[:1])
