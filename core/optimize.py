@@ -1,0 +1,140 @@
+"""Policy optimisation: minimise J(θ) with its analytic gradient (seed, Alg. 1, line 5)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+__all__ = ["Evaluation", "OptimizeResult", "minimize_policy"]
+
+
+@dataclass(frozen=True, slots=True)
+class Evaluation:
+    """One evaluation of the objective inside the optimiser.
+
+    Attributes
+    ----------
+    index : int
+        Evaluation counter, from 0.
+    J : float
+        Expected long-term cost at this evaluation.
+    grad_norm : float
+        Euclidean norm of dJ/dθ.
+    seconds : float
+        Wall time of this evaluation.
+    """
+
+    index: int
+    J: float
+    grad_norm: float
+    seconds: float
+
+
+@dataclass(frozen=True, slots=True)
+class OptimizeResult:
+    """Outcome of :func:`minimize_policy`.
+
+    Attributes
+    ----------
+    p : ndarray of shape (P,)
+        The best parameters evaluated (lowest J).
+    J : float
+        J at ``p``.
+    J0 : float
+        J at the starting parameters.
+    n_evals : int
+    message : str
+        The optimiser's own stopping message.
+    trace : list of Evaluation
+    """
+
+    p: np.ndarray
+    J: float
+    J0: float
+    n_evals: int
+    message: str
+    trace: list[Evaluation] = field(default_factory=list)
+
+
+def minimize_policy(
+    objective: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    p0: np.ndarray,
+    *,
+    method: str = "L-BFGS-B",
+    max_iter: int = 150,
+    max_evals: int | None = None,
+    tol: float = 1e-9,
+    callback: Callable[[Evaluation], None] | None = None,
+) -> OptimizeResult:
+    """Minimise J(θ) with scipy's L-BFGS-B (or CG) and the analytic gradient.
+
+    Parameters
+    ----------
+    objective : callable
+        ``objective(p) -> (J, dJdp)`` with ``dJdp`` of shape (P,).
+    p0 : ndarray of shape (P,)
+        Starting parameters (the previous iteration's policy for a warm start).
+    method : {"L-BFGS-B", "CG"}
+    max_iter : int
+        Iteration limit of the optimiser (line searches).
+    max_evals : int, optional
+        Limit on objective evaluations (L-BFGS-B's ``maxfun``); default 2 · max_iter + 20.
+    tol : float
+        Relative tolerance on J (L-BFGS-B's ``ftol``; CG's ``gtol`` on the gradient norm).
+    callback : callable, optional
+        Called with each :class:`Evaluation` (progress bars, traces).
+
+    Returns
+    -------
+    OptimizeResult
+        The best evaluated parameters, which is never worse than ``p0``.
+
+    Steps
+    -----
+    1) wrap the objective to record every evaluation and keep the best one;
+    2) run the optimiser;
+    3) return the best evaluated point (the optimiser's last iterate can be worse after a
+       failed line search).
+    """
+    if method not in ("L-BFGS-B", "CG"):
+        raise ValueError(f"unknown optimiser {method!r}; allowed: 'L-BFGS-B', 'CG'")
+    p0 = np.array(p0, dtype=float)
+    trace: list[Evaluation] = []
+    best = {"J": np.inf, "p": p0.copy()}
+
+    # 1) record evaluations, keep the best
+    def fun(p: np.ndarray) -> tuple[float, np.ndarray]:
+        t0 = time.perf_counter()
+        J, g = objective(p)
+        J = float(J)
+        if not np.isfinite(J) or not np.all(np.isfinite(g)):
+            J, g = 1e10, np.zeros_like(p)
+        ev = Evaluation(len(trace), J, float(np.linalg.norm(g)), time.perf_counter() - t0)
+        trace.append(ev)
+        if J < best["J"]:
+            best["J"], best["p"] = J, np.array(p, dtype=float)
+        if callback is not None:
+            callback(ev)
+        return J, g
+
+    # 2) optimise
+    if max_evals is None:
+        max_evals = 2 * max_iter + 20
+    if method == "L-BFGS-B":
+        options = {"maxiter": max_iter, "maxfun": max_evals, "ftol": tol, "gtol": 1e-10}
+    else:
+        options = {"maxiter": max_iter, "gtol": tol}
+    res = minimize(fun, p0, jac=True, method=method, options=options)
+    # 3) best evaluated point
+    return OptimizeResult(
+        p=best["p"],
+        J=float(best["J"]),
+        J0=trace[0].J,
+        n_evals=len(trace),
+        message=str(res.message),
+        trace=trace,
+    )

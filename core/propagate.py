@@ -1,0 +1,162 @@
+"""Long-term prediction of the state distribution, the expected cost J(θ) and dJ/dθ.
+
+One step of MATH.md §5, composed from blocks by the chain helper (:mod:`core.chain`): the
+joint Gaussian over ``x_t`` grows by the trig features, the pre-squash policy output, the
+squashed control and the GP's predicted state change, and the next state is the affine map
+``x_{t+1} = x_t + Δ_t``. The policy gradient rides along in forward mode (MATH.md §5,
+"Policy gradient in forward mode") because every block returns its derivatives and
+:func:`core.chain.append` applies the chain rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.chain import Joint, append, linear
+from core.dataset import InputMap
+from core.moments import Block
+from core.squash import SinSquash
+from core.trig import TrigBlock
+
+__all__ = ["Prediction", "predict_trajectory"]
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """Predicted trajectory distribution and expected cost under a policy.
+
+    Attributes
+    ----------
+    mu : ndarray of shape (H+1, D)
+        State means μ_t, t = 0..H.
+    Sigma : ndarray of shape (H+1, D, D)
+        State covariances Σ_t.
+    cost_mean : ndarray of shape (H+1,)
+        E[c(x_t)]; the entry at t = 0 is reported but not part of J.
+    cost_var : ndarray of shape (H+1,)
+        var[c(x_t)].
+    J : float
+        Σ_{t=1..H} (E[c(x_t)] + b · std[c(x_t)]) (MATH.md §6, exploration weight b).
+    dJdp : ndarray of shape (P,) or None
+        Analytic gradient of J with respect to the policy parameters (when asked).
+    """
+
+    mu: np.ndarray
+    Sigma: np.ndarray
+    cost_mean: np.ndarray
+    cost_var: np.ndarray
+    J: float
+    dJdp: np.ndarray | None = None
+
+
+def _features(joint: Joint, imap: InputMap, grad: bool) -> tuple[Joint, np.ndarray]:
+    """Append the trig features of the angles to a joint over ``x`` (first D entries).
+
+    Returns the grown joint and the indices of the augmented state
+    ``[non-angle states, sin θ_1, cos θ_1, ...]`` in it (the policy's and the cost's input).
+    """
+    start = joint.m.size
+    if imap.angle_indices:
+        joint, _ = append(joint, TrigBlock(), np.asarray(imap.angle_indices), grad=grad)
+    return joint, imap.policy_input_indices(start)
+
+
+def predict_trajectory(
+    policy: Block,
+    u_max: np.ndarray,
+    dynamics: Block,
+    cost: Block,
+    imap: InputMap,
+    mu0: np.ndarray,
+    Sigma0: np.ndarray,
+    H: int,
+    *,
+    exploration: float = 0.0,
+    grad: bool = False,
+) -> Prediction:
+    """Predict ``p(x_1), ..., p(x_H)`` and the expected long-term cost (MATH.md §5–6).
+
+    Parameters
+    ----------
+    policy : Block
+        Pre-squash policy on the augmented state (``n_params`` = P parameters θ).
+    u_max : ndarray of shape (F,)
+        Control bounds of the sine squashing (MATH.md §3).
+    dynamics : Block
+        GP block on ``[augmented state, u]`` returning the state change Δ of shape (D,)
+        (moment matching, linearisation or mean mode, :class:`core.gp.GPBlock`).
+    cost : Block
+        Cost block on the augmented state (E = 1).
+    imap : InputMap
+        The index sets of the state, its augmentation and the controls.
+    mu0 : ndarray of shape (D,)
+    Sigma0 : ndarray of shape (D, D)
+    H : int
+        Horizon in steps.
+    exploration : float
+        Weight b of the exploration term b · std[c] (0 for none).
+    grad : bool
+        Also compute dJ/dθ in forward mode.
+
+    Returns
+    -------
+    Prediction
+
+    Steps
+    -----
+    For t = 0..H, with the joint over x_t:
+    1) append sin/cos of the angles (MATH.md §4);
+    2) the cost block on the augmented state: E[c(x_t)], var[c(x_t)] and their derivatives;
+    3) (t < H) the policy on the augmented state, then the sine squashing (MATH.md §3);
+    4) the dynamics block on [augmented state, u] gives Δ_t (MATH.md §2);
+    5) x_{t+1} = x_t + Δ_t: an affine map of the joint, keeping its first D entries.
+    """
+    D = imap.D
+    P = policy.n_params
+    squash = SinSquash(np.asarray(u_max, dtype=float))
+    joint = Joint.start(np.asarray(mu0, float), np.asarray(Sigma0, float), P if grad else None)
+
+    mu = np.empty((H + 1, D))
+    Sigma = np.empty((H + 1, D, D))
+    cost_mean = np.empty(H + 1)
+    cost_var = np.empty(H + 1)
+    J = 0.0
+    dJdp = np.zeros(P) if grad else None
+    for t in range(H + 1):
+        mu[t], Sigma[t] = joint.m[:D], joint.s[:D, :D]
+        # 1) trig features of the angles
+        joint, aug = _features(joint, imap, grad)
+        # 2) immediate cost at x_t
+        joint, _ = append(joint, cost, aug, grad=grad)
+        c = joint.m.size - 1
+        cost_mean[t], cost_var[t] = joint.m[c], max(joint.s[c, c], 0.0)
+        if t > 0:
+            J += cost_mean[t]
+            if grad:
+                dJdp += joint.dm[c]
+            if exploration:
+                std = np.sqrt(cost_var[t])
+                J += exploration * std
+                if grad and std > 0:
+                    dJdp += exploration * joint.ds[c, c] / (2.0 * std)
+        if t == H:
+            break
+        # 3) policy and squashing
+        start = joint.m.size
+        joint, _ = append(joint, policy, aug, grad=grad, param_slice=slice(0, P))
+        pre = np.arange(start, joint.m.size)
+        start = joint.m.size
+        joint, _ = append(joint, squash, pre, grad=grad)
+        u_idx = np.arange(start, joint.m.size)
+        # 4) GP on [augmented state, u]
+        start = joint.m.size
+        joint, _ = append(joint, dynamics, np.concatenate([aug, u_idx]), grad=grad)
+        delta = np.arange(start, joint.m.size)
+        # 5) x_{t+1} = x_t + Δ_t
+        A = np.zeros((D, joint.m.size))
+        A[:, :D] = np.eye(D)
+        A[np.arange(D), delta] = 1.0  # one GP output per state (MATH.md §1)
+        joint = linear(joint, A)
+    return Prediction(mu, Sigma, cost_mean, cost_var, float(J), dJdp)
