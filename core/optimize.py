@@ -68,6 +68,7 @@ def minimize_policy(
     max_iter: int = 150,
     max_evals: int | None = None,
     tol: float = 1e-9,
+    bounds: np.ndarray | None = None,
     callback: Callable[[Evaluation], None] | None = None,
 ) -> OptimizeResult:
     """Minimise J(θ) with scipy's L-BFGS-B (or CG) and the analytic gradient.
@@ -85,6 +86,8 @@ def minimize_policy(
         Limit on objective evaluations (L-BFGS-B's ``maxfun``); default 2 · max_iter + 20.
     tol : float
         Relative tolerance on J (L-BFGS-B's ``ftol``; CG's ``gtol`` on the gradient norm).
+    bounds : ndarray of shape (P, 2), optional
+        Lower and upper bound per parameter (``±inf`` for none); L-BFGS-B only.
     callback : callable, optional
         Called with each :class:`Evaluation` (progress bars, traces).
 
@@ -103,6 +106,13 @@ def minimize_policy(
     if method not in ("L-BFGS-B", "CG"):
         raise ValueError(f"unknown optimiser {method!r}; allowed: 'L-BFGS-B', 'CG'")
     p0 = np.array(p0, dtype=float)
+    if bounds is not None:
+        if method != "L-BFGS-B":
+            raise ValueError("parameter bounds need method 'L-BFGS-B'")
+        bounds = np.asarray(bounds, dtype=float)
+        if bounds.shape != (p0.size, 2) or np.any(bounds[:, 0] > bounds[:, 1]):
+            raise ValueError(f"bounds must be of shape ({p0.size}, 2) with lower <= upper")
+        p0 = np.clip(p0, bounds[:, 0], bounds[:, 1])
     trace: list[Evaluation] = []
     best = {"J": np.inf, "p": p0.copy()}
 
@@ -128,7 +138,7 @@ def minimize_policy(
         options = {"maxiter": max_iter, "maxfun": max_evals, "ftol": tol, "gtol": 1e-10}
     else:
         options = {"maxiter": max_iter, "gtol": tol}
-    res = minimize(fun, p0, jac=True, method=method, options=options)
+    res = minimize(fun, p0, jac=True, method=method, options=options, bounds=bounds)
     # 3) best evaluated point
     return OptimizeResult(
         p=best["p"],

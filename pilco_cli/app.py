@@ -119,6 +119,32 @@ def collect(
 
 
 @app.command()
+def fit(
+    run: RunArg,
+    iteration: Annotated[
+        int | None,
+        typer.Option(
+            "--iteration",
+            metavar="III",
+            min=1,
+            help="Learning iteration to fit (default: the current one, 1 + the last completed "
+            "rollout).",
+        ),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Refit even if the model is up to date.")
+    ] = False,
+) -> None:
+    """Train the GP dynamics model on the run's trials: RUN/iter-III/model.npz (+ model.json).
+
+    Skips when the model is up to date with the trials (use --force to refit).
+    """
+    from pilco_cli.stages.fit import fit as fit_model
+
+    fit_model(run, iteration=iteration, force=force)
+
+
+@app.command()
 def status(run: RunArg) -> None:
     """Show the run's ledger: stages, trials and key figures."""
     from pilco_cli.stages.status import status as show_status

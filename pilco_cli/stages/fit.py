@@ -1,0 +1,391 @@
+"""``pilco fit``: train the GP dynamics model on the run's trials → ``iter-III/model.npz``.
+
+Iterations
+----------
+Learning iteration III is fit → optimize → rollout; the rollout's trials are recorded with
+``source = "policy"`` and ``iteration = III``. The model of iteration III is trained on every
+trial of the run except the policy trials of iterations III and later, i.e. (for the current
+iteration) on all trials recorded so far. The default iteration is :func:`default_iteration`:
+1 + the last iteration whose rollout is complete (1 after the random trials).
+
+Determinism
+-----------
+The outputs are trained one after the other (:func:`core.gp.fit` per output, in output order)
+with the one generator ``RunDir.rng("fit", III)``. The first start of every output is the
+previous iteration's hyperparameters when run.json records the fit of iteration III - 1 as
+done (a warm start; that model must then load), else the data-scaled start of
+:func:`core.gp.data_scaled_start`. The result is therefore a function of the run seed, the
+config, the trial files and the previous model's file: a resumed run reproduces an
+uninterrupted one, and refitting with ``--force`` rewrites identical arrays.
+
+Idempotence
+-----------
+If run.json records the fit of the iteration as done, its model loads, and the training-set
+hash of the current trials (:func:`pilco_cli.artifacts.training_set_hash`) equals the
+recorded one, nothing is done (``--force`` refits). Changed trials, or a missing or damaged
+model, are refitted, saying why. The warm start's source is recorded in model.json
+(``fit.init``) but a changed previous model alone does not trigger a refit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from core.dataset import training_data
+from core.gp import GP, FitInfo, GPError
+from core.gp import fit as gp_fit
+from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
+from pilco_cli.config import ModelConfig
+from pilco_cli.errors import UserError
+from pilco_cli.rundir import Ledger, RunDir, TrialRecord
+from pilco_cli.systems import build_system
+from pilco_cli.trials import read_trial
+
+__all__ = ["FitResult", "default_iteration", "fit", "last_rollout", "training_trials"]
+
+#: Stage name in run.json and for :meth:`RunDir.rng`.
+STAGE = "fit"
+#: File of the model in ``iter-III/``.
+MODEL_FILE = "model.npz"
+
+_PIPE_WIDTH = 160
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What ``pilco fit`` did.
+
+    Attributes
+    ----------
+    iteration : int
+    path : Path
+        The model file, ``RUN/iter-III/model.npz``.
+    skipped : bool
+        True when the model was up to date and nothing was trained.
+    data_sha256 : str
+        Training-set hash of the model.
+    """
+
+    iteration: int
+    path: Path
+    skipped: bool
+    data_sha256: str
+
+
+def _done(ledger: Ledger, stage: str, iteration: int) -> bool:
+    it = ledger.iterations.get(iteration)
+    return it is not None and stage in it.stages and it.stages[stage].state == "done"
+
+
+def last_rollout(ledger: Ledger) -> int:
+    """The last iteration whose rollout is complete (0 if none).
+
+    A rollout counts as complete when run.json records its ``rollout`` stage as done or a
+    policy trial of that iteration is recorded.
+    """
+    done = [i for i in ledger.iterations if _done(ledger, "rollout", i)]
+    done += [t.iteration for t in ledger.trials if t.source == "policy" and t.iteration]
+    return max(done, default=0)
+
+
+def default_iteration(ledger: Ledger) -> int:
+    """The iteration ``pilco fit`` works on by default: 1 + :func:`last_rollout`."""
+    return last_rollout(ledger) + 1
+
+
+def training_trials(ledger: Ledger, iteration: int) -> list[TrialRecord]:
+    """The trials the model of ``iteration`` is trained on, in ledger order.
+
+    Every trial except the policy trials of iterations ``iteration`` and later.
+    """
+    return [
+        t
+        for t in ledger.trials
+        if not (t.source == "policy" and t.iteration is not None and t.iteration >= iteration)
+    ]
+
+
+def _console() -> Console:
+    console = Console()
+    return console if console.is_terminal else Console(width=_PIPE_WIDTH)
+
+
+def _summary_table(gp: GP, inputs: list[str], outputs: list[str], nll: np.ndarray) -> Table:
+    """GP hyperparameters (natural units) per output, with NLL and SNR."""
+    table = Table(title=f"GP model: n = {gp.n}, D = {gp.D} inputs", title_justify="left")
+    table.add_column("output")
+    for name in inputs:
+        table.add_column(escape(f"ℓ[{name}]"), justify="right")
+    for col in ("signal std", "noise std", "SNR", "NLL"):
+        table.add_column(col, justify="right")
+    for a, out in enumerate(outputs):
+        table.add_row(
+            escape(out),
+            *(f"{np.exp(v):.4g}" for v in gp.log_ell[a]),
+            f"{np.exp(gp.log_sf[a]):.4g}",
+            f"{np.exp(gp.log_sn[a]):.4g}",
+            f"{gp.snr[a]:.4g}",
+            f"{nll[a]:.4g}",
+        )
+    return table
+
+
+def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) -> FitResult:
+    """Train the GP dynamics model of one iteration and write ``iter-III/model.npz`` + ``.json``.
+
+    Steps
+    -----
+    1. Open the run, its config and its system (names, angle indices, target indices).
+    2. Choose the iteration (default :func:`default_iteration`; a later one is refused).
+    3. Read the training trials (:func:`training_trials`) and build X, Y
+       (:func:`core.dataset.training_data`) and their hash.
+    4. Skip if the fit is done, its model is intact and the hash is unchanged (unless
+       ``force``); otherwise say why it refits.
+    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled.
+    6. Inside the ``fit`` stage of run.json: train each output with ``rng("fit", III)``, build
+       the GP, write model.npz then model.json, record the figures.
+    7. Print the summary table.
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    UserError
+        No trials, an iteration whose previous rollout is missing, unreadable or foreign
+        trials, an unusable previous model, or a training failure.
+    """
+    console = _console()
+    # 1) run, config, system
+    rd = RunDir.open(run_path)
+    config = rd.load_config()
+    system = build_system(config, source=str(rd.config_path))
+    state_names, control_names = tuple(system.state_names), tuple(system.control_names)
+    angles = tuple(system.angle_indices)
+    targets = list(config.model.targets or state_names)  # names checked by build_system
+    target_indices = [state_names.index(name) for name in targets]
+    inputs = gp_input_names(state_names, control_names, angles)
+    outputs = [f"d_{name}" for name in targets]
+    mc = config.model
+    for key in ("snr_max", "lengthscale_max_factor"):  # the penalty's ranges (core.gp.penalty)
+        if getattr(mc, key) <= 1.0:
+            raise UserError(
+                f"{rd.config_path}: model.{key} = {getattr(mc, key)} must be greater than 1 "
+                "(it is a ratio bounding the GP's hyperparameters); fix the source config and "
+                f"run `pilco init CONFIG --run {rd.path} --force`"
+            )
+    # 2) iteration
+    ledger = rd.ledger
+    default = default_iteration(ledger)
+    it = default if iteration is None else iteration
+    if it > default:
+        last = last_rollout(ledger)
+        done = (
+            f"the last complete rollout is of iteration {last}"
+            if last
+            else "no rollout is complete"
+        )
+        raise UserError(
+            f"{rd.path}: cannot fit iteration {it} yet: {done}, so the next model is "
+            f"iteration {default} (`pilco fit {rd.path}` fits it)"
+        )
+    path = rd.iter_dir(it) / MODEL_FILE
+    # 3) training set
+    records = training_trials(ledger, it)
+    if not records:
+        raise UserError(
+            f"{rd.path} has no trials to train the model on: run `pilco collect {rd.path} "
+            "--random` first"
+        )
+    pairs = []
+    for rec in records:
+        trial = read_trial(rd.path / rec.file)
+        if (trial.info.state_names, trial.info.control_names) != (state_names, control_names):
+            raise UserError(
+                f"{rd.path / rec.file}: its states [{', '.join(trial.info.state_names)}] and "
+                f"controls [{', '.join(trial.info.control_names)}] are not those of the run's "
+                f"system [{', '.join(state_names)}] and [{', '.join(control_names)}]; remove "
+                "it from the run or re-record it"
+            )
+        pairs.append((trial.states, trial.controls))
+    X, Y = training_data(pairs, angles, target_indices)
+    n = X.shape[0]
+    if n < 2:
+        raise UserError(
+            f"{rd.path}: {n} transition in the trials, the model needs at least 2: record "
+            "more (`pilco collect --random --trials K`) or a longer system.horizon"
+        )
+    data_hash = training_set_hash(X, Y)
+    # 4) idempotence
+    rel = rd.relative(path)
+    if _done(ledger, STAGE, it):
+        try:
+            _, doc = read_model(path)
+            reason = None if doc["data_sha256"] == data_hash else "trials"
+        except UserError as e:
+            doc, reason = None, f"{e}"
+        if reason is None and not force:
+            typer.echo(
+                f"iteration {it}: {rel} is up to date (n = {n}, training set sha256 "
+                f"{data_hash[:12]}): nothing to do; --force refits"
+            )
+            return FitResult(it, path, True, data_hash)
+        if reason == "trials":
+            typer.echo(
+                f"iteration {it}: the trials changed since {rel} was fitted (n = {doc['n']} → "
+                f"{n}, sha256 {doc['data_sha256'][:12]} → {data_hash[:12]}): refitting"
+            )
+        elif reason is not None:
+            typer.echo(f"iteration {it}: {rel} is unusable, refitting ({reason})")
+        else:
+            typer.echo(f"iteration {it}: refitting {rel} (--force)")
+    # 5) first starts
+    E, D = Y.shape[1], X.shape[1]
+    prev_path = rd.iter_dir(it - 1) / MODEL_FILE
+    if it > 1 and _done(ledger, STAGE, it - 1):
+        prev, prev_doc = read_model(
+            prev_path,
+            remedy=f"the warm start of iteration {it} needs it; remake it with "
+            f"`pilco fit {rd.path} --iteration {it - 1} --force`",
+        )
+        if prev["log_ell"].shape != (E, D):
+            raise UserError(
+                f"{prev_path}: a model of {prev_doc['E']} outputs and {prev_doc['D']} inputs, "
+                f"but iteration {it} has {E} outputs and {D} inputs; remake it with "
+                f"`pilco fit {rd.path} --iteration {it - 1} --force`"
+            )
+        H0 = np.column_stack([prev["log_ell"], prev["log_sf"], prev["log_sn"]])
+        init = {
+            "kind": "warm",
+            "iteration": it - 1,
+            "file": rd.relative(prev_path),
+            "arrays_sha256": prev_doc["arrays_sha256"],
+        }
+        start = f"warm start from {rd.relative(prev_path)}"
+    else:
+        H0, init, start = None, {"kind": "data_scaled"}, "data-scaled start"
+    typer.echo(
+        f"iteration {it}: fitting {E} GP output(s) on n = {n} transitions from "
+        f"{len(records)} trial(s), D = {D} inputs; {start}, {mc.restarts} restart(s), "
+        f"at most {mc.max_iter} iterations each"
+    )
+    # 6) train, write, record
+    with rd.stage(STAGE, it) as stage_rec:
+        rng = rd.rng(STAGE, it)
+        H, infos = np.empty((E, D + 2)), []
+        t_all = time.perf_counter()
+        for a, out in enumerate(outputs):
+            # one output at a time (for progress); the shared generator draws the same
+            # perturbed starts as one call over all outputs would
+            label = f"  output {a + 1}/{E} {out}"
+            h0 = None if H0 is None else H0[a]
+            if console.is_terminal:
+                with console.status(f"{label}: training ..."):
+                    gp_a, info = _fit_one(X, Y[:, [a]], rng, mc, h0)
+            else:
+                gp_a, info = _fit_one(X, Y[:, [a]], rng, mc, h0)
+            H[a] = gp_a.hyp_matrix()[0]
+            infos.append(info)
+            typer.echo(
+                f"{label}: NLL {info.nlml[0]:.4g}, SNR {info.snr[0]:.4g}, "
+                f"{info.n_evals[0]} evaluations, {info.time[0]:.2f} s"
+            )
+        nll, snr, objective, n_evals, best_start, seconds = (
+            np.concatenate([getattr(info, key) for info in infos])
+            for key in ("nlml", "snr", "objective", "n_evals", "best_start", "time")
+        )
+        try:
+            gp = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1])
+        except GPError as e:
+            raise UserError(
+                f"{rd.path}: the trained model of iteration {it} cannot be factorised ({e}); "
+                "lower model.snr_max or record more varied trials"
+            ) from None
+        total = time.perf_counter() - t_all
+
+        def per(values: np.ndarray) -> dict:
+            return dict(zip(outputs, values.tolist(), strict=True))
+
+        save_model(
+            path,
+            gp,
+            input_names=inputs,
+            output_names=outputs,
+            extra={
+                "iteration": it,
+                "nll": per(nll),
+                "snr": per(snr),
+                "objective": per(objective),
+                "state_names": list(state_names),
+                "control_names": list(control_names),
+                "angle_indices": list(angles),
+                "targets": targets,
+                "target_indices": target_indices,
+                "trials": [r.file for r in records],
+                "fit": {
+                    "init": init,
+                    "rng": {"stage": STAGE, "iteration": it, "seed": ledger.seed},
+                    "restarts": mc.restarts,
+                    "max_iter": mc.max_iter,
+                    "snr_max": mc.snr_max,
+                    "lengthscale_max_factor": mc.lengthscale_max_factor,
+                    "n_evals": per(n_evals),
+                    "best_start": per(best_start),
+                    "seconds": per(seconds),
+                    "total_seconds": total,
+                },
+            },
+        )
+        stage_rec.figures = {
+            "nll": per(nll),
+            "snr": per(snr),
+            "n": n,
+            "seconds": round(total, 3),
+            "data_sha256": data_hash,
+            "warm_start": init["kind"] == "warm",
+        }
+        ledger.iterations[it].figures.update({"train_nll": float(nll.sum()), "train_n": n})
+    # 7) summary
+    console.print(_summary_table(gp, inputs, outputs, nll))
+    typer.echo(f"iteration {it}: wrote {rel} and {rd.relative(path.with_suffix('.json'))}")
+    return FitResult(it, path, False, data_hash)
+
+
+def _fit_one(
+    X: np.ndarray,
+    y: np.ndarray,
+    rng: np.random.Generator,
+    mc: ModelConfig,
+    h0: np.ndarray | None,
+) -> tuple[GP, FitInfo]:
+    """:func:`core.gp.fit` of one output.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, D)
+    y : ndarray of shape (n, 1)
+    rng : numpy.random.Generator
+    mc : ModelConfig
+        restarts, max_iter, snr_max, lengthscale_max_factor.
+    h0 : ndarray of shape (D + 2,) or None
+        First start (warm), or None for the data-scaled start.
+    """
+    return gp_fit(
+        X,
+        y,
+        rng=rng,
+        restarts=mc.restarts,
+        max_iter=mc.max_iter,
+        snr_max=mc.snr_max,
+        ls_max=mc.lengthscale_max_factor,
+        init=None if h0 is None else h0[None, :],
+    )

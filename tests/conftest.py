@@ -1,0 +1,11 @@
+"""Test-suite settings shared by every test module.
+
+The suite's problems are small: a multi-threaded BLAS only adds contention on a shared 2-core
+machine (measured: 8 s with one thread against 31-53 s with two while another process ran),
+so the tests use one BLAS thread. It must be set before numpy is first imported.
+"""
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
