@@ -4,9 +4,12 @@ Two policies ``pi~(x)`` on the augmented state ``x`` (of dimension D) with F out
 following the block contract of :mod:`core.moments` with parameters:
 
 * :class:`LinearPolicy` -- ``pi~(x) = A x + b``;
-* :class:`RBFPolicy` -- ``pi~(x) = sum_i w_i phi_i(x)``, ``phi_i(x) = exp(-1/2 (x - c_i)^T
-  Lambda^{-1} (x - c_i))`` (the seed's eq. 22-23), whose moments at a Gaussian input are those
-  of :func:`core.kernels.se_moments` with unit amplitude, ``beta = w^T`` and no model variance.
+* :class:`RBFPolicy` -- the GP-mean form of MATLAB PILCO's congp: ``pi~(x) = k(x, C) beta``,
+  ``beta = (K + sn2 I)^{-1} y`` with pseudo-inputs (centres) ``C``, pseudo-targets ``y`` and
+  shared SE length scales, i.e. an RBF network (the seed's eq. 22-23) whose weights ``beta``
+  are derived from the pseudo-targets. Its moments at a Gaussian input are those of
+  :func:`core.kernels.se_moments` without model variance; its parameter derivatives chain
+  through ``beta``.
 
 The sine squashing to the control bounds is a separate block (:mod:`core.squash`). Both
 policies are immutable; ``with_params(p)`` returns a new one. ``evaluate`` is the
@@ -15,9 +18,10 @@ deterministic policy (real-system rollouts, Monte-Carlo tests).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from core.kernels import se_kernel, se_moments
 from core.moments import Derivatives, Moments, symmetrize
@@ -173,38 +177,113 @@ class LinearPolicy:
 
 @dataclass(frozen=True, eq=False)
 class RBFPolicy:
-    """RBF-network policy ``pi~(x) = sum_i w_i phi_i(x)`` (MATH.md §3, seed eq. 22-23).
+    """RBF-network policy written as a GP mean with pseudo data (MATH.md §3, MATLAB congp).
 
-    ``phi_i(x) = exp(-1/2 (x - c_i)^T Lambda^{-1} (x - c_i))``, ``Lambda = diag(ell^2)`` with
-    one length-scale vector shared by all F outputs, unit amplitude and direct weights.
+    ``pi~(x) = k(x, C) beta``, ``beta = (K + sn2 I)^{-1} y``, with the pseudo-inputs (centres)
+    ``C = [c_1; ...; c_n_b]``, the pseudo-targets ``y`` (one column per control) and
+
+        k(x, c_i) = sf2 exp(-1/2 (x - c_i)^T Lambda^{-1} (x - c_i)),   Lambda = diag(ell^2),
+        K_ij = k(c_i, c_j),
+
+    one length-scale vector shared by all F outputs. This is an RBF network with weights
+    ``beta`` (``weights``) that are a regularised interpolation of the pseudo-targets:
+    ``pi~(c_i) = y_i - sn2 beta_i``.
 
     Parameters
     ----------
     centres : ndarray of shape (n_b, D)
-        Basis-function centres ``c_i``.
-    weights : ndarray of shape (n_b, F)
-        Weights ``w_i`` (one column per output).
+        Pseudo-inputs ``c_i`` (basis-function centres).
+    targets : ndarray of shape (n_b, F)
+        Pseudo-targets ``y_i``.
     log_ell : ndarray of shape (D,)
         Log length scales.
+    sf2 : float, keyword-only
+        Signal variance ``alpha^2`` (default 1).
+    sn2 : float, keyword-only
+        Noise variance regularising ``K`` (default ``0.01^2``).
 
-    The parameter vector is ``p = concat(centres.ravel(), weights.ravel(), log_ell)`` of
-    length ``n_b D + n_b F + D`` (305 for n_b = 50, D = 5, F = 1).
+    Attributes
+    ----------
+    gram : ndarray of shape (n_b, n_b)
+        ``K`` (without the noise).
+    chol : ndarray of shape (n_b, n_b)
+        Lower Cholesky factor of ``K + sn2 I`` (the upper triangle is not referenced).
+
+    Notes
+    -----
+    ``sf2`` and ``sn2`` are fixed constants, not parameters: MATLAB PILCO's policy
+    hyperparameters are ``log([ell; 1; 0.01])`` and its congp trains only the length scales,
+    pseudo-inputs and pseudo-targets. The parameter vector is
+    ``p = concat(centres.ravel(), targets.ravel(), log_ell)`` of length ``n_b D + n_b F + D``
+    (305 for n_b = 50, D = 5, F = 1).
+
+    ``K + sn2 I`` has eigenvalues in ``[sn2, n_b sf2 + sn2]``: centres drawn from a tight
+    distribution make ``K`` nearly singular, and then ``sn2`` alone bounds the condition
+    number (by ``1 + n_b sf2 / sn2``) and the weights may be large. This is inherent to the
+    GP-mean form. Construction costs one Cholesky factorisation, O(n_b^3).
+
+    Raises
+    ------
+    ValueError
+        Inconsistent shapes, non-finite values, ``sf2 <= 0``, ``sn2 < 0``, or ``K + sn2 I``
+        not numerically positive definite.
+
+    Steps (construction)
+    --------------------
+    1) validate and store read-only copies;
+    2) ``K`` by :func:`core.kernels.se_kernel` (symmetrised);
+    3) Cholesky factor of ``K + sn2 I``, checked finite;
+    4) ``beta = (K + sn2 I)^{-1} y``.
     """
 
     centres: np.ndarray
-    weights: np.ndarray
+    targets: np.ndarray
     log_ell: np.ndarray
+    sf2: float = field(default=1.0, kw_only=True)
+    sn2: float = field(default=1e-4, kw_only=True)
+    gram: np.ndarray = field(init=False, repr=False)
+    chol: np.ndarray = field(init=False, repr=False)
+    _beta: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        # 1) validate and freeze
         c = _frozen(self.centres, None, "centres")
-        if c.ndim != 2:
-            raise ValueError(f"centres has shape {c.shape}, expected (n_b, D)")
-        w = _frozen(self.weights, None, "weights")
-        if w.ndim != 2 or w.shape[0] != c.shape[0]:
-            raise ValueError(f"weights has shape {w.shape}, expected ({c.shape[0]}, F)")
-        object.__setattr__(self, "centres", c)
-        object.__setattr__(self, "weights", w)
-        object.__setattr__(self, "log_ell", _frozen(self.log_ell, (c.shape[1],), "log_ell"))
+        if c.ndim != 2 or c.shape[0] == 0:
+            raise ValueError(f"centres has shape {c.shape}, expected (n_b, D) with n_b >= 1")
+        y = _frozen(self.targets, None, "targets")
+        if y.ndim != 2 or y.shape[0] != c.shape[0]:
+            raise ValueError(f"targets has shape {y.shape}, expected ({c.shape[0]}, F)")
+        log_ell = _frozen(self.log_ell, (c.shape[1],), "log_ell")
+        sf2, sn2 = float(self.sf2), float(self.sn2)
+        if not (np.isfinite(sf2) and sf2 > 0.0 and np.isfinite(sn2) and sn2 >= 0.0):
+            raise ValueError(f"need sf2 > 0 and sn2 >= 0, got sf2 = {sf2}, sn2 = {sn2}")
+        # 2) Gram matrix of the centres
+        K = symmetrize(se_kernel(c, c, log_ell, sf2))
+        # 3) Cholesky factor of K + sn2 I
+        n_b = c.shape[0]
+        try:
+            L, _ = cho_factor(K + sn2 * np.eye(n_b), lower=True, check_finite=False)
+        except np.linalg.LinAlgError as exc:
+            raise ValueError(
+                f"RBFPolicy: K + sn2 I ({n_b} x {n_b}, sn2 = {sn2:g}) is not numerically "
+                "positive definite (coinciding centres with too small a noise variance)"
+            ) from exc
+        diag = np.diagonal(L)
+        if not (np.all(np.isfinite(diag)) and np.all(diag > 0.0)):
+            raise ValueError(
+                f"RBFPolicy: the Cholesky factor of K + sn2 I ({n_b} x {n_b}) is not finite"
+            )
+        # 4) weights
+        beta = cho_solve((L, True), y, check_finite=False)
+        if not np.all(np.isfinite(beta)):
+            raise ValueError("RBFPolicy: the weights (K + sn2 I)^{-1} y are not finite")
+        for name, val in (("centres", c), ("targets", y), ("log_ell", log_ell)):
+            object.__setattr__(self, name, val)
+        object.__setattr__(self, "sf2", sf2)
+        object.__setattr__(self, "sn2", sn2)
+        for name, val in (("gram", K), ("chol", L), ("_beta", beta)):
+            val.setflags(write=False)
+            object.__setattr__(self, name, val)
 
     @property
     def D(self) -> int:
@@ -214,37 +293,44 @@ class RBFPolicy:
     @property
     def F(self) -> int:
         """Output dimension."""
-        return self.weights.shape[1]
+        return self.targets.shape[1]
 
     @property
     def n_basis(self) -> int:
-        """Number of basis functions ``n_b``."""
+        """Number of basis functions (pseudo-inputs) ``n_b``."""
         return self.centres.shape[0]
+
+    @property
+    def weights(self) -> np.ndarray:
+        """RBF weights ``beta = (K + sn2 I)^{-1} y``, of shape (n_b, F) (read-only)."""
+        return self._beta
 
     @property
     def n_params(self) -> int:
         """Length of the parameter vector, ``n_b D + n_b F + D``."""
-        return self.centres.size + self.weights.size + self.log_ell.size
+        return self.centres.size + self.targets.size + self.log_ell.size
 
     @property
     def params(self) -> np.ndarray:
-        """Flat parameter vector ``concat(centres.ravel(), weights.ravel(), log_ell)``."""
-        return np.concatenate([self.centres.ravel(), self.weights.ravel(), self.log_ell])
+        """Flat parameter vector ``concat(centres.ravel(), targets.ravel(), log_ell)``."""
+        return np.concatenate([self.centres.ravel(), self.targets.ravel(), self.log_ell])
 
     def with_params(self, p: np.ndarray) -> RBFPolicy:
-        """A new policy with parameter vector ``p`` of shape (n_params,)."""
+        """A new policy with parameter vector ``p`` of shape (n_params,), same sf2 and sn2."""
         p = np.asarray(p, dtype=float)
         if p.shape != (self.n_params,):
             raise ValueError(f"p has shape {p.shape}, expected ({self.n_params},)")
-        nc, nw = self.centres.size, self.weights.size
+        nc, ny = self.centres.size, self.targets.size
         return RBFPolicy(
             p[:nc].reshape(self.centres.shape),
-            p[nc : nc + nw].reshape(self.weights.shape),
-            p[nc + nw :],
+            p[nc : nc + ny].reshape(self.targets.shape),
+            p[nc + ny :],
+            sf2=self.sf2,
+            sn2=self.sn2,
         )
 
     def evaluate(self, x: np.ndarray) -> np.ndarray:
-        """Deterministic output ``sum_i w_i phi_i(x)``.
+        """Deterministic output ``k(x, C) beta``.
 
         Parameters
         ----------
@@ -255,23 +341,59 @@ class RBFPolicy:
         ndarray of shape (F,) for a single point, (N, F) otherwise
         """
         x2, single = _rows(x, self.D)
-        y = se_kernel(x2, self.centres, self.log_ell) @ self.weights
+        y = se_kernel(x2, self.centres, self.log_ell, self.sf2) @ self._beta
         return y[0] if single else y
 
-    def _to_policy_params(self, g: np.ndarray) -> np.ndarray:
-        """Map derivatives along se_moments' ``[X, beta, log_ell (F, D)]`` (last axis) onto
-        ``[centres, weights, log_ell (D)]``: ``beta = weights^T``, shared ``log_ell`` summed
-        over the outputs."""
+    def _chain_params(self, g: np.ndarray) -> np.ndarray:
+        """Total derivatives along ``[centres, targets, log_ell]`` from those of se_moments.
+
+        Parameters
+        ----------
+        g : ndarray of shape (O, n_b D + F n_b + F D)
+            Derivatives of O output entries along se_moments' ``[X, beta (F, n_b),
+            log_ell (F, D)]`` with ``beta`` held fixed.
+
+        Returns
+        -------
+        ndarray of shape (O, n_params)
+
+        Steps
+        -----
+        1) split ``g`` into ``g_X`` (O, n_b, D), ``g_beta`` (O, F, n_b) and ``g_L`` (O, D)
+           (the shared length scales summed over the outputs);
+        2) ``V = g_beta (K + sn2 I)^{-1}`` (one Cholesky solve; the matrix is symmetric): the
+           derivative along the targets is ``dy_if = V_fi``;
+        3) through ``K`` (``d beta = -(K + sn2 I)^{-1} dK beta``): with
+           ``W = (sum_f V_f beta_f^T) * K`` and ``Ws = W + W^T`` the centre term is
+           ``(Ws 1)_i c_id - (Ws C)_id`` over ``ell_d^2`` (from
+           ``dK_jk/dc_id = -K_jk (delta_ji - delta_ki)(c_jd - c_kd) / ell_d^2``; it is
+           invariant to a shift of all centres, so centred ones are used), and since ``K``
+           depends on ``c_jd / ell_d`` only, the length-scale term is
+           ``-sum_j c_jd (centre term)_jd``;
+        4) assemble ``[centres, targets (n_b, F) row-major, log_ell]``.
+        """
         n_b, D, F = self.n_basis, self.D, self.F
-        lead = g.shape[:-1]
-        gX = g[..., : n_b * D]
-        gB = g[..., n_b * D : n_b * D + F * n_b].reshape(lead + (F, n_b))
-        gL = g[..., n_b * D + F * n_b :].reshape(lead + (F, D)).sum(-2)
-        gW = np.swapaxes(gB, -1, -2).reshape(lead + (n_b * F,))
-        return np.concatenate([gX, gW, gL], axis=-1)
+        O = g.shape[0]
+        nD, Fn = n_b * D, F * n_b
+        # 1) split
+        gX = g[:, :nD].reshape(O, n_b, D)
+        gB = g[:, nD : nD + Fn].reshape(O, F, n_b)
+        gL = g[:, nD + Fn :].reshape(O, F, D).sum(1)
+        # 2) targets: V = g_beta (K + sn2 I)^{-1}
+        V = cho_solve((self.chol, True), gB.reshape(O * F, n_b).T, check_finite=False)
+        V = V.T.reshape(O, F, n_b)
+        # 3) centres and length scales through K
+        cc = self.centres - self.centres.mean(0)
+        W = (np.swapaxes(V, 1, 2) @ self._beta.T) * self.gram  # (O, n_b, n_b)
+        Ws = W + np.swapaxes(W, 1, 2)
+        dXK = (Ws.sum(2)[:, :, None] * cc - Ws @ cc) * np.exp(-2.0 * self.log_ell)
+        dLK = -(cc * dXK).sum(1)  # (O, D)
+        # 4) assemble
+        dy = np.swapaxes(V, 1, 2).reshape(O, n_b * F)
+        return np.concatenate([(gX + dXK).reshape(O, nD), dy, gL + dLK], axis=1)
 
     def __call__(self, m: np.ndarray, s: np.ndarray, *, grad: bool = False) -> Moments:
-        """Exact moments of the RBF network output at ``x ~ N(m, s)`` (MATH.md §2-3).
+        """Exact moments of the policy output at ``x ~ N(m, s)`` (MATH.md §2-3, §6b).
 
         Parameters
         ----------
@@ -287,24 +409,31 @@ class RBFPolicy:
         Steps
         -----
         1) :func:`core.kernels.se_moments` with ``X = centres``, ``beta = weights^T``,
-           ``log_ell`` repeated for the F outputs, ``alpha^2 = 1`` and no ``iK``;
-        2) (grad) map its parameter derivatives onto this policy's parameter vector.
+           ``log_ell`` repeated for the F outputs, ``alpha^2 = sf2`` and no ``iK`` (no
+           posterior-variance term: the policy is deterministic given x);
+        2) (grad) chain its parameter derivatives (``beta`` fixed) through
+           ``beta = (K + sn2 I)^{-1} y`` for all entries of M, S and C at once
+           (:meth:`_chain_params`).
         """
-        F = self.F
+        F, D = self.F, self.D
         # 1) kernel expectations
         mom = se_moments(
             self.centres,
-            self.weights.T,
-            np.broadcast_to(self.log_ell, (F, self.D)),
-            np.ones(F),
+            self._beta.T,
+            np.broadcast_to(self.log_ell, (F, D)),
+            np.full(F, self.sf2),
             m,
             s,
             param_grad=grad,
         )
         if not grad:
             return mom
-        # 2) parameter derivatives in this policy's order
+        # 2) parameter derivatives through beta
         d = mom.d
+        Pse = d.dMdp.shape[-1]
+        g = np.concatenate([d.dMdp, d.dSdp.reshape(F * F, Pse), d.dCdp.reshape(D * F, Pse)], axis=0)
+        g = self._chain_params(g)
+        P = self.n_params
         return Moments(
             M=mom.M,
             S=mom.S,
@@ -316,9 +445,9 @@ class RBFPolicy:
                 dSds=d.dSds,
                 dCdm=d.dCdm,
                 dCds=d.dCds,
-                dMdp=self._to_policy_params(d.dMdp),
-                dSdp=self._to_policy_params(d.dSdp),
-                dCdp=self._to_policy_params(d.dCdp),
+                dMdp=g[:F],
+                dSdp=g[F : F + F * F].reshape(F, F, P),
+                dCdp=g[F + F * F :].reshape(D, F, P),
             ),
         )
 
@@ -348,20 +477,27 @@ def init_rbf_policy(
     log_ell : ndarray of shape (D,)
         Log length scales.
     target_std : float
-        Standard deviation of the initial weights.
+        Standard deviation of the initial pseudo-targets.
 
     Returns
     -------
     RBFPolicy
+        With the default ``sf2 = 1``, ``sn2 = 0.01^2``. Centres drawn from a tight ``s0_aug``
+        give a nearly singular ``K``, regularised by ``sn2`` (see :class:`RBFPolicy`).
+
+    Raises
+    ------
+    ValueError
+        ``K + sn2 I`` cannot be factorised (see :class:`RBFPolicy`).
 
     Steps
     -----
-    1) centres drawn from ``N(m0_aug, s0_aug)``;
-    2) weights ``target_std * N(0, 1)``.
+    1) centres (pseudo-inputs) drawn from ``N(m0_aug, s0_aug)``;
+    2) pseudo-targets ``target_std * N(0, 1)``.
     """
     m0_aug = np.asarray(m0_aug, dtype=float)
     # 1) centres
     centres = rng.multivariate_normal(m0_aug, np.asarray(s0_aug, dtype=float), size=n_basis)
-    # 2) weights
-    weights = target_std * rng.standard_normal((n_basis, F))
-    return RBFPolicy(centres, weights, np.asarray(log_ell, dtype=float))
+    # 2) pseudo-targets
+    targets = target_std * rng.standard_normal((n_basis, F))
+    return RBFPolicy(centres, targets, np.asarray(log_ell, dtype=float))

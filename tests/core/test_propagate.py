@@ -67,7 +67,9 @@ def _problem(name: str, policy_kind: str, seed: int = 0):
         cost = embed(pendulum_tip_cost(1.0, 2.0), [1, 2], imap.D_aug)
     if policy_kind == "rbf":
         m_aug = np.r_[np.zeros(D - 1), 0.0, 1.0]
-        s_aug = 0.1**2 * np.eye(imap.D_aug)
+        # centres spread by 0.3: with 0.1 the GP-mean policy's K + sn2 I has a condition
+        # number ~3e3 (weights ~3e2) and the 40-step finite differences lose the 1e-6
+        s_aug = 0.3**2 * np.eye(imap.D_aug)
         policy = init_rbf_policy(
             rng, m_aug, s_aug, 4, F, np.log(np.full(imap.D_aug, 0.8)), target_std=0.5
         )

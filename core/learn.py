@@ -1,0 +1,171 @@
+"""One PILCO policy-improvement step assembled from the core pieces (seed, Alg. 1, lines 4-6).
+
+The CLI stages and the benchmarks both call these functions, so the learning loop that is
+benchmarked is the one the tool runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.chain import Joint, append
+from core.dataset import InputMap
+from core.moments import Block
+from core.optimize import Evaluation, OptimizeResult, minimize_policy
+from core.policy import RBFPolicy
+from core.propagate import Prediction, predict_trajectory
+from core.trig import TrigBlock
+
+__all__ = [
+    "PolicyProblem",
+    "augmented_gaussian",
+    "improve_policy",
+    "policy_bounds",
+]
+
+
+def augmented_gaussian(
+    mu: np.ndarray, Sigma: np.ndarray, imap: InputMap
+) -> tuple[np.ndarray, np.ndarray]:
+    """Moments of the augmented state ``[non-angle states, sin θ, cos θ, ...]`` (MATH.md §4).
+
+    Parameters
+    ----------
+    mu : ndarray of shape (D,)
+    Sigma : ndarray of shape (D, D)
+    imap : InputMap
+
+    Returns
+    -------
+    m_aug : ndarray of shape (D_aug,)
+    s_aug : ndarray of shape (D_aug, D_aug)
+    """
+    joint = Joint.start(np.asarray(mu, float), np.asarray(Sigma, float))
+    start = joint.N
+    if imap.angle_indices:
+        joint, _ = append(joint, TrigBlock(), np.asarray(imap.angle_indices))
+    idx = imap.policy_input_indices(start)
+    return joint.m[idx], joint.s[np.ix_(idx, idx)]
+
+
+def policy_bounds(policy: Block, lengthscale_range: tuple[float, float] | None) -> np.ndarray:
+    """Bounds of the policy parameters for L-BFGS-B: only the RBF length scales are bounded.
+
+    Parameters
+    ----------
+    policy : Block
+        ``RBFPolicy`` (its last D parameters are log length scales) or any other policy.
+    lengthscale_range : (float, float) or None
+        Smallest and largest length scale of an RBF policy; None leaves them free.
+
+    Returns
+    -------
+    ndarray of shape (P, 2)
+    """
+    bounds = np.tile([-np.inf, np.inf], (policy.n_params, 1))
+    if isinstance(policy, RBFPolicy) and lengthscale_range is not None:
+        lo, hi = lengthscale_range
+        bounds[-policy.D :] = [np.log(lo), np.log(hi)]
+    return bounds
+
+
+@dataclass(frozen=True, slots=True)
+class PolicyProblem:
+    """Everything J(θ) depends on besides θ (MATH.md §5-6).
+
+    Attributes
+    ----------
+    u_max : ndarray of shape (F,)
+    dynamics : Block
+        The GP block in its propagation mode.
+    cost : Block
+        Cost on the augmented state.
+    imap : InputMap
+    mu0 : ndarray of shape (D,)
+    Sigma0 : ndarray of shape (D, D)
+    H : int
+        Prediction horizon in steps.
+    exploration : float
+        Weight b of b · std[c].
+    """
+
+    u_max: np.ndarray
+    dynamics: Block
+    cost: Block
+    imap: InputMap
+    mu0: np.ndarray
+    Sigma0: np.ndarray
+    H: int
+    exploration: float = 0.0
+
+    def predict(self, policy: Block, *, grad: bool = False) -> Prediction:
+        """The predicted trajectory, J and (when asked) dJ/dθ under ``policy``."""
+        return predict_trajectory(
+            policy,
+            self.u_max,
+            self.dynamics,
+            self.cost,
+            self.imap,
+            self.mu0,
+            self.Sigma0,
+            self.H,
+            exploration=self.exploration,
+            grad=grad,
+        )
+
+
+def improve_policy(
+    problem: PolicyProblem,
+    policy: Block,
+    *,
+    method: str = "L-BFGS-B",
+    max_iter: int = 150,
+    max_evals: int | None = None,
+    tol: float = 1e-9,
+    lengthscale_range: tuple[float, float] | None = None,
+    callback: Callable[[Evaluation], None] | None = None,
+) -> tuple[Block, OptimizeResult]:
+    """Minimise J(θ) from ``policy`` (a warm start) with the analytic gradient.
+
+    Parameters
+    ----------
+    problem : PolicyProblem
+    policy : Block
+        Starting policy; its parameters are the optimiser's start.
+    method, max_iter, max_evals, tol
+        See :func:`core.optimize.minimize_policy`.
+    lengthscale_range : (float, float) or None
+        Bounds on an RBF policy's length scales (:func:`policy_bounds`).
+    callback : callable, optional
+        Called with each evaluation.
+
+    Returns
+    -------
+    policy : Block
+        The policy with the best evaluated parameters.
+    result : OptimizeResult
+    """
+
+    def objective(p: np.ndarray) -> tuple[float, np.ndarray]:
+        pred = problem.predict(policy.with_params(p), grad=True)
+        return pred.J, pred.dJdp
+
+    bounds = None
+    if lengthscale_range is not None:
+        if method != "L-BFGS-B":
+            raise ValueError(f"length-scale bounds need method 'L-BFGS-B', not {method!r}")
+        bounds = policy_bounds(policy, lengthscale_range)
+    result = minimize_policy(
+        objective,
+        policy.params,
+        method=method,
+        max_iter=max_iter,
+        max_evals=max_evals,
+        tol=tol,
+        bounds=bounds,
+        callback=callback,
+    )
+    return policy.with_params(result.p), result
