@@ -2,11 +2,16 @@
 
 Errors a user can cause raise :class:`~pilco_cli.errors.UserError`; the command group catches
 it around every command and prints ``error: <message>`` on stderr with exit code 2, without a
-traceback. Any other exception is a bug and keeps its traceback.
+traceback. Ctrl-C ends a command with exit code 130 and one message (the interrupted stage is
+left incomplete, to be redone). Any other exception is a bug and keeps its traceback.
+
+Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
+works: ``init --force``, ``collect``, ``fit``, ``optimize``, ``rollout`` and ``run``.
 """
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -15,6 +20,9 @@ from typer.core import TyperGroup
 
 from pilco_cli import __version__
 from pilco_cli.errors import EXIT_USER_ERROR, UserError
+
+#: Exit status after Ctrl-C (128 + SIGINT).
+EXIT_INTERRUPTED = 130
 
 __all__ = ["app", "main"]
 
@@ -28,6 +36,13 @@ class _Group(TyperGroup):
         except UserError as e:
             typer.echo(f"error: {e}", err=True)
             ctx.exit(EXIT_USER_ERROR)
+        except KeyboardInterrupt:
+            typer.echo(
+                "interrupted (Ctrl-C): the stage that was running is left incomplete and "
+                "nothing half-written was kept; run the command again to redo it from its start",
+                err=True,
+            )
+            ctx.exit(EXIT_INTERRUPTED)
 
 
 app = typer.Typer(
@@ -87,9 +102,12 @@ def init(
 
     Re-running with the same config does nothing; a different config is refused (use --force).
     """
-    from pilco_cli.stages.init import init_run
+    from pilco_cli.lock import run_lock
+    from pilco_cli.stages.init import default_run_path, init_run
 
-    init_run(config, run=run, seed=seed, overrides=set_ or [], force=force)
+    target = run if run is not None else default_run_path(config)
+    with run_lock(target) if force else nullcontext():
+        init_run(config, run=run, seed=seed, overrides=set_ or [], force=force)
 
 
 @app.command()
@@ -108,14 +126,16 @@ def collect(
             "--trials",
             min=1,
             help="Number of trials (default with --random: as many as are missing to reach "
-            "loop.initial_random_trials).",
+            "loop.initial_random_trials; with --policy: 1).",
         ),
     ] = None,
 ) -> None:
     """Run trials on the system and record them as RUN/trials/trial-KKK.mcap."""
+    from pilco_cli.lock import run_lock
     from pilco_cli.stages.collect import collect as collect_trials
 
-    collect_trials(run, random=random, policy=policy, trials=trials)
+    with run_lock(run):
+        collect_trials(run, random=random, policy=policy, trials=trials)
 
 
 @app.command()
@@ -139,9 +159,126 @@ def fit(
 
     Skips when the model is up to date with the trials (use --force to refit).
     """
+    from pilco_cli.lock import run_lock
     from pilco_cli.stages.fit import fit as fit_model
 
-    fit_model(run, iteration=iteration, force=force)
+    with run_lock(run):
+        fit_model(run, iteration=iteration, force=force)
+
+
+@app.command()
+def optimize(
+    run: RunArg,
+    iteration: Annotated[
+        int | None,
+        typer.Option(
+            "--iteration",
+            metavar="III",
+            min=1,
+            help="Learning iteration (default: the current one, 1 + the last completed "
+            "rollout); its model must be fitted.",
+        ),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Optimise again even if the policy is up to date.")
+    ] = False,
+) -> None:
+    """Optimise the policy under the model: RUN/iter-III/policy.npz, prediction.npz, optimize.jsonl.
+
+    Warm-starts from the previous iteration's policy (the first from the config's initial
+    policy). Skips when the policy is up to date with its model and start (use --force).
+    Ctrl-C leaves the stage incomplete (exit code 130); running it again starts it afresh.
+    """
+    from pilco_cli.lock import run_lock
+    from pilco_cli.stages.optimize import optimize as optimize_policy
+
+    with run_lock(run):
+        optimize_policy(run, iteration=iteration, force=force)
+
+
+@app.command()
+def rollout(
+    run: RunArg,
+    iteration: Annotated[
+        int | None,
+        typer.Option(
+            "--iteration",
+            metavar="III",
+            min=1,
+            help="Learning iteration whose policy to run (default: the last optimised one).",
+        ),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Run the trial again (it replaces the old one).")
+    ] = False,
+) -> None:
+    """Run the iteration's policy on the system for one trial and judge it.
+
+    Writes RUN/trials/trial-KKK.mcap and RUN/iter-III/rollout.npz (actual cost per step
+    beside the model's prediction) and records the cost and success in run.json.
+    """
+    from pilco_cli.lock import run_lock
+    from pilco_cli.stages.rollout import rollout as run_rollout
+
+    with run_lock(run):
+        run_rollout(run, iteration=iteration, force=force)
+
+
+@app.command("run")
+def run_(
+    target: Annotated[
+        Path,
+        typer.Argument(
+            metavar="CONFIG|RUN",
+            help="A scenario config (a new run is initialised from it) or a run directory.",
+        ),
+    ],
+    run: Annotated[
+        Path | None,
+        typer.Option(
+            "--run", help="Run directory to create from CONFIG (default: runs/<config stem>)."
+        ),
+    ] = None,
+    iterations: Annotated[
+        int | None,
+        typer.Option(
+            "--iterations",
+            "-n",
+            min=0,
+            help="Learning iterations at most (default: loop.iterations).",
+        ),
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", min=0, help="Run seed of a new run (run.seed).")
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="SECTION.KEY=VALUE",
+            help="Override one config value of a new run (as for `pilco init`); repeatable.",
+        ),
+    ] = None,
+    verbose: Annotated[
+        bool, typer.Option("--verbose", "-v", help="Show every stage's own output.")
+    ] = False,
+) -> None:
+    """The learning loop: init if needed, random trials, then fit → optimize → rollout.
+
+    Stops after --iterations iterations or once loop.success.consecutive trials in a row
+    succeeded; one table line per iteration. Resumable: run it again after an interruption
+    and it continues where it stopped, with the same results as an uninterrupted run.
+    """
+    from pilco_cli.stages.run import run as run_loop
+
+    run_loop(
+        target,
+        run_dir=run,
+        iterations=iterations,
+        seed=seed,
+        overrides=set_ or [],
+        verbose=verbose,
+    )
 
 
 @app.command()
@@ -155,3 +292,7 @@ def status(run: RunArg) -> None:
 def main() -> None:
     """Entry point of the ``pilco`` console script."""
     app()
+
+
+if __name__ == "__main__":
+    main()

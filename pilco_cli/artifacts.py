@@ -1,7 +1,7 @@
 """Array artifacts of a run: ``NAME.npz`` (named float64 arrays) with ``NAME.json`` beside it.
 
-Generic format (every kind: the GP model here; the policy and the prediction later)
----------------------------------------------------------------------------------------
+Generic format (every kind: the GP model, the policy, the prediction and the rollout below)
+-------------------------------------------------------------------------------------------
 * ``NAME.npz`` (``numpy.savez``, no pickles): the kind's named float64 arrays, all finite,
   plus two 0-d arrays ``kind`` (str) and ``format_version`` (int) so the file describes itself.
 * ``NAME.json``: ``{"kind", "format_version", "arrays": {name: shape}, "arrays_sha256", ...}``
@@ -26,6 +26,31 @@ hash :func:`training_set_hash` of X and Y), ``n``, ``D``, ``E``, ``input_names``
 ``output_names``, ``hyperparameters`` (:meth:`core.gp.GP.hyp_names` → log-space value),
 ``summary`` (:meth:`core.gp.GP.summary`, natural units) and whatever the writing stage adds
 (per-output NLL, SNR, timings, targets, angle indices, ...).
+
+The policy, kind ``"pilco.policy"`` (:data:`POLICY_KIND`, :data:`POLICY_VERSION`)
+-------------------------------------------------------------------------------
+``policy.npz`` holds the pre-squash policy's arrays (:data:`POLICY_SHAPES`): for
+``policy_kind = "rbf"`` the pseudo-inputs ``centres`` (n_b, D), pseudo-targets ``targets``
+(n_b, F), ``log_ell`` (D,) and the fixed ``sf2`` and ``sn2`` (0-d) of
+:class:`core.policy.RBFPolicy`; for ``"linear"`` ``A`` (F, D), ``b`` (F,) of
+:class:`core.policy.LinearPolicy` (D = the augmented state's dimension). ``policy.json``
+adds ``policy_kind``, ``D``, ``F``, ``n_basis`` (rbf), ``n_params``, ``u_max`` (the sine
+squashing's bounds, F), ``state_names``, ``control_names``, ``input_names`` (the augmented
+state), ``angle_indices`` and whatever the writing stage adds (J0, J, evaluations, inputs).
+
+The prediction, kind ``"pilco.prediction"`` (:data:`PREDICTION_KIND`)
+------------------------------------------------------------------
+``prediction.npz``: ``mu`` (H+1, D) and ``Sigma`` (H+1, D, D), the predicted state
+distribution at t = 0..H under the policy and the model; ``cost_mean`` (H+1,) and
+``cost_var`` (H+1,), the immediate cost's mean and variance; ``J`` (0-d), their long-term sum
+(MATH.md §5-6).
+
+The rollout, kind ``"pilco.rollout"`` (:data:`ROLLOUT_KIND`)
+----------------------------------------------------------
+``rollout.npz``: ``t`` (T+1,) the trial's time stamps (s), ``cost`` (T+1,) the actual
+immediate cost of each measured state, and the prediction of the same trial copied from
+``prediction.npz``: ``predicted_mu`` (T+1, D), ``predicted_Sigma`` (T+1, D, D),
+``predicted_cost_mean`` (T+1,), ``predicted_cost_var`` (T+1,).
 """
 
 from __future__ import annotations
@@ -42,6 +67,7 @@ import numpy as np
 
 from core.dataset import InputMap
 from core.gp import GP, GPError
+from core.policy import LinearPolicy, RBFPolicy
 from pilco_cli import __version__
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
@@ -50,14 +76,30 @@ __all__ = [
     "MODEL_KIND",
     "MODEL_SHAPES",
     "MODEL_VERSION",
+    "POLICY_KIND",
+    "POLICY_SHAPES",
+    "POLICY_VERSION",
+    "PREDICTION_KIND",
+    "PREDICTION_SHAPES",
+    "PREDICTION_VERSION",
+    "ROLLOUT_KIND",
+    "ROLLOUT_SHAPES",
+    "ROLLOUT_VERSION",
     "arrays_hash",
     "augmented_state_names",
     "gp_input_names",
     "load_model",
     "load_npz_artifact",
+    "load_policy",
+    "load_prediction",
+    "load_rollout",
+    "policy_arrays",
     "read_model",
     "save_model",
     "save_npz_artifact",
+    "save_policy",
+    "save_prediction",
+    "save_rollout",
     "training_set_hash",
 ]
 
@@ -511,3 +553,269 @@ def load_model(path: str | Path, *, remedy: str | None = None) -> GP:
         return GP(a["X"], a["Y"], a["log_ell"], a["log_sf"], a["log_sn"])
     except (GPError, ValueError) as e:
         raise _bad(path, f"the model cannot be built ({e})", remedy) from None
+
+
+# ----------------------------------------------------------------------------- the policy
+
+POLICY_KIND = "pilco.policy"
+POLICY_VERSION = 1
+#: Symbolic shapes of the policy's arrays per policy kind: n_b basis functions, D inputs
+#: (the augmented state), F controls.
+POLICY_SHAPES: dict[str, dict[str, tuple[str, ...]]] = {
+    "rbf": {
+        "centres": ("n_b", "D"),
+        "targets": ("n_b", "F"),
+        "log_ell": ("D",),
+        "sf2": (),
+        "sn2": (),
+    },
+    "linear": {"A": ("F", "D"), "b": ("F",)},
+}
+
+PREDICTION_KIND = "pilco.prediction"
+PREDICTION_VERSION = 1
+#: Symbolic shapes of the prediction's arrays: H1 = H + 1 time steps, D states.
+PREDICTION_SHAPES: dict[str, tuple[str, ...]] = {
+    "mu": ("H1", "D"),
+    "Sigma": ("H1", "D", "D"),
+    "cost_mean": ("H1",),
+    "cost_var": ("H1",),
+    "J": (),
+}
+
+ROLLOUT_KIND = "pilco.rollout"
+ROLLOUT_VERSION = 1
+#: Symbolic shapes of the rollout's arrays: T1 = T + 1 measured states, D states.
+ROLLOUT_SHAPES: dict[str, tuple[str, ...]] = {
+    "t": ("T1",),
+    "cost": ("T1",),
+    "predicted_mu": ("T1", "D"),
+    "predicted_Sigma": ("T1", "D", "D"),
+    "predicted_cost_mean": ("T1",),
+    "predicted_cost_var": ("T1",),
+}
+
+
+def _iteration_remedy(path: Path, command: str) -> str:
+    """``remake it with `pilco COMMAND RUN --iteration I --force``` for ``RUN/iter-III/...``."""
+    m = re.fullmatch(r"iter-(\d+)", path.parent.name)
+    if m is None:
+        return f"remake it with `pilco {command} RUN --force`"
+    return f"remake it with `pilco {command} {path.parent.parent} --iteration {int(m[1])} --force`"
+
+
+def policy_arrays(policy: RBFPolicy | LinearPolicy) -> tuple[str, dict[str, np.ndarray]]:
+    """The policy kind (``"rbf"`` or ``"linear"``) and the named arrays of a policy."""
+    if isinstance(policy, RBFPolicy):
+        return "rbf", {
+            "centres": policy.centres,
+            "targets": policy.targets,
+            "log_ell": policy.log_ell,
+            "sf2": np.asarray(policy.sf2, dtype=np.float64),
+            "sn2": np.asarray(policy.sn2, dtype=np.float64),
+        }
+    if isinstance(policy, LinearPolicy):
+        return "linear", {"A": policy.A, "b": policy.b}
+    raise TypeError(f"cannot save a policy of type {type(policy).__name__}")
+
+
+def save_policy(
+    path: str | Path,
+    policy: RBFPolicy | LinearPolicy,
+    *,
+    u_max: Sequence[float],
+    state_names: Sequence[str],
+    control_names: Sequence[str],
+    angle_indices: Sequence[int],
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write a policy as ``policy.npz`` + ``policy.json`` (:data:`POLICY_KIND`).
+
+    Parameters
+    ----------
+    path : path-like
+        The ``.npz`` file, e.g. ``RUN/iter-001/policy.npz``.
+    policy : RBFPolicy or LinearPolicy
+        The pre-squash policy on the augmented state.
+    u_max : sequence of float of length F
+        Bounds of the sine squashing.
+    state_names, control_names : sequence of str
+    angle_indices : sequence of int
+    extra : mapping, optional
+        Further summary keys of the writing stage.
+
+    Returns
+    -------
+    dict
+        The JSON document written.
+    """
+    policy_kind, arrays = policy_arrays(policy)
+    input_names = augmented_state_names(state_names, angle_indices)
+    if len(input_names) != policy.D or len(control_names) != policy.F or len(u_max) != policy.F:
+        raise ValueError(
+            f"a policy of {policy.D} inputs and {policy.F} outputs does not fit the names "
+            f"{input_names} / {list(control_names)} and u_max {list(u_max)}"
+        )
+    summary = {
+        "policy_kind": policy_kind,
+        "D": policy.D,
+        "F": policy.F,
+        **({"n_basis": policy.n_basis} if policy_kind == "rbf" else {}),
+        "n_params": policy.n_params,
+        "u_max": [float(u) for u in u_max],
+        "state_names": list(state_names),
+        "control_names": list(control_names),
+        "input_names": input_names,
+        "angle_indices": [int(i) for i in angle_indices],
+        "created": now(),
+        "pilco_version": __version__,
+        **dict(extra or {}),
+    }
+    return save_npz_artifact(path, arrays, summary, kind=POLICY_KIND, version=POLICY_VERSION)
+
+
+def load_policy(
+    path: str | Path, *, remedy: str | None = None
+) -> tuple[RBFPolicy | LinearPolicy, dict[str, Any]]:
+    """Load ``policy.npz`` (+ ``policy.json``) as a :class:`core.policy.RBFPolicy` or
+    :class:`core.policy.LinearPolicy`.
+
+    Besides the checks of :func:`load_npz_artifact` (with the shapes of the JSON's
+    ``policy_kind``), ``D``, ``F``, ``u_max``, ``input_names`` and ``control_names`` must agree
+    with the arrays.
+
+    Returns
+    -------
+    policy : RBFPolicy or LinearPolicy
+    doc : dict
+        The ``policy.json`` document.
+
+    Raises
+    ------
+    UserError
+        Naming the file and what is wrong (default remedy: the ``pilco optimize ... --force``
+        command of its iteration).
+    """
+    path = Path(path)
+    path = path.with_suffix(".npz") if path.suffix == ".json" else path
+    remedy = _iteration_remedy(path, "optimize") if remedy is None else remedy
+    jpath = _json_path(path)
+    # the policy kind selects the arrays to expect
+    policy_kind = _read_json(path, POLICY_KIND, POLICY_VERSION, remedy).get("policy_kind")
+    if policy_kind not in POLICY_SHAPES:
+        raise _bad(
+            jpath, f"policy_kind {policy_kind!r}, expected one of {list(POLICY_SHAPES)}", remedy
+        )
+    a, doc = load_npz_artifact(
+        path,
+        kind=POLICY_KIND,
+        version=POLICY_VERSION,
+        expected_shapes=POLICY_SHAPES[policy_kind],
+        remedy=remedy,
+    )
+    sizes = doc["sizes"]
+    for key in ("D", "F"):
+        if doc.get(key) != sizes[key]:
+            raise _bad(jpath, f"{key} = {doc.get(key)!r} but the arrays have {sizes[key]}", remedy)
+    for key, size in (("input_names", "D"), ("control_names", "F"), ("u_max", "F")):
+        value = doc.get(key)
+        if not isinstance(value, list) or len(value) != sizes[size]:
+            raise _bad(jpath, f"{key} must be a list of {size} = {sizes[size]} entries", remedy)
+    u_max = np.asarray(doc["u_max"], dtype=float)
+    if not (np.all(np.isfinite(u_max)) and np.all(u_max > 0)):
+        raise _bad(jpath, f"u_max = {doc['u_max']} must be positive bounds", remedy)
+    try:
+        if policy_kind == "rbf":
+            policy = RBFPolicy(
+                a["centres"], a["targets"], a["log_ell"], sf2=float(a["sf2"]), sn2=float(a["sn2"])
+            )
+        else:
+            policy = LinearPolicy(a["A"], a["b"])
+    except ValueError as e:
+        raise _bad(path, f"the policy cannot be built ({e})", remedy) from None
+    return policy, doc
+
+
+# ----------------------------------------------------------------------------- the prediction
+
+
+def save_prediction(
+    path: str | Path,
+    *,
+    mu: np.ndarray,
+    Sigma: np.ndarray,
+    cost_mean: np.ndarray,
+    cost_var: np.ndarray,
+    J: float,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write ``prediction.npz`` + ``prediction.json`` (:data:`PREDICTION_KIND`).
+
+    Parameters
+    ----------
+    path : path-like
+    mu : ndarray of shape (H+1, D)
+    Sigma : ndarray of shape (H+1, D, D)
+    cost_mean, cost_var : ndarray of shape (H+1,)
+    J : float
+    extra : mapping, optional
+        Further summary keys (state names, the policy's file, ...).
+    """
+    arrays = {
+        "mu": mu,
+        "Sigma": Sigma,
+        "cost_mean": cost_mean,
+        "cost_var": cost_var,
+        "J": np.asarray(J, dtype=np.float64),
+    }
+    summary = {"H": int(np.shape(mu)[0]) - 1, "J": float(J), **dict(extra or {})}
+    return save_npz_artifact(
+        path, arrays, summary, kind=PREDICTION_KIND, version=PREDICTION_VERSION
+    )
+
+
+def load_prediction(
+    path: str | Path, *, remedy: str | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The checked arrays (:data:`PREDICTION_SHAPES`) and JSON document of a prediction."""
+    path = Path(path)
+    path = path.with_suffix(".npz") if path.suffix == ".json" else path
+    remedy = _iteration_remedy(path, "optimize") if remedy is None else remedy
+    return load_npz_artifact(
+        path,
+        kind=PREDICTION_KIND,
+        version=PREDICTION_VERSION,
+        expected_shapes=PREDICTION_SHAPES,
+        remedy=remedy,
+    )
+
+
+# ----------------------------------------------------------------------------- the rollout
+
+
+def save_rollout(
+    path: str | Path,
+    arrays: Mapping[str, np.ndarray],
+    summary: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Write ``rollout.npz`` + ``rollout.json`` (:data:`ROLLOUT_KIND`, arrays of
+    :data:`ROLLOUT_SHAPES`)."""
+    if set(arrays) != set(ROLLOUT_SHAPES):
+        raise ValueError(f"a rollout needs exactly the arrays {list(ROLLOUT_SHAPES)}")
+    return save_npz_artifact(path, arrays, summary, kind=ROLLOUT_KIND, version=ROLLOUT_VERSION)
+
+
+def load_rollout(
+    path: str | Path, *, remedy: str | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The checked arrays (:data:`ROLLOUT_SHAPES`) and JSON document of a rollout."""
+    path = Path(path)
+    path = path.with_suffix(".npz") if path.suffix == ".json" else path
+    remedy = _iteration_remedy(path, "rollout") if remedy is None else remedy
+    return load_npz_artifact(
+        path,
+        kind=ROLLOUT_KIND,
+        version=ROLLOUT_VERSION,
+        expected_shapes=ROLLOUT_SHAPES,
+        remedy=remedy,
+    )

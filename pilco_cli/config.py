@@ -219,6 +219,19 @@ class PolicyConfig(_Section):
         description="standard deviation of the random initial pseudo-targets of the RBF "
         "policy (dimensionless, before squashing)",
     )
+    lengthscale_range: list[PosFloat] = Field(
+        [0.05, 10.0],
+        description="smallest and largest length scale of the RBF policy during optimisation, "
+        "in the unit of each policy input (needs optimizer.method 'L-BFGS-B'; [] leaves "
+        "them free)",
+    )
+
+    @field_validator("lengthscale_range")
+    @classmethod
+    def _empty_or_two_increasing(cls, v):
+        if len(v) not in (0, 2) or (len(v) == 2 and not v[0] < v[1]):
+            raise ValueError("must be [] or [smallest, largest] with smallest < largest")
+        return v
 
 
 class CostConfig(_Section):

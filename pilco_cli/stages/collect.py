@@ -10,6 +10,7 @@ import typer
 from core.rollout import random_controller, run_trial
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import RunDir, TrialRecord, now
+from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, write_trial
 
@@ -37,6 +38,10 @@ def collect(
        from ``rng("collect-random", k, 1)``; the system's reset from
        ``rng("collect-random", k, 0)``; write trials/trial-KKK.mcap, then record it.
 
+    With ``policy`` (III): ``trials`` (default 1) trials of the policy of iteration III, by
+    :func:`pilco_cli.stages.rollout.collect_with_policy` (generator
+    ``rng("collect-policy", III, k)``; each trial judged like a rollout).
+
     Returns
     -------
     list of TrialRecord
@@ -53,7 +58,7 @@ def collect(
                 f"{rd.path} has no policy of iteration {policy}: collecting with a policy is "
                 "not available until a policy exists (learn one with `pilco optimize`)"
             )
-        raise UserError("this version of pilco cannot yet run a learned policy")
+        return collect_with_policy(rd, config, policy, trials if trials is not None else 1)
     system = build_system(config, source=str(rd.config_path))
     # 2) how many
     have = sum(t.source == "random" for t in rd.ledger.trials)

@@ -21,7 +21,7 @@ def test_two_single_line_setup_commands():
     assert tests.endswith(".venv/bin/pytest -q")
     words = shlex.split(main_job)
     assert "configs/cartpole.toml" in words and (REPO / "configs" / "cartpole.toml").is_file()
-    assert [w for w in words if w.startswith("runs/")] == ["runs/cartpole"] * 2
+    assert words[-3:] == [".venv/bin/pilco", "run", "configs/cartpole.toml"]
 
 
 def test_ci_runs_the_readme_test_command_and_ruff():

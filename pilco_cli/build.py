@@ -1,0 +1,218 @@
+"""From the validated config (and the built system) to the core objects of policy search.
+
+Everything here is a pure function of the config, the system and (for the problem) the GP, so
+``pilco optimize``, ``pilco rollout``, ``pilco run`` and the benchmarks build the same objects:
+
+* :func:`input_map` -- the :class:`core.dataset.InputMap` of the system (state, angles,
+  controls);
+* :func:`build_cost` -- the immediate cost on the augmented state ``[non-angle states, sin θ,
+  cos θ, ...]`` from ``[cost]`` (MATH.md §6);
+* :func:`initial_policy` -- the first policy from ``[policy]`` (PILCO's initialisation);
+* :func:`policy_problem` -- the :class:`core.learn.PolicyProblem` (horizon ``system.steps``,
+  ``x0 ~ N(init_mean, diag(init_std²))``).
+
+Cost forms (``cost.form``)
+--------------------------
+* ``cartpole_tip``: the tip distance of :func:`core.cost.cartpole_tip_cost` on
+  ``[x, sin θ, cos θ]``, where ``x`` is the state named ``"x"`` and θ the system's one angle;
+* ``pendulum_tip``: :func:`core.cost.pendulum_tip_cost` on ``[sin θ, cos θ]`` of the one angle;
+* ``state``: ``d² = Σ_i w_i (x_i - z_i)²`` with target ``z = cost.target`` and weights
+  ``w = cost.weights`` (default 1), written on the augmented state: a non-angle state keeps
+  its entry; an angle θ_k is compared through ``(sin θ_k, cos θ_k)`` against
+  ``(sin z_k, cos z_k)`` with weight w_k on both (the squared chord, ≈ (θ_k - z_k)² near the
+  target, and 2π-periodic).
+
+Each form is embedded into the whole augmented state with :func:`core.cost.embed`. With
+``cost.kind = "saturating"`` the cost is ``1 - exp(-d² / (2 width²))``, with ``"quadratic"``
+it is ``d² / width²``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.cost import QuadraticCost, SaturatingCost, cartpole_tip_cost, embed, pendulum_tip_cost
+from core.dataset import InputMap
+from core.gp import GP, GPBlock
+from core.learn import PolicyProblem, augmented_gaussian
+from core.policy import LinearPolicy, RBFPolicy, init_rbf_policy
+from core.systems.base import System
+from pilco_cli.config import Config
+from pilco_cli.errors import UserError
+
+__all__ = [
+    "POLICY_INIT_STAGE",
+    "build_cost",
+    "initial_policy",
+    "initial_state",
+    "input_map",
+    "policy_problem",
+]
+
+#: Stage name of the initial policy's generator: ``RunDir.rng("policy-init", 1)``.
+POLICY_INIT_STAGE = "policy-init"
+
+
+def input_map(system: System) -> InputMap:
+    """The index sets of the system's state, angles and controls."""
+    return InputMap(len(system.state_names), len(system.control_names), system.angle_indices)
+
+
+def initial_state(config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The initial state distribution ``x0 ~ N(mu0, Sigma0)`` of the config.
+
+    Returns
+    -------
+    mu0 : ndarray of shape (D,)
+        ``system.init_mean``.
+    Sigma0 : ndarray of shape (D, D)
+        ``diag(system.init_std²)``.
+    """
+    mu0 = np.asarray(config.system.init_mean, dtype=np.float64)
+    Sigma0 = np.diag(np.asarray(config.system.init_std, dtype=np.float64) ** 2)
+    return mu0, Sigma0
+
+
+def _one_angle(system: System, form: str) -> int:
+    if len(system.angle_indices) != 1:
+        raise UserError(
+            f"cost.form = '{form}' needs a system with exactly one angle state; this one has "
+            f"{len(system.angle_indices)} (states [{', '.join(system.state_names)}]); use "
+            "cost.form = 'state'"
+        )
+    return 0
+
+
+def build_cost(config: Config, system: System) -> SaturatingCost | QuadraticCost:
+    """The immediate cost of ``[cost]`` on the system's augmented state (module docstring).
+
+    Steps
+    -----
+    1. The cost on its own inputs: the tip forms from :mod:`core.cost`, or the weighted
+       state distance on the augmented state.
+    2. Saturating (widths = [width]) or quadratic (W / width²).
+    3. Embed it into the augmented state of dimension ``D_aug``.
+
+    Raises
+    ------
+    UserError
+        A tip form on a system without exactly one angle (or, for ``cartpole_tip``, without a
+        state named ``"x"``).
+    """
+    cc = config.cost
+    imap = input_map(system)
+    n_free = len(imap.nonangle_indices)
+    names = tuple(system.state_names)
+    # 1) the cost's own inputs and its W (before the width) and target z
+    if cc.form in ("cartpole_tip", "pendulum_tip"):
+        k = _one_angle(system, cc.form)
+        trig = [n_free + 2 * k, n_free + 2 * k + 1]  # sin θ, cos θ in the augmented state
+        if cc.form == "cartpole_tip":
+            if "x" not in names or names.index("x") in imap.angle_indices:
+                raise UserError(
+                    "cost.form = 'cartpole_tip' needs a (non-angle) state named 'x' (the cart "
+                    f"position); the states are [{', '.join(names)}]"
+                )
+            idx = [imap.nonangle_indices.index(names.index("x")), *trig]
+            tip = cartpole_tip_cost(cc.length, 1.0)
+        else:
+            idx = trig
+            tip = pendulum_tip_cost(cc.length, 1.0)
+        W, z = tip.W, tip.z
+    else:
+        w = np.ones(imap.D) if cc.weights is None else np.asarray(cc.weights, dtype=float)
+        target = np.asarray(cc.target, dtype=float)
+        free, angles = list(imap.nonangle_indices), list(imap.angle_indices)
+        w_aug = np.concatenate([w[free], np.repeat(w[angles], 2)])
+        trig_z = np.column_stack([np.sin(target[angles]), np.cos(target[angles])]).ravel()
+        z = np.concatenate([target[free], trig_z])
+        W, idx = np.diag(w_aug), list(range(imap.D_aug))
+    # 2) saturating or quadratic
+    if cc.kind == "saturating":
+        cost = SaturatingCost(W, z, [cc.width])
+    else:
+        cost = QuadraticCost(W / cc.width**2, z)
+    # 3) on the whole augmented state
+    return embed(cost, idx, imap.D_aug)
+
+
+def initial_policy(
+    config: Config, system: System, rng: np.random.Generator
+) -> RBFPolicy | LinearPolicy:
+    """The first policy of a run (before any optimisation).
+
+    * ``rbf``: :func:`core.policy.init_rbf_policy` -- ``policy.n_basis`` centres drawn from
+      the trig-augmented initial state distribution (:func:`core.learn.augmented_gaussian`),
+      weights ``policy.init_target_std · N(0, 1)``, log length scales
+      ``policy.init_log_lengthscales`` (default 0).
+    * ``linear``: ``A = policy.init_target_std · N(0, 1)`` of shape (F, D_aug), ``b = 0``.
+
+    Parameters
+    ----------
+    config : Config
+    system : System
+    rng : numpy.random.Generator
+        ``RunDir.rng("policy-init", 1)`` in the stages.
+
+    Returns
+    -------
+    RBFPolicy or LinearPolicy
+    """
+    pc = config.policy
+    imap = input_map(system)
+    if pc.kind == "rbf":
+        mu0, Sigma0 = initial_state(config)
+        log_ell = (
+            np.zeros(imap.D_aug)
+            if pc.init_log_lengthscales is None
+            else np.asarray(pc.init_log_lengthscales, dtype=float)
+        )
+        return init_rbf_policy(
+            rng,
+            *augmented_gaussian(mu0, Sigma0, imap),
+            pc.n_basis,
+            imap.F,
+            log_ell,
+            pc.init_target_std,
+        )
+    A = pc.init_target_std * rng.standard_normal((imap.F, imap.D_aug))
+    return LinearPolicy(A, np.zeros(imap.F))
+
+
+def policy_problem(config: Config, system: System, gp: GP) -> PolicyProblem:
+    """J(θ)'s ingredients: the GP block, the cost, the initial state, the horizon.
+
+    Parameters
+    ----------
+    config : Config
+        ``model.propagation``, ``[cost]``, ``system.steps`` (H), ``system.init_mean/std``.
+    system : System
+    gp : core.gp.GP
+        Trained on inputs ``[augmented state, u]`` with one output per state, in state order.
+
+    Raises
+    ------
+    UserError
+        If the GP does not predict every state's change (``model.targets`` a strict subset or
+        reordered), which the long-term prediction needs.
+    """
+    imap = input_map(system)
+    names = list(system.state_names)
+    targets = list(config.model.targets or names)
+    if targets != names or gp.E != imap.D or gp.D != imap.gp_dim:
+        raise UserError(
+            f"the long-term prediction needs a GP predicting the change of every state in state "
+            f"order [{', '.join(names)}] from {imap.gp_dim} inputs; this model has {gp.E} "
+            f"output(s) [{', '.join(targets)}] and {gp.D} inputs (leave model.targets unset)"
+        )
+    mu0, Sigma0 = initial_state(config)
+    return PolicyProblem(
+        u_max=np.asarray(system.u_max, dtype=np.float64),
+        dynamics=GPBlock(gp, config.model.propagation),
+        cost=build_cost(config, system),
+        imap=imap,
+        mu0=mu0,
+        Sigma0=Sigma0,
+        H=config.system.steps,
+        exploration=config.cost.exploration,
+    )

@@ -1,0 +1,438 @@
+"""``pilco optimize``: improve the policy under the model → ``iter-III/policy.npz``.
+
+Iterations and inputs
+---------------------
+Iteration III (default: the current one, :func:`pilco_cli.stages.fit.default_iteration`)
+needs its model, ``iter-III/model.npz``, recorded as done by ``pilco fit``. The optimisation
+starts from the policy of iteration III - 1 when run.json records its ``optimize`` as done (a
+warm start; that policy must then load), else from the config's initial policy
+(:func:`pilco_cli.build.initial_policy` with ``RunDir.rng("policy-init", 1)``). It minimises
+J(θ) with :func:`core.learn.improve_policy` (``[optimizer]``; the RBF length scales bounded by
+``policy.lengthscale_range``).
+
+Outputs (each written atomically; run.json records the stage as done only after all of them)
+-------------------------------------------------------------------------------------------
+* ``iter-III/policy.npz`` + ``policy.json`` (:func:`pilco_cli.artifacts.save_policy`): the
+  optimised policy, with J0 (J of the start), J, the number of evaluations, the optimiser's
+  message and ``inputs`` (the model's and the start policy's array hashes);
+* ``iter-III/prediction.npz`` + ``prediction.json``: the predicted state distribution and
+  immediate cost at t = 0..H of the optimised policy under the model, and J;
+* ``iter-III/optimize.jsonl``: one JSON object per evaluation of J and dJ/dθ,
+  ``{"eval": k, "J": ..., "grad_norm": ..., "seconds": ...}``, streamed to
+  ``optimize.jsonl.partial`` and renamed when the stage completes.
+
+Determinism, idempotence, interruption
+--------------------------------------
+The result is a function of the model file, the start policy and the config, so a redone
+stage rewrites identical arrays. If run.json records the stage as done, its policy and
+prediction load, and the recorded inputs equal the current ones, nothing is done (``--force``
+redoes it); otherwise it is redone, saying why. Ctrl-C leaves the stage pending with no new
+artifact (the partial trace is removed) and exits with code 130; the next call starts again
+from the start policy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from contextlib import suppress
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from core.learn import improve_policy
+from core.optimize import Evaluation
+from core.policy import LinearPolicy, RBFPolicy
+from pilco_cli.artifacts import (
+    load_model,
+    load_policy,
+    load_prediction,
+    read_model,
+    save_policy,
+    save_prediction,
+)
+from pilco_cli.build import POLICY_INIT_STAGE, initial_policy, input_map, policy_problem
+from pilco_cli.config import Config
+from pilco_cli.errors import UserError
+from pilco_cli.rundir import Ledger, RunDir
+from pilco_cli.stages.fit import MODEL_FILE, default_iteration
+from pilco_cli.systems import build_system
+
+__all__ = [
+    "EXIT_INTERRUPTED",
+    "OptimizeOutcome",
+    "PARTIAL_TRACE_FILE",
+    "POLICY_FILE",
+    "PREDICTION_FILE",
+    "STAGE",
+    "TRACE_FILE",
+    "done",
+    "max_evals",
+    "optimize",
+]
+
+#: Stage name in run.json.
+STAGE = "optimize"
+POLICY_FILE = "policy.npz"
+PREDICTION_FILE = "prediction.npz"
+TRACE_FILE = "optimize.jsonl"
+#: The trace while the optimisation runs (removed on Ctrl-C, by the run lock after a kill).
+PARTIAL_TRACE_FILE = "optimize.jsonl.partial"
+#: Exit status after Ctrl-C (128 + SIGINT), as shells report it.
+EXIT_INTERRUPTED = 130
+
+_PIPE_WIDTH = 160
+
+
+@dataclass(frozen=True)
+class OptimizeOutcome:
+    """What ``pilco optimize`` did.
+
+    Attributes
+    ----------
+    iteration : int
+    path : Path
+        ``RUN/iter-III/policy.npz``.
+    skipped : bool
+        True when the policy was up to date and nothing was optimised.
+    J0 : float
+        J of the start policy.
+    J : float
+        J of the optimised policy.
+    n_evals : int
+    """
+
+    iteration: int
+    path: Path
+    skipped: bool
+    J0: float
+    J: float
+    n_evals: int
+
+
+def done(ledger: Ledger, stage: str, iteration: int) -> bool:
+    """Whether run.json records ``stage`` of ``iteration`` as done (``running`` is not)."""
+    it = ledger.iterations.get(iteration)
+    return it is not None and stage in it.stages and it.stages[stage].state == "done"
+
+
+def max_evals(config: Config) -> int:
+    """The evaluation budget: ``optimizer.max_evals``, or 30 per line search when unset."""
+    oc = config.optimizer
+    return oc.max_evals if oc.max_evals is not None else 30 * oc.max_iter
+
+
+def _console() -> Console:
+    console = Console()
+    return console if console.is_terminal else Console(width=_PIPE_WIDTH)
+
+
+def _start_policy(
+    rd: RunDir, config: Config, system: Any, it: int
+) -> tuple[RBFPolicy | LinearPolicy, dict[str, Any], str]:
+    """The start policy of iteration ``it``, its ``inputs`` entry and a phrase for the log.
+
+    The policy of ``it - 1`` if its optimize is done (it must load and fit the config), else
+    the config's initial policy from ``rng("policy-init", 1)``.
+    """
+    imap = input_map(system)
+    prev = rd.iter_dir(it - 1) / POLICY_FILE
+    if it > 1 and done(rd.ledger, STAGE, it - 1):
+        remedy = (
+            f"the warm start of iteration {it} needs it; remake it with "
+            f"`pilco optimize {rd.path} --iteration {it - 1} --force`"
+        )
+        policy, doc = load_policy(prev, remedy=remedy)
+        if (doc["policy_kind"], policy.D, policy.F) != (config.policy.kind, imap.D_aug, imap.F):
+            raise UserError(
+                f"{prev}: a {doc['policy_kind']} policy of {policy.D} inputs and {policy.F} "
+                f"controls, but the run's config asks for a {config.policy.kind} policy of "
+                f"{imap.D_aug} inputs and {imap.F} controls; {remedy}"
+            )
+        start = {
+            "kind": "warm",
+            "iteration": it - 1,
+            "file": rd.relative(prev),
+            "arrays_sha256": doc["arrays_sha256"],
+        }
+        return policy, start, f"the policy of iteration {it - 1} ({rd.relative(prev)}, warm start)"
+    policy = initial_policy(config, system, rd.rng(POLICY_INIT_STAGE, 1))
+    start = {
+        "kind": "initial",
+        "rng": {"stage": POLICY_INIT_STAGE, "iteration": 1, "seed": rd.ledger.seed},
+    }
+    return policy, start, f"the initial {config.policy.kind} policy"
+
+
+def _up_to_date(rd: RunDir, it: int, inputs: dict[str, Any]) -> str | None:
+    """None if the done stage's artifacts load and were made from ``inputs``; else why not."""
+    d = rd.iter_dir(it)
+    try:
+        _, doc = load_policy(d / POLICY_FILE)
+        load_prediction(d / PREDICTION_FILE)
+    except UserError as e:
+        return f"unusable ({e})"
+    if not (d / TRACE_FILE).is_file():
+        return f"{rd.relative(d / TRACE_FILE)} is missing"
+    old = doc.get("inputs", {})
+    if old.get("model") != inputs["model"]:
+        return "its model changed"
+    if old.get("start") != inputs["start"]:
+        return "its start policy changed"
+    return None
+
+
+def _check_settings(rd: RunDir, config: Config) -> tuple[float, float] | None:
+    """The length-scale bounds to pass (None: none), refusing bounds with CG."""
+    lr = config.policy.lengthscale_range
+    if config.policy.kind != "rbf" or not lr:
+        return None
+    if config.optimizer.method != "L-BFGS-B":
+        raise UserError(
+            f"{rd.config_path}: policy.lengthscale_range = {lr} needs optimizer.method = "
+            f"'L-BFGS-B' (CG takes no bounds), not {config.optimizer.method!r}; set "
+            "policy.lengthscale_range = [] or change the method in the source config and run "
+            f"`pilco init CONFIG --run {rd.path} --force`"
+        )
+    return (float(lr[0]), float(lr[1]))
+
+
+class _Trace:
+    """The per-evaluation trace, streamed to the partial file and renamed at the end."""
+
+    def __init__(self, directory: Path) -> None:
+        self.partial = directory / PARTIAL_TRACE_FILE
+        self.final = directory / TRACE_FILE
+        directory.mkdir(parents=True, exist_ok=True)
+        self._f: IO[str] | None = open(self.partial, "w", encoding="utf-8")
+
+    def write(self, ev: Evaluation) -> None:
+        line = {"eval": ev.index, "J": ev.J, "grad_norm": ev.grad_norm, "seconds": ev.seconds}
+        self._f.write(json.dumps(line, allow_nan=False) + "\n")
+        self._f.flush()
+
+    def commit(self) -> None:
+        """fsync the trace and rename it into place."""
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        self._f = None
+        os.replace(self.partial, self.final)
+
+    def discard(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+        with suppress(FileNotFoundError):
+            os.unlink(self.partial)
+
+
+def optimize(
+    run_path: Path, *, iteration: int | None = None, force: bool = False
+) -> OptimizeOutcome:
+    """Optimise the policy of one iteration and write its policy, prediction and trace.
+
+    Steps
+    -----
+    1. Open the run, its config and its system.
+    2. Choose the iteration (default :func:`default_iteration`); its fit must be done.
+    3. Load the model; choose the start policy (warm or initial); the ``inputs`` record.
+    4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
+    5. Build the problem (:func:`pilco_cli.build.policy_problem`).
+    6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with a
+       progress bar and the streamed trace (Ctrl-C: discard the trace, exit 130); predict
+       under the optimised policy; write policy, prediction, then the trace; record figures.
+
+    Returns
+    -------
+    OptimizeOutcome
+
+    Raises
+    ------
+    UserError
+        The fit of the iteration not done, an unusable model or start policy, settings that
+        do not fit together.
+    typer.Exit
+        With code 130 after Ctrl-C.
+    """
+    console = _console()
+    # 1) run, config, system
+    rd = RunDir.open(run_path)
+    config = rd.load_config()
+    system = build_system(config, source=str(rd.config_path))
+    lengthscale_range = _check_settings(rd, config)
+    # 2) iteration
+    ledger = rd.ledger
+    current = default_iteration(ledger)
+    it = current if iteration is None else iteration
+    if it > current:
+        raise UserError(
+            f"{rd.path}: cannot optimize iteration {it} yet: the current iteration is "
+            f"{current} (run `pilco fit {rd.path}`, then `pilco optimize {rd.path}`)"
+        )
+    if not done(ledger, "fit", it):
+        raise UserError(
+            f"{rd.path}: iteration {it} has no model to optimise the policy on: run "
+            f"`pilco fit {rd.path}` first" + ("" if it == current else f" (with --iteration {it})")
+        )
+    # 3) model, start policy, inputs
+    model_path = rd.iter_dir(it) / MODEL_FILE
+    _, model_doc = read_model(model_path)
+    gp = load_model(model_path)
+    policy0, start, start_text = _start_policy(rd, config, system, it)
+    inputs = {
+        "model": {"file": rd.relative(model_path), "arrays_sha256": model_doc["arrays_sha256"]},
+        "start": start,
+    }
+    path = rd.iter_dir(it) / POLICY_FILE
+    rel = rd.relative(path)
+    # 4) idempotence
+    if done(ledger, STAGE, it):
+        reason = _up_to_date(rd, it, inputs)
+        if reason is None and not force:
+            figs = ledger.iterations[it].stages[STAGE].figures
+            typer.echo(
+                f"iteration {it}: {rel} is up to date (J = {figs.get('J', float('nan')):.6g}): "
+                "nothing to do; --force optimises again"
+            )
+            return OptimizeOutcome(
+                it,
+                path,
+                True,
+                figs.get("J0", np.nan),
+                figs.get("J", np.nan),
+                figs.get("n_evals", 0),
+            )
+        why = "--force" if reason is None else reason
+        typer.echo(f"iteration {it}: optimising {rel} again ({why})")
+    # 5) the problem
+    problem = policy_problem(config, system, gp)
+    oc = config.optimizer
+    budget = max_evals(config)
+    typer.echo(
+        f"iteration {it}: optimising a {config.policy.kind} policy of {policy0.n_params} "
+        f"parameters over H = {problem.H} steps ({config.model.propagation}), from "
+        f"{start_text}; {oc.method}, at most {oc.max_iter} iterations and {budget} evaluations"
+    )
+    # 6) optimise, predict, write, record
+    with rd.stage(STAGE, it) as rec:
+        trace = _Trace(rd.iter_dir(it))
+        t0 = time.perf_counter()
+        try:
+            policy, result = _run_optimizer(
+                console, trace, problem, policy0, config, budget, lengthscale_range
+            )
+        except KeyboardInterrupt:
+            trace.discard()
+            typer.echo(
+                f"interrupted: the optimize stage of iteration {it} is left incomplete and "
+                f"nothing of it was written; `pilco optimize {rd.path}` (or `pilco run "
+                f"{rd.path}`) redoes it from its start",
+                err=True,
+            )
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+        except BaseException:
+            trace.discard()
+            raise
+        try:
+            pred = problem.predict(policy)
+            seconds = time.perf_counter() - t0
+            summary = {
+                "iteration": it,
+                "J0": result.J0,
+                "J": result.J,
+                "n_evals": result.n_evals,
+                "message": result.message,
+                "inputs": inputs,
+                "optimizer": {
+                    "method": oc.method,
+                    "max_iter": oc.max_iter,
+                    "max_evals": budget,
+                    "tol": oc.tol,
+                    "lengthscale_range": lengthscale_range,
+                },
+                "propagation": config.model.propagation,
+                "H": problem.H,
+                "seconds": seconds,
+            }
+            save_policy(
+                path,
+                policy,
+                u_max=problem.u_max.tolist(),
+                state_names=system.state_names,
+                control_names=system.control_names,
+                angle_indices=system.angle_indices,
+                extra=summary,
+            )
+            save_prediction(
+                rd.iter_dir(it) / PREDICTION_FILE,
+                mu=pred.mu,
+                Sigma=pred.Sigma,
+                cost_mean=pred.cost_mean,
+                cost_var=pred.cost_var,
+                J=pred.J,
+                extra={
+                    "iteration": it,
+                    "state_names": list(system.state_names),
+                    "policy": {"file": rel},
+                    "propagation": config.model.propagation,
+                },
+            )
+            trace.commit()
+        except BaseException:
+            trace.discard()
+            raise
+        rec.figures = {
+            "J0": result.J0,
+            "J": result.J,
+            "n_evals": result.n_evals,
+            "seconds": round(seconds, 3),
+            "warm_start": start["kind"] == "warm",
+            "message": result.message,
+        }
+        ledger.iterations[it].figures.update({"J0": result.J0, "J": result.J})
+    typer.echo(
+        f"iteration {it}: J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations "
+        f"({seconds:.1f} s; {result.message}); wrote {rel}, "
+        f"{rd.relative(rd.iter_dir(it) / PREDICTION_FILE)}, "
+        f"{rd.relative(rd.iter_dir(it) / TRACE_FILE)}"
+    )
+    return OptimizeOutcome(it, path, False, result.J0, result.J, result.n_evals)
+
+
+def _run_optimizer(console, trace, problem, policy0, config, budget, lengthscale_range):
+    """:func:`core.learn.improve_policy` with the trace and, on a terminal, a progress bar."""
+    oc = config.optimizer
+    kwargs = dict(
+        method=oc.method,
+        max_iter=oc.max_iter,
+        max_evals=budget,
+        tol=oc.tol,
+        lengthscale_range=lengthscale_range,
+    )
+    if not console.is_terminal:
+        return improve_policy(problem, policy0, callback=trace.write, **kwargs)
+    best = [np.inf]
+    with Progress(
+        TextColumn("  optimising"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("evaluations  J {task.fields[J]}  best {task.fields[best]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    ) as progress:
+        task = progress.add_task("optimize", total=budget, J="", best="")
+
+        def callback(ev: Evaluation) -> None:
+            trace.write(ev)
+            best[0] = min(best[0], ev.J)
+            progress.update(task, advance=1, J=f"{ev.J:.5g}", best=f"{best[0]:.5g}")
+
+        return improve_policy(problem, policy0, callback=callback, **kwargs)

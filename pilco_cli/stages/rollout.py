@@ -1,0 +1,456 @@
+"""``pilco rollout``: run the iteration's policy on the system for one trial and judge it.
+
+Also the trials of ``pilco collect RUN --policy III`` (:func:`collect_with_policy`).
+
+What a rollout does
+-------------------
+The policy of iteration III (``iter-III/policy.npz``, made by ``pilco optimize``) runs on the
+system for one trial of ``system.steps`` steps, deterministically: the controller is
+``squash(π̃(augment(x)))`` of the measured state (:func:`core.rollout.policy_controller`); the
+only randomness is the system's own (initial state, measurement noise) from
+``RunDir.rng("rollout", III)``. The trial is recorded as ``trials/trial-KKK.mcap`` (source
+``policy``, iteration III) and beside it ``iter-III/rollout.npz``
+(:func:`pilco_cli.artifacts.save_rollout`): the actual immediate cost of every measured state
+(the config's cost on the augmented state, :func:`pilco_cli.build.build_cost`) and the model's
+prediction of the same trial copied from ``iter-III/prediction.npz``.
+
+Judging a trial (:func:`judge_trial`)
+-------------------------------------
+* ``cost_sum`` = Σ_{t=1..T} c(x_t), the actual counterpart of the predicted J;
+* ``success``: every measured state whose time lies in the last ``loop.success.window_s``
+  seconds of the trial has immediate cost below ``loop.success.threshold``;
+* ``interaction_s``: the duration of every trial of the run up to and including this one.
+
+run.json records them in the trial's ``figures`` (``success`` a boolean under that key), and
+the rollout's in the stage figures and the iteration figures (``trial_cost``, ``success``).
+
+Idempotence
+-----------
+A rollout recorded as done whose trial and rollout.npz are intact and whose policy is
+unchanged is not run again (``--force`` runs it again). When it is run again it replaces its
+trial (same index, same generator): with an unchanged policy the new trial is identical.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+from core.cost import QuadraticCost, SaturatingCost
+from core.dataset import augment
+from core.policy import LinearPolicy, RBFPolicy
+from core.rollout import policy_controller, run_trial
+from core.systems.base import System
+from pilco_cli.artifacts import load_policy, load_prediction, load_rollout, save_rollout
+from pilco_cli.build import build_cost
+from pilco_cli.config import Config, SuccessConfig
+from pilco_cli.errors import UserError
+from pilco_cli.rundir import Ledger, RunDir, TrialRecord, now
+from pilco_cli.stages.fit import default_iteration
+from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
+from pilco_cli.systems import build_system, scenario_name
+from pilco_cli.trials import TrialInfo, read_trial, write_trial
+
+__all__ = [
+    "COLLECT_STAGE",
+    "ROLLOUT_FILE",
+    "STAGE",
+    "RolloutOutcome",
+    "TrialOutcome",
+    "collect_with_policy",
+    "interaction_seconds",
+    "judge_trial",
+    "rollout",
+]
+
+#: Stage name in run.json and for :meth:`RunDir.rng`.
+STAGE = "rollout"
+#: Generator stage of ``collect --policy`` trials: ``rng("collect-policy", III, K)``.
+COLLECT_STAGE = "collect-policy"
+ROLLOUT_FILE = "rollout.npz"
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """A trial judged by the cost and the success criterion.
+
+    Attributes
+    ----------
+    t : ndarray of shape (T+1,)
+        Time stamps, s.
+    cost : ndarray of shape (T+1,)
+        Immediate cost c(x_t) of each measured state.
+    cost_sum : float
+        Σ_{t=1..T} c(x_t).
+    success : bool
+    window_max : float
+        The largest immediate cost in the judged window.
+    """
+
+    t: np.ndarray
+    cost: np.ndarray
+    cost_sum: float
+    success: bool
+    window_max: float
+
+
+@dataclass(frozen=True)
+class RolloutOutcome:
+    """What ``pilco rollout`` did.
+
+    Attributes
+    ----------
+    iteration : int
+    trial : TrialRecord
+        The rollout's trial (with its figures).
+    skipped : bool
+        True when the rollout was up to date and nothing was run.
+    """
+
+    iteration: int
+    trial: TrialRecord
+    skipped: bool
+
+
+def judge_trial(
+    cost: SaturatingCost | QuadraticCost,
+    states: np.ndarray,
+    dt: float,
+    angle_indices: tuple[int, ...],
+    success: SuccessConfig,
+) -> TrialOutcome:
+    """The actual immediate costs of a trial and its success (module docstring).
+
+    Parameters
+    ----------
+    cost : SaturatingCost or QuadraticCost
+        The cost on the augmented state (:func:`pilco_cli.build.build_cost`).
+    states : ndarray of shape (T+1, D)
+    dt : float
+        Control period, s.
+    angle_indices : tuple of int
+    success : SuccessConfig
+
+    Returns
+    -------
+    TrialOutcome
+
+    Steps
+    -----
+    1. ``c_t = cost.evaluate(augment(x_t))`` for t = 0..T.
+    2. The window: the states at ``t_k >= t_T - window_s`` (all of them if the trial is
+       shorter than the window); success iff every cost there is below the threshold.
+    """
+    states = np.asarray(states, dtype=np.float64)
+    t = dt * np.arange(states.shape[0])
+    # 1) immediate costs
+    c = np.asarray(cost.evaluate(augment(states, angle_indices)), dtype=np.float64)
+    # 2) the window (a small tolerance so that t_T - window_s on the grid is included)
+    in_window = t >= t[-1] - success.window_s - 1e-9 * max(1.0, t[-1])
+    window_max = float(c[in_window].max())
+    return TrialOutcome(
+        t=t,
+        cost=c,
+        cost_sum=float(c[1:].sum()),
+        success=bool(window_max < success.threshold),
+        window_max=window_max,
+    )
+
+
+def interaction_seconds(ledger: Ledger, dt: float, position: int | None = None) -> float:
+    """Duration of the run's trials up to and including ``ledger.trials[position]``, s.
+
+    ``position=None`` counts every recorded trial. Every trial lasts ``steps · dt``.
+    """
+    trials = ledger.trials if position is None else ledger.trials[: position + 1]
+    return float(sum(t.steps for t in trials) * dt)
+
+
+def _figures(outcome: TrialOutcome, interaction: float) -> dict[str, Any]:
+    return {
+        "cost_sum": outcome.cost_sum,
+        "success": outcome.success,
+        "interaction_s": round(interaction, 9),
+        "window_max_cost": outcome.window_max,
+    }
+
+
+def _trial_info(config: Config, system: System, rd: RunDir, iteration: int) -> TrialInfo:
+    return TrialInfo(
+        scenario=scenario_name(config),
+        dt=system.dt,
+        seed=rd.ledger.seed,
+        source="policy",
+        state_names=tuple(system.state_names),
+        control_names=tuple(system.control_names),
+        u_max=tuple(float(u) for u in np.asarray(system.u_max)),
+        iteration=iteration,
+    )
+
+
+def _load_iteration_policy(
+    rd: RunDir, system: System, iteration: int, remedy: str | None = None
+) -> tuple[RBFPolicy | LinearPolicy, dict[str, Any]]:
+    """The policy of ``iteration``, checked against the system."""
+    path = rd.iter_dir(iteration) / POLICY_FILE
+    policy, doc = load_policy(path, remedy=remedy)
+    names = (tuple(doc.get("state_names", ())), tuple(doc.get("control_names", ())))
+    if names != (tuple(system.state_names), tuple(system.control_names)):
+        raise UserError(
+            f"{path}: a policy for states [{', '.join(names[0])}] and controls "
+            f"[{', '.join(names[1])}], not for the run's system; remake it with "
+            f"`pilco optimize {rd.path} --iteration {iteration} --force`"
+        )
+    return policy, doc
+
+
+def _policy_trial(
+    system: System,
+    policy: RBFPolicy | LinearPolicy,
+    u_max: np.ndarray,
+    T: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One trial of the deterministic policy (the system's noise from ``rng``)."""
+    controller = policy_controller(policy, u_max, tuple(system.angle_indices))
+    return run_trial(system, controller, T, rng)
+
+
+def _missing_policy(rd: RunDir, it: int | None) -> UserError:
+    """The out-of-order message of a rollout without a policy, naming the stage to run."""
+    ledger = rd.ledger
+    current = default_iteration(ledger) if it is None else it
+    flag = "" if it is None else f" --iteration {it}"
+    if done(ledger, "fit", current):
+        todo = f"run `pilco optimize {rd.path}{flag}` first"
+    else:
+        todo = f"run `pilco fit {rd.path}{flag}`, then `pilco optimize {rd.path}{flag}` first"
+    what = f"iteration {it} has no policy" if it is not None else "no policy has been optimised"
+    return UserError(f"{rd.path}: {what} to run on the system: {todo}")
+
+
+def _up_to_date(rd: RunDir, it: int, policy_sha: str) -> str | None:
+    """None if the done rollout's trial and rollout.npz are intact and from this policy."""
+    figs = rd.ledger.iterations[it].stages[STAGE].figures
+    index = figs.get("trial")
+    record = next((t for t in rd.ledger.trials if t.index == index), None)
+    if record is None:
+        return "its trial is not recorded in run.json"
+    try:
+        read_trial(rd.path / record.file)
+        _, doc = load_rollout(rd.iter_dir(it) / ROLLOUT_FILE)
+    except UserError as e:
+        return f"unusable ({e})"
+    if doc.get("policy", {}).get("arrays_sha256") != policy_sha:
+        return "its policy changed"
+    return None
+
+
+def rollout(run_path: Path, *, iteration: int | None = None, force: bool = False) -> RolloutOutcome:
+    """Run the policy of one iteration for one trial; record and judge it.
+
+    Steps
+    -----
+    1. Open the run, its config, its system and the cost.
+    2. Choose the iteration (default: the last one whose optimize is done).
+    3. Load its policy and prediction.
+    4. Skip if done, intact and from the same policy (unless ``force``); else say why.
+    5. Run the trial with ``rng("rollout", III)``; judge it (:func:`judge_trial`).
+    6. Inside the ``rollout`` stage of run.json: write the trial (a new index, or the index
+       of the rollout being redone), then rollout.npz; record the trial and the figures.
+
+    Returns
+    -------
+    RolloutOutcome
+
+    Raises
+    ------
+    UserError
+        No policy for the iteration (naming the stage to run), unusable artifacts.
+    """
+    # 1) run, config, system, cost
+    rd = RunDir.open(run_path)
+    config = rd.load_config()
+    system = build_system(config, source=str(rd.config_path))
+    cost = build_cost(config, system)
+    ledger = rd.ledger
+    # 2) iteration
+    if iteration is None:
+        optimized = [i for i in ledger.iterations if done(ledger, "optimize", i)]
+        if not optimized:
+            raise _missing_policy(rd, None)
+        it = max(optimized)
+    else:
+        it = iteration
+        if not done(ledger, "optimize", it):
+            raise _missing_policy(rd, it)
+    # 3) policy and prediction
+    policy, policy_doc = _load_iteration_policy(rd, system, it)
+    pred, _ = load_prediction(rd.iter_dir(it) / PREDICTION_FILE)
+    T = config.system.steps
+    D = len(system.state_names)
+    if pred["mu"].shape != (T + 1, D):
+        raise UserError(
+            f"{rd.iter_dir(it) / PREDICTION_FILE}: a prediction of {pred['mu'].shape[0] - 1} "
+            f"steps and {pred['mu'].shape[1]} states, but a trial has {T} steps and {D} states; "
+            f"remake it with `pilco optimize {rd.path} --iteration {it} --force`"
+        )
+    policy_sha = policy_doc["arrays_sha256"]
+    # 4) idempotence
+    rec_old = ledger.iterations[it].stages.get(STAGE)
+    if done(ledger, STAGE, it):
+        reason = _up_to_date(rd, it, policy_sha)
+        if reason is None and not force:
+            trial = next(t for t in ledger.trials if t.index == rec_old.figures["trial"])
+            hint = ""
+            if default_iteration(ledger) > it and not done(ledger, "fit", it + 1):
+                hint = f"; the next iteration starts with `pilco fit {rd.path}`"
+            elif default_iteration(ledger) > it and not done(ledger, "optimize", it + 1):
+                hint = f"; the next policy is made by `pilco optimize {rd.path}`"
+            typer.echo(
+                f"iteration {it}: the rollout is up to date ({trial.file}): nothing to do; "
+                f"--force runs it again{hint}"
+            )
+            return RolloutOutcome(it, trial, True)
+        typer.echo(
+            f"iteration {it}: running the rollout again ({'--force' if reason is None else reason})"
+        )
+    # the trial's index: the one of the rollout being redone, else the next one
+    old_index = rec_old.figures.get("trial") if rec_old is not None else None
+    position = next((p for p, t in enumerate(ledger.trials) if t.index == old_index), None)
+    k = ledger.trials[position].index if position is not None else rd.next_trial_index()
+    # 5) run and judge
+    t0 = time.perf_counter()
+    u_max = np.asarray(policy_doc["u_max"], dtype=np.float64)
+    states, controls = _policy_trial(system, policy, u_max, T, rd.rng(STAGE, it))
+    outcome = judge_trial(cost, states, system.dt, tuple(system.angle_indices), config.loop.success)
+    interaction = (
+        interaction_seconds(ledger, config.system.dt, position)
+        if position is not None
+        else interaction_seconds(ledger, config.system.dt) + T * config.system.dt
+    )
+    # 6) write and record
+    trial_path = rd.trial_path(k)
+    record = TrialRecord(
+        index=k,
+        file=rd.relative(trial_path),
+        source="policy",
+        iteration=it,
+        steps=T,
+        recorded=now(),
+        figures=_figures(outcome, interaction),
+    )
+    J = float(pred["J"])
+    with rd.stage(STAGE, it) as rec:
+        write_trial(trial_path, states, controls, _trial_info(config, system, rd, it))
+        save_rollout(
+            rd.iter_dir(it) / ROLLOUT_FILE,
+            {
+                "t": outcome.t,
+                "cost": outcome.cost,
+                "predicted_mu": pred["mu"],
+                "predicted_Sigma": pred["Sigma"],
+                "predicted_cost_mean": pred["cost_mean"],
+                "predicted_cost_var": pred["cost_var"],
+            },
+            {
+                "iteration": it,
+                "trial": {"index": k, "file": record.file},
+                "policy": {
+                    "file": rd.relative(rd.iter_dir(it) / POLICY_FILE),
+                    "arrays_sha256": policy_sha,
+                },
+                "rng": {"stage": STAGE, "iteration": it, "seed": ledger.seed},
+                "state_names": list(system.state_names),
+                "cost_sum": outcome.cost_sum,
+                "predicted_J": J,
+                "success": outcome.success,
+                "success_criterion": config.loop.success.model_dump(),
+                "window_max_cost": outcome.window_max,
+                "interaction_s": interaction,
+            },
+        )
+        seconds = time.perf_counter() - t0
+        rec.figures = {
+            "trial": k,
+            "cost_sum": outcome.cost_sum,
+            "predicted_J": J,
+            "success": outcome.success,
+            "interaction_s": record.figures["interaction_s"],
+            "seconds": round(seconds, 3),
+        }
+        ledger.iterations[it].figures.update(
+            {"trial_cost": outcome.cost_sum, "success": outcome.success}
+        )
+        # last: the trial record goes into run.json with the stage's "done"
+        if position is not None:
+            ledger.trials[position] = record
+        else:
+            ledger.trials.append(record)
+    crit = config.loop.success
+    typer.echo(
+        f"iteration {it}: trial {k} ({record.file}, policy of iteration {it}): cost sum "
+        f"{outcome.cost_sum:.4g} (predicted J {J:.4g}); "
+        f"{'success' if outcome.success else 'no success'} (largest cost in the last "
+        f"{crit.window_s:g} s {outcome.window_max:.3g}, threshold {crit.threshold:g}); "
+        f"interaction {interaction:.4g} s; wrote {rd.relative(rd.iter_dir(it) / ROLLOUT_FILE)}"
+    )
+    return RolloutOutcome(it, record, False)
+
+
+def collect_with_policy(rd: RunDir, config: Config, iteration: int, K: int) -> list[TrialRecord]:
+    """``pilco collect RUN --policy III --trials K``: K more trials of a learned policy.
+
+    Steps
+    -----
+    1. Load the policy of iteration III (``iter-III/policy.npz``), the system and the cost.
+    2. Per trial (index k): run it with ``rng("collect-policy", III, k)``, judge it, write
+       ``trials/trial-KKK.mcap`` (source ``policy``, iteration III), then record it.
+
+    Returns
+    -------
+    list of TrialRecord
+    """
+    # 1) policy, system, cost
+    system = build_system(config, source=str(rd.config_path))
+    policy, doc = _load_iteration_policy(rd, system, iteration)
+    cost = build_cost(config, system)
+    T = config.system.steps
+    u_max = np.asarray(doc["u_max"], dtype=np.float64)
+    info = _trial_info(config, system, rd, iteration)
+    # 2) trials
+    out = []
+    with rd.stage("collect"):
+        for _ in range(K):
+            k = rd.next_trial_index()
+            states, controls = _policy_trial(
+                system, policy, u_max, T, rd.rng(COLLECT_STAGE, iteration, k)
+            )
+            outcome = judge_trial(
+                cost, states, system.dt, tuple(system.angle_indices), config.loop.success
+            )
+            interaction = interaction_seconds(rd.ledger, config.system.dt) + T * config.system.dt
+            path = rd.trial_path(k)
+            write_trial(path, states, controls, info)
+            record = TrialRecord(
+                index=k,
+                file=rd.relative(path),
+                source="policy",
+                iteration=iteration,
+                steps=T,
+                recorded=now(),
+                figures=_figures(outcome, interaction),
+            )
+            rd.add_trial(record)
+            out.append(record)
+            typer.echo(
+                f"trial {k}: {record.file} ({T} steps of {system.dt:g} s, policy of iteration "
+                f"{iteration}): cost sum {outcome.cost_sum:.4g}, "
+                f"{'success' if outcome.success else 'no success'}"
+            )
+    return out

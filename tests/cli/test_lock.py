@@ -1,0 +1,149 @@
+"""The run lock: one process per run directory, stale locks taken over, partial files removed."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from pilco_cli.errors import UserError
+from pilco_cli.lock import LOCK_FILE, RunLock, pid_alive
+from tests.cli.conftest import CARTPOLE, user_error
+
+FAST = ("system.horizon=1.0", "model.restarts=0", "model.max_iter=20", "policy.n_basis=5")
+
+#: A process that takes the lock of sys.argv[1], says so and waits to be killed.
+HOLDER = """
+import sys, time
+from pilco_cli.lock import RunLock
+RunLock(sys.argv[1]).acquire()
+print("locked", flush=True)
+time.sleep(60)
+"""
+
+
+def env():
+    return {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+
+
+def make_run(cli, tmp_path):
+    run = tmp_path / "R"
+    args = ["init", CARTPOLE, "--run", run]
+    for item in FAST:
+        args += ["--set", item]
+    assert cli(*args).exit_code == 0
+    return run
+
+
+def dead_pid():
+    """The pid of a process that has finished (and been reaped)."""
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    assert not pid_alive(p.pid)
+    return p.pid
+
+
+def test_acquire_release_and_a_second_holder(tmp_path):
+    lock = RunLock(tmp_path).acquire()
+    assert lock.held and (tmp_path / LOCK_FILE).read_text() == f"{os.getpid()}\n"
+    with pytest.raises(UserError, match=f"in use by process {os.getpid()}"):
+        RunLock(tmp_path).acquire()  # another open file description: refused, even here
+    lock.release()
+    assert not lock.held and (tmp_path / LOCK_FILE).read_text() == ""
+    with RunLock(tmp_path) as again:
+        assert again.held and again.stale_pid is None
+    assert not again.held
+
+
+def test_stale_lock_is_taken_over(tmp_path):
+    pid = dead_pid()
+    (tmp_path / LOCK_FILE).write_text(f"{pid}\n")
+    with RunLock(tmp_path) as lock:
+        assert lock.stale_pid == pid
+        assert (tmp_path / LOCK_FILE).read_text() == f"{os.getpid()}\n"
+
+
+def test_partial_files_are_removed_when_locking(tmp_path):
+    (tmp_path / "trials").mkdir()
+    (tmp_path / "iter-001").mkdir()
+    partial = [
+        tmp_path / ".run.json.123.abcd.tmp",
+        tmp_path / "trials" / ".trial-001.mcap.123.abcd.tmp",
+        tmp_path / "iter-001" / ".policy.npz.123.abcd.tmp",
+        tmp_path / "iter-001" / "optimize.jsonl.partial",
+    ]
+    kept = [tmp_path / "notes.txt", tmp_path / "iter-001" / "policy.npz"]
+    for p in partial + kept:
+        p.write_text("x")
+    with RunLock(tmp_path) as lock:
+        assert sorted(lock.removed) == sorted(p.relative_to(tmp_path).as_posix() for p in partial)
+    assert not any(p.exists() for p in partial) and all(p.exists() for p in kept)
+
+
+def holder(run):
+    """A subprocess holding the lock of ``run``."""
+    p = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(run)], stdout=subprocess.PIPE, text=True, env=env()
+    )
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_every_mutating_command_refuses_a_locked_run(cli, tmp_path):
+    run = make_run(cli, tmp_path)
+    p = holder(run)
+    try:
+        for args in (
+            ("init", CARTPOLE, "--run", run, "--force"),
+            ("collect", run, "--random"),
+            ("fit", run),
+            ("optimize", run),
+            ("rollout", run),
+            ("run", run),
+        ):
+            user_error(cli(*args), f"{run} is in use by process {p.pid}", "lock file")
+        assert cli("status", run).exit_code == 0  # reading needs no lock
+        assert not (run / "trials").exists()
+    finally:
+        p.kill()
+        p.wait()
+    # the killed holder left its pid: the next command takes the stale lock over
+    assert (run / LOCK_FILE).read_text().strip() == str(p.pid)
+    r = cli("collect", run, "--random")
+    assert r.exit_code == 0, r.output
+    assert f"took over the stale lock of process {p.pid} (no longer running)" in r.stderr
+    assert (run / "trials" / "trial-000.mcap").is_file()
+    assert (run / LOCK_FILE).read_text() == ""
+
+
+def test_the_lock_is_released_on_errors(cli, tmp_path):
+    run = make_run(cli, tmp_path)
+    user_error(cli("fit", run), "has no trials")
+    with RunLock(run) as lock:  # free again
+        assert lock.stale_pid is None
+
+
+def test_lock_holder_message_from_a_live_process(cli, tmp_path):
+    """The pid named is the live holder's, read from the lock file."""
+    run = make_run(cli, tmp_path)
+    p = holder(run)
+    try:
+        t0 = time.perf_counter()
+        err = user_error(cli("fit", run))
+        assert time.perf_counter() - t0 < 5  # no waiting for the lock
+        assert str(p.pid) in err and pid_alive(p.pid)
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_no_lock_file_outside_run_directories(cli, tmp_path):
+    """A command on a plain directory leaves it as it was, so `init` still accepts it."""
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    user_error(cli("collect", plain, "--random"), "is not a run directory")
+    assert list(plain.iterdir()) == []
+    assert cli("init", CARTPOLE, "--run", plain).exit_code == 0

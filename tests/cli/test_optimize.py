@@ -1,0 +1,283 @@
+"""`pilco optimize` through the CLI, on a short cart-pole run (1.0 s trials, 10 basis functions)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import pilco_cli.stages.optimize as optimize_stage
+from core.policy import LinearPolicy, RBFPolicy
+from pilco_cli.artifacts import load_model, load_policy, load_prediction
+from pilco_cli.build import initial_policy, policy_problem
+from pilco_cli.rundir import RunDir
+from pilco_cli.systems import build_system
+from tests.cli.conftest import CARTPOLE, user_error
+
+FAST = (
+    "system.horizon=1.0",
+    "model.restarts=0",
+    "model.max_iter=20",
+    "policy.n_basis=10",
+)
+
+
+def make_run(cli, tmp_path, *sets, name="R", fit=True, max_iter=5):
+    """A cart-pole run with one 10-step random trial and (``fit``) its model; ``max_iter``
+    line searches per policy optimisation."""
+    run = tmp_path / name
+    args = ["init", CARTPOLE, "--run", run]
+    for item in (*FAST, f"optimizer.max_iter={max_iter}", *sets):
+        args += ["--set", item]
+    ok(cli(*args))
+    ok(cli("collect", run, "--random"))
+    if fit:
+        ok(cli("fit", run))
+    return run
+
+
+def ok(result):
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result.stdout
+
+
+def arrays(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def doc(run, name, it=1):
+    return json.loads((run / f"iter-{it:03d}" / name).read_text())
+
+
+def trace(run, it=1):
+    lines = (run / f"iter-{it:03d}" / "optimize.jsonl").read_text().splitlines()
+    return [json.loads(line) for line in lines]
+
+
+def problem_and_start(run):
+    """The policy problem and the initial policy, rebuilt here from the run's files."""
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    gp = load_model(run / "iter-001" / "model.npz")
+    return policy_problem(config, system, gp), initial_policy(
+        config, system, rd.rng("policy-init", 1)
+    )
+
+
+def test_optimize_lowers_J_and_writes_artifacts_that_load_back(cli, tmp_path):
+    run = make_run(cli, tmp_path, max_iter=20)
+    out = ok(cli("optimize", run))
+    assert "iteration 1: optimising a rbf policy of 65 parameters over H = 10 steps" in out
+    assert "from the initial rbf policy" in out and "wrote iter-001/policy.npz" in out
+    pdoc = doc(run, "policy.json")
+    # J0 is J of the initial policy; the optimised J is lower
+    problem, start = problem_and_start(run)
+    J0 = problem.predict(start).J
+    assert pdoc["J0"] == pytest.approx(J0, rel=1e-12)
+    assert pdoc["J"] < pdoc["J0"] - 0.05, (pdoc["J0"], pdoc["J"])
+    assert pdoc["optimizer"]["max_iter"] == 20 and pdoc["optimizer"]["max_evals"] == 600
+    # the policy loads back and gives the recorded J under the model
+    policy, loaded = load_policy(run / "iter-001" / "policy.npz")
+    assert isinstance(policy, RBFPolicy) and policy.n_basis == 10 and policy.D == 5
+    pred = problem.predict(policy)
+    assert pred.J == pytest.approx(pdoc["J"], rel=1e-10)
+    assert loaded["policy_kind"] == "rbf" and loaded["kind"] == "pilco.policy"
+    assert (pdoc["D"], pdoc["F"], pdoc["n_basis"], pdoc["n_params"]) == (5, 1, 10, 65)
+    assert pdoc["u_max"] == [10.0] and pdoc["angle_indices"] == [3]
+    assert pdoc["state_names"] == ["x", "x_dot", "theta_dot", "theta"]
+    assert pdoc["input_names"] == ["x", "x_dot", "theta_dot", "sin(theta)", "cos(theta)"]
+    assert pdoc["arrays"]["centres"] == [10, 5] and pdoc["format_version"] == 1
+    assert pdoc["inputs"]["model"]["arrays_sha256"] == doc(run, "model.json")["arrays_sha256"]
+    assert pdoc["inputs"]["start"]["kind"] == "initial" and pdoc["message"]
+    # the length scales stayed in policy.lengthscale_range
+    assert np.all(np.exp(policy.log_ell) >= 0.05 - 1e-12)
+    assert np.all(np.exp(policy.log_ell) <= 10.0 + 1e-12)
+    # the prediction is the optimised policy's
+    p, pred_doc = load_prediction(run / "iter-001" / "prediction.npz")
+    assert p["mu"].shape == (11, 4) and p["Sigma"].shape == (11, 4, 4)
+    for name in ("mu", "Sigma", "cost_mean", "cost_var"):
+        assert np.allclose(p[name], getattr(pred, name), rtol=1e-12, atol=1e-14), name
+    assert float(p["J"]) == pytest.approx(pred.J, rel=1e-12) and pred_doc["H"] == 10
+    assert np.allclose(p["Sigma"], np.swapaxes(p["Sigma"], 1, 2))
+    # the trace: one line per evaluation, the first at the start, the best is the result
+    tr = trace(run)
+    assert len(tr) == pdoc["n_evals"] and [t["eval"] for t in tr] == list(range(len(tr)))
+    assert tr[0]["J"] == pytest.approx(J0, rel=1e-12)
+    assert min(t["J"] for t in tr) == pdoc["J"]
+    assert all(t["grad_norm"] >= 0 and t["seconds"] > 0 for t in tr)
+    assert not (run / "iter-001" / "optimize.jsonl.partial").exists()
+    # the ledger
+    ledger = RunDir.open(run).ledger
+    rec = ledger.iterations[1].stages["optimize"]
+    assert rec.state == "done" and rec.started and rec.finished
+    figs = rec.figures
+    assert (figs["J0"], figs["J"], figs["n_evals"]) == (pdoc["J0"], pdoc["J"], pdoc["n_evals"])
+    assert figs["seconds"] > 0 and figs["warm_start"] is False
+    assert ledger.iterations[1].figures["J"] == pdoc["J"]
+
+
+def test_idempotent_force_and_reproducible(cli, tmp_path):
+    run = make_run(cli, tmp_path)
+    ok(cli("optimize", run))
+    d = run / "iter-001"
+    before = {n: (d / n).read_bytes() for n in ("policy.npz", "policy.json", "prediction.npz")}
+    rec = RunDir.open(run).ledger.iterations[1].stages["optimize"]
+    out = ok(cli("optimize", run))
+    assert "iter-001/policy.npz is up to date (J = " in out and "--force optimises again" in out
+    assert all((d / n).read_bytes() == b for n, b in before.items())
+    assert RunDir.open(run).ledger.iterations[1].stages["optimize"] == rec
+    out = ok(cli("optimize", run, "--force"))
+    assert "optimising iter-001/policy.npz again (--force)" in out
+    for name in ("policy.npz", "prediction.npz"):
+        new, old = arrays(d / name), arrays_from(before[name])
+        assert all(np.array_equal(new[k], old[k]) for k in old), name
+    # another run with the same seed: the same policy
+    other = make_run(cli, tmp_path, name="S")
+    ok(cli("optimize", other))
+    assert np.array_equal(
+        arrays(other / "iter-001" / "policy.npz")["centres"], arrays(d / "policy.npz")["centres"]
+    )
+
+
+def arrays_from(data):
+    import io
+
+    with np.load(io.BytesIO(data)) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_redone_when_the_model_changes_or_the_policy_is_damaged(cli, tmp_path):
+    run = make_run(cli, tmp_path)
+    ok(cli("optimize", run))
+    old = doc(run, "policy.json")
+    ok(cli("collect", run, "--random", "--trials", 1))
+    ok(cli("fit", run))  # the trials changed: refitted
+    out = ok(cli("optimize", run))
+    assert "optimising iter-001/policy.npz again (its model changed)" in out
+    assert doc(run, "policy.json")["inputs"]["model"] != old["inputs"]["model"]
+    p = run / "iter-001" / "policy.npz"
+    p.write_bytes(p.read_bytes()[:50])
+    out = ok(cli("optimize", run))
+    assert "again (unusable (" in out and "truncated or corrupt" in out
+    assert load_policy(p)[0].n_basis == 10
+
+
+def test_warm_start_from_the_previous_policy(cli, tmp_path):
+    run = make_run(cli, tmp_path)
+    ok(cli("optimize", run))
+    ok(cli("rollout", run))
+    ok(cli("fit", run))
+    out = ok(cli("optimize", run))
+    assert (
+        "iteration 2: optimising" in out
+        and "from the policy of iteration 1 (iter-001/policy.npz, warm start)" in out
+    )
+    d2 = doc(run, "policy.json", 2)
+    assert d2["inputs"]["start"] == {
+        "kind": "warm",
+        "iteration": 1,
+        "file": "iter-001/policy.npz",
+        "arrays_sha256": doc(run, "policy.json")["arrays_sha256"],
+    }
+    # its J0 is J of the iteration-1 policy under the iteration-2 model
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    problem = policy_problem(
+        config, build_system(config), load_model(run / "iter-002" / "model.npz")
+    )
+    prev, _ = load_policy(run / "iter-001" / "policy.npz")
+    assert d2["J0"] == pytest.approx(problem.predict(prev).J, rel=1e-12)
+    assert rd.ledger.iterations[2].stages["optimize"].figures["warm_start"] is True
+    # a damaged previous policy stops the warm start, saying how to repair it
+    (run / "iter-001" / "policy.json").unlink()
+    user_error(
+        cli("optimize", run, "--force"),
+        "iter-001/policy.json: missing",
+        "the warm start of iteration 2 needs it",
+        f"pilco optimize {run} --iteration 1 --force",
+    )
+
+
+def test_out_of_order(cli, tmp_path):
+    run = make_run(cli, tmp_path, fit=False)
+    user_error(cli("optimize", run), "iteration 1 has no model", f"run `pilco fit {run}` first")
+    user_error(cli("rollout", run), f"run `pilco fit {run}`, then `pilco optimize {run}` first")
+    ok(cli("fit", run))
+    user_error(cli("rollout", run), "no policy has been optimised", f"`pilco optimize {run}`")
+    user_error(
+        cli("rollout", run, "--iteration", 1),
+        "iteration 1 has no policy",
+        f"run `pilco optimize {run} --iteration 1` first",
+    )
+    user_error(cli("optimize", run, "--iteration", 2), "cannot optimize iteration 2 yet")
+    assert not (run / "iter-001" / "policy.npz").exists()
+
+
+def test_ctrl_c_leaves_the_stage_pending_and_nothing_written(cli, tmp_path, monkeypatch):
+    run = make_run(cli, tmp_path)
+    real = optimize_stage.improve_policy
+    seen = []
+
+    def interrupted(*args, callback, **kwargs):
+        def cb(ev):
+            callback(ev)
+            seen.append(ev.index)
+            if ev.index == 3:
+                # the trace streams to the partial file while optimising
+                partial = run / "iter-001" / "optimize.jsonl.partial"
+                assert len(partial.read_text().splitlines()) == 4
+                raise KeyboardInterrupt
+
+        return real(*args, callback=cb, **kwargs)
+
+    monkeypatch.setattr(optimize_stage, "improve_policy", interrupted)
+    r = cli("optimize", run)
+    assert r.exit_code == 130, (r.output, r.exception)
+    assert "interrupted: the optimize stage of iteration 1 is left incomplete" in r.stderr
+    assert "Traceback" not in r.output and seen == [0, 1, 2, 3]
+    assert sorted(p.name for p in (run / "iter-001").iterdir()) == ["model.json", "model.npz"]
+    assert RunDir.open(run).ledger.iterations[1].stages["optimize"].state == "pending"
+    # the next call redoes it from its start: the same result as an uninterrupted run
+    monkeypatch.undo()
+    out = ok(cli("optimize", run))
+    assert "from the initial rbf policy" in out
+    other = make_run(cli, tmp_path, name="S")
+    ok(cli("optimize", other))
+    a, b = arrays(run / "iter-001" / "policy.npz"), arrays(other / "iter-001" / "policy.npz")
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    ta, tb = trace(run), trace(other)
+    assert len(ta) == len(tb)
+    assert all({**a, "seconds": 0} == {**b, "seconds": 0} for a, b in zip(ta, tb, strict=True))
+
+
+def test_ctrl_c_anywhere_else_exits_130(cli, tmp_path, monkeypatch):
+    run = make_run(cli, tmp_path)
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(optimize_stage, "policy_problem", interrupt)
+    r = cli("optimize", run)
+    assert r.exit_code == 130 and "interrupted (Ctrl-C)" in r.stderr
+    assert not (run / "iter-001" / "policy.npz").exists()
+
+
+def test_linear_policy(cli, tmp_path):
+    run = make_run(cli, tmp_path, "policy.kind=linear")
+    ok(cli("optimize", run))
+    policy, pdoc = load_policy(run / "iter-001" / "policy.npz")
+    assert isinstance(policy, LinearPolicy) and policy.A.shape == (1, 5)
+    assert pdoc["policy_kind"] == "linear" and "n_basis" not in pdoc
+    assert pdoc["J"] < pdoc["J0"]
+
+
+def test_bounds_need_lbfgsb(cli, tmp_path):
+    run = make_run(cli, tmp_path, "optimizer.method=CG")
+    user_error(cli("optimize", run), "policy.lengthscale_range = [0.05, 10.0] needs optimizer")
+    # a linear policy has no length scales: CG is fine
+    run = make_run(cli, tmp_path, "optimizer.method=CG", "policy.kind=linear", name="S")
+    ok(cli("optimize", run))
+    assert doc(run, "policy.json")["optimizer"]["lengthscale_range"] is None
