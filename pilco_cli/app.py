@@ -6,7 +6,7 @@ traceback. Ctrl-C ends a command with exit code 130 and one message (the interru
 left incomplete, to be redone). Any other exception is a bug and keeps its traceback.
 
 Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
-works: ``init --force``, ``collect``, ``fit``, ``optimize``, ``rollout`` and ``run``.
+works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout`` and ``run``.
 """
 
 from __future__ import annotations
@@ -136,6 +136,49 @@ def collect(
 
     with run_lock(run):
         collect_trials(run, random=random, policy=policy, trials=trials)
+
+
+@app.command("import")
+def import_(
+    run: RunArg,
+    files: Annotated[
+        list[Path],
+        typer.Argument(
+            metavar="FILE...",
+            help="Trials recorded elsewhere: CSV (header t, the states, the controls) or pilco "
+            "MCAP (.mcap).",
+        ),
+    ],
+    dt_tol: Annotated[
+        float,
+        typer.Option(
+            "--dt-tol",
+            metavar="REL",
+            min=0.0,
+            help="Relative tolerance of every time step against system.dt.",
+        ),
+    ] = 1e-3,
+    iteration: Annotated[
+        int | None,
+        typer.Option(
+            "--iteration",
+            metavar="III",
+            min=1,
+            help="The files are trials of the policy of iteration III, run on the machine.",
+        ),
+    ] = None,
+) -> None:
+    """Add trials recorded elsewhere (a real machine) to the run, as source = imported.
+
+    Every file is checked first (names, time step = system.dt, finite values, control
+    bounds); if any is rejected nothing is imported. CSV: one row per step, the last row's
+    control cells empty.
+    """
+    from pilco_cli.lock import run_lock
+    from pilco_cli.stages.importer import import_trials
+
+    with run_lock(run):
+        import_trials(run, files, dt_rtol=dt_tol, iteration=iteration)
 
 
 @app.command()

@@ -42,6 +42,7 @@ from pilco_cli.errors import UserError
 __all__ = [
     "Config",
     "CostConfig",
+    "GymStateSlot",
     "LoopConfig",
     "ModelConfig",
     "OptimizerConfig",
@@ -83,13 +84,57 @@ def _nonneg_number_or_list(value: Any) -> float | list[float]:
     return [float(v) for v in items] if isinstance(value, list) else float(value)
 
 
+class GymStateSlot(_Section):
+    """One entry of system.observation_map: where a state comes from in the observation o."""
+
+    name: str = Field(description="the state's name")
+    obs: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="index i of a plain observation entry: scale * o[i] + offset"
+    )
+    cos: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="index of the angle's cosine in o (with sin)"
+    )
+    sin: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="index of the angle's sine in o (with cos)"
+    )
+    angle: bool = Field(False, description="the state is an angle (implied by cos and sin)")
+    scale: float = Field(1.0, description="factor to the state's unit (non-zero)")
+    offset: float = Field(0.0, description="added after scaling, state units")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> GymStateSlot:
+        if (self.cos is None) != (self.sin is None):
+            raise ValueError(f"state {self.name!r}: give both cos and sin, or neither")
+        if (self.cos is None) == (self.obs is None):
+            raise ValueError(
+                f"state {self.name!r}: give either obs (a plain entry) or cos and sin (an angle)"
+            )
+        if self.scale == 0:
+            raise ValueError(f"state {self.name!r}: scale must not be 0")
+        return self
+
+
+#: Keys of [system] that apply to one kind only.
+_KIND_KEYS = {
+    "name": "mujoco",
+    "entry": "python",
+    "id": "gymnasium",
+    "observation": "gymnasium",
+    "observation_map": "gymnasium",
+    "control_names": "gymnasium",
+    "init": "gymnasium",
+}
+
+
 class SystemConfig(_Section):
     """[system]: where the trials come from and how they are sampled."""
 
-    kind: Literal["mujoco", "python"] = Field(
+    kind: Literal["mujoco", "python", "gymnasium"] = Field(
         "mujoco",
-        description="where trials come from: 'mujoco' (a packaged MuJoCo scenario, see name) "
-        "or 'python' (your own class implementing core.systems.base.System, see entry)",
+        description="where trials come from: 'mujoco' (a packaged MuJoCo scenario, see name), "
+        "'python' (your own class implementing core.systems.base.System, see entry) or "
+        "'gymnasium' (a Gymnasium environment with continuous actions, see id; needs "
+        "pip install -e '.[gym]')",
     )
     name: Literal["cartpole", "pendulum"] | None = Field(
         None, description="packaged MuJoCo scenario (kind = 'mujoco')"
@@ -98,6 +143,37 @@ class SystemConfig(_Section):
         None,
         description="'package.module:Class' of your own system (kind = 'python'); it is called "
         "with the keywords dt, init_mean, init_std, noise_std",
+    )
+    id: str | None = Field(
+        None,
+        description="Gymnasium environment id, e.g. 'Pendulum-v1' (kind = 'gymnasium'); its "
+        "action space must be a symmetric Box, and dt must equal the environment's own",
+    )
+    observation: str | None = Field(
+        None,
+        description="named map from the environment's observation to the state (kind = "
+        "'gymnasium'): 'pendulum_cos_sin_dot' (Pendulum-v1: (cos, sin, rate) -> "
+        "[theta_dot, theta], theta = 0 hanging down); or give observation_map",
+    )
+    observation_map: list[GymStateSlot] | None = Field(
+        None,
+        description="your own map from the observation o to the state (kind = 'gymnasium'), "
+        "one table per state in order: {name, obs = i} for scale * o[i] + offset, or {name, "
+        "cos = i, sin = j} for the angle scale * atan2(o[j], o[i]) + offset (made continuous "
+        "along a trial); optional scale (default 1), offset (default 0), angle = true for an "
+        "angle read through obs",
+    )
+    control_names: list[str] | None = Field(
+        None,
+        description="names of the controls of a Gymnasium environment (kind = 'gymnasium') "
+        "(not set: the named observation map's, else u / u0, u1, ...)",
+    )
+    init: Literal["env", "config"] | None = Field(
+        None,
+        description="how a Gymnasium trial starts (kind = 'gymnasium'): 'config' draws x0 ~ "
+        "N(init_mean, init_std^2) and writes it into the environment (named observation maps "
+        "only); 'env' keeps the environment's own reset, which init_mean and init_std should "
+        "then describe (not set: 'env')",
     )
     dt: PosFloat = Field(description="control period, s (the control is held for dt)")
     horizon: PosFloat = Field(
@@ -131,12 +207,26 @@ class SystemConfig(_Section):
     def _cross_fields(self) -> SystemConfig:
         if self.kind == "mujoco" and self.name is None:
             raise ValueError("kind = 'mujoco' needs system.name ('cartpole' or 'pendulum')")
-        if self.kind == "mujoco" and self.entry is not None:
-            raise ValueError("system.entry only applies to kind = 'python'")
         if self.kind == "python" and self.entry is None:
             raise ValueError("kind = 'python' needs system.entry = 'package.module:Class'")
-        if self.kind == "python" and self.name is not None:
-            raise ValueError("system.name only applies to kind = 'mujoco'")
+        if self.kind == "gymnasium":
+            if self.id is None:
+                raise ValueError("kind = 'gymnasium' needs system.id, e.g. 'Pendulum-v1'")
+            if (self.observation is None) == (self.observation_map is None):
+                raise ValueError(
+                    "kind = 'gymnasium' needs one of system.observation (a named map, e.g. "
+                    "'pendulum_cos_sin_dot') or system.observation_map (your own)"
+                )
+            if self.observation_map is not None and len(self.observation_map) != len(
+                self.init_mean
+            ):
+                raise ValueError(
+                    f"system.observation_map has {len(self.observation_map)} states but "
+                    f"system.init_mean has {len(self.init_mean)} entries"
+                )
+        for key, kind in _KIND_KEYS.items():
+            if self.kind != kind and getattr(self, key) is not None:
+                raise ValueError(f"system.{key} only applies to kind = '{kind}'")
         D = len(self.init_mean)
         if D == 0:
             raise ValueError("system.init_mean must have one entry per state dimension")
@@ -529,6 +619,10 @@ def _toml_value(value: Any) -> str:
         return json.dumps(value)
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, BaseModel):  # an inline table of the keys that differ from the default
+        fields = type(value).model_fields
+        items = [(k, v) for k, v in value.model_dump().items() if v != fields[k].default]
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in items) + "}"
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
 
 

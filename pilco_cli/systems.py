@@ -5,7 +5,11 @@
   drives a real machine). It must be importable (installed, or on ``PYTHONPATH``) and is
   called as ``Class(dt=..., init_mean=..., init_std=..., noise_std=...)`` with the config's
   values (arrays of shape (D,), ``noise_std`` a float or an array); the object must implement
-  the protocol of :mod:`core.systems.base`.
+  the protocol of :mod:`core.systems.base`. ``examples/heavy_pendulum.py`` is one.
+* ``kind = "gymnasium"``: ``id = "Pendulum-v1"``, a Gymnasium environment with a Box action
+  space, wrapped by :class:`core.systems.gym_system.GymSystem` with the named
+  ``observation`` map or the config's ``observation_map``; needs the optional extra
+  (``pip install -e '.[gym]'``).
 
 Either way the built system is checked against the whole config
 (:func:`check_config_against_system`), so vector lengths, state names and ``dt`` mismatches
@@ -31,8 +35,12 @@ _DT_RTOL = 1e-9
 
 
 def scenario_name(config: Config) -> str:
-    """The scenario's name for trial metadata: the MuJoCo name or the python entry."""
-    return config.system.name if config.system.kind == "mujoco" else config.system.entry
+    """The scenario's name for trial metadata: the MuJoCo name, the python entry or
+    ``gymnasium:ID``."""
+    sc = config.system
+    if sc.kind == "gymnasium":
+        return f"gymnasium:{sc.id}"
+    return sc.name if sc.kind == "mujoco" else sc.entry
 
 
 def policy_input_dim(system: System) -> int:
@@ -98,6 +106,49 @@ def _check_protocol(system: object, what: str) -> None:
         raise UserError(f"{what} breaks the system protocol: {'; '.join(problems)}")
 
 
+def _gym_system(config: Config, kwargs: dict, source: str) -> System:
+    """The configured Gymnasium environment as a :class:`~core.systems.gym_system.GymSystem`.
+
+    Raises
+    ------
+    UserError
+        If gymnasium is not installed, cannot make the environment, or the environment does
+        not fit the [system] settings (action space, observation size, dt).
+
+    Steps
+    -----
+    1. Make the environment (:func:`core.systems.gym_system.make_env`).
+    2. Wrap it with the named or configured observation map.
+    """
+    from core.systems.gym_system import GymSystem, ObservationMap, ObsSlot, make_env
+
+    sc = config.system
+    # 1) the environment
+    try:
+        env = make_env(sc.id)
+    except (ImportError, ValueError) as e:
+        raise UserError(f"{source}: system.id = {sc.id!r}: {e}") from None
+    # 2) wrap it
+    try:
+        observation = sc.observation
+        if sc.observation_map is not None:
+            observation = ObservationMap(
+                tuple(ObsSlot(**slot.model_dump()) for slot in sc.observation_map)
+            )
+        return GymSystem(
+            env,
+            observation,
+            init=sc.init or "env",
+            control_names=sc.control_names,
+            **kwargs,
+        )
+    except ValueError as e:
+        env.close()
+        raise UserError(
+            f"{source}: Gymnasium environment {sc.id!r} does not fit the [system] settings: {e}"
+        ) from None
+
+
 def check_config_against_system(config: Config, system: System, source: str) -> None:
     """Check the config's vectors and names against the built system.
 
@@ -143,7 +194,8 @@ def build_system(config: Config, source: str = "config") -> System:
     Steps
     -----
     1. Build it: ``core.systems.make_system`` for ``kind = "mujoco"``, the entry's class for
-       ``kind = "python"``, with dt, init_mean, init_std and noise_std from the config.
+       ``kind = "python"``, :func:`_gym_system` for ``kind = "gymnasium"``, with dt,
+       init_mean, init_std and noise_std from the config.
     2. Check it implements the protocol (:func:`_check_protocol`).
     3. Check the config against it (:func:`check_config_against_system`).
 
@@ -178,6 +230,9 @@ def build_system(config: Config, source: str = "config") -> System:
             system = make_system(sc.name, **kwargs)
         except ValueError as e:  # the scenario rejects a setting (documented in make_system)
             raise UserError(f"{source}: {what} rejects the [system] settings: {e}") from None
+    elif sc.kind == "gymnasium":
+        what = f"Gymnasium environment {sc.id!r}"
+        system = _gym_system(config, kwargs, source)
     else:
         what = f"system.entry = {sc.entry!r}"
         cls = _load_entry(sc.entry, source)

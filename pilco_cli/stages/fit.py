@@ -85,14 +85,18 @@ def _done(ledger: Ledger, stage: str, iteration: int) -> bool:
     return it is not None and stage in it.stages and it.stages[stage].state == "done"
 
 
+#: Trials that ran an iteration's policy: rolled out here, or imported with ``--iteration``.
+_POLICY_SOURCES = ("policy", "imported")
+
+
 def last_rollout(ledger: Ledger) -> int:
     """The last iteration whose rollout is complete (0 if none).
 
     A rollout counts as complete when run.json records its ``rollout`` stage as done or a
-    policy trial of that iteration is recorded.
+    policy trial of that iteration is recorded (rolled out, or imported with ``--iteration``).
     """
     done = [i for i in ledger.iterations if _done(ledger, "rollout", i)]
-    done += [t.iteration for t in ledger.trials if t.source == "policy" and t.iteration]
+    done += [t.iteration for t in ledger.trials if t.source in _POLICY_SOURCES and t.iteration]
     return max(done, default=0)
 
 
@@ -109,7 +113,7 @@ def training_trials(ledger: Ledger, iteration: int) -> list[TrialRecord]:
     return [
         t
         for t in ledger.trials
-        if not (t.source == "policy" and t.iteration is not None and t.iteration >= iteration)
+        if not (t.source in _POLICY_SOURCES and (t.iteration or 0) >= iteration)
     ]
 
 

@@ -1,0 +1,156 @@
+"""Data-efficiency benchmark: `pilco run` over many seeds, and how much interaction it took.
+
+For each seed it runs the whole learning loop (`pilco run configs/NAME.toml --seed S`) in its
+own process and run directory, then reads the ledger and reports: the first successful
+trial, the interaction time until then (counting the random trials), whether the last trial
+still succeeded, whether the final policy also balances for a longer trial (--long-s, 5 s by
+default, judged by the same success criterion), and the wall time. A summary gives the
+success rate, the median and worst interaction time to the first success and the median wall
+time. Ablations of the seed: `--set model.propagation=linearization` or `=mean`.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/data_efficiency.py \
+        --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--out DIR]
+
+Each seed's process uses one BLAS thread, so W workers use about W cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+PILCO = Path(sys.executable).with_name("pilco")
+
+
+def _run_seed(scenario: str, seed: int, out: Path, overrides: list[str]) -> dict:
+    """One `pilco run` in a subprocess; returns its wall time and exit status."""
+    run_dir = out / f"{scenario}-seed{seed:03d}"
+    cmd = [str(PILCO), "run", str(REPO / "configs" / f"{scenario}.toml"), "--run", str(run_dir)]
+    cmd += ["--seed", str(seed)]
+    for item in overrides:
+        cmd += ["--set", item]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    t0 = time.perf_counter()
+    with open(out / f"{scenario}-seed{seed:03d}.log", "w") as log:
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    return {"seed": seed, "run": run_dir, "rc": proc.returncode, "wall_s": time.perf_counter() - t0}
+
+
+def _long_trial(run_dir: Path, long_s: float, seed: int) -> bool | None:
+    """Run the final policy for ``long_s`` seconds on the system; judge the success criterion."""
+    from core.rollout import policy_controller, run_trial
+    from pilco_cli.artifacts import load_policy
+    from pilco_cli.build import build_cost
+    from pilco_cli.rundir import RunDir
+    from pilco_cli.stages.rollout import judge_trial
+    from pilco_cli.systems import build_system
+
+    rd = RunDir.open(run_dir)
+    config = rd.load_config()
+    done = [
+        int(i)
+        for i, it in rd.ledger.iterations.items()
+        if it.stages.get("optimize") and it.stages["optimize"].state == "done"
+    ]
+    if not done:
+        return None
+    policy, _ = load_policy(rd.iter_dir(max(done)) / "policy.npz")
+    system = build_system(config, str(rd.config_path))
+    controller = policy_controller(policy, system.u_max, system.angle_indices)
+    T = int(round(long_s / config.system.dt))
+    rng = np.random.default_rng([seed, 5005])
+    states, _ = run_trial(system, controller, T, rng)
+    outcome = judge_trial(
+        build_cost(config, system),
+        states,
+        config.system.dt,
+        system.angle_indices,
+        config.loop.success,
+    )
+    return bool(outcome.success)
+
+
+def _summarise_seed(res: dict, long_s: float) -> dict:
+    ledger = json.loads((res["run"] / "run.json").read_text())
+    trials = ledger["trials"]
+    first = next((k for k, t in enumerate(trials) if t["figures"].get("success") is True), None)
+    row = dict(res)
+    row["trials"] = len(trials)
+    row["first_success"] = None if first is None else first + 1  # 1-based, random trials count
+    row["interaction_s"] = None if first is None else trials[first]["figures"]["interaction_s"]
+    row["last_success"] = bool(trials and trials[-1]["figures"].get("success") is True)
+    row["long_success"] = (
+        _long_trial(res["run"], long_s, res["seed"]) if first is not None else None
+    )
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenario", default="cartpole", help="configs/NAME.toml")
+    ap.add_argument("--seeds", type=int, default=20, help="seeds 0..K-1")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V")
+    ap.add_argument("--long-s", type=float, default=5.0, help="duration of the longer trial, s")
+    ap.add_argument("--out", type=Path, default=None, help="where the run directories go")
+    args = ap.parse_args()
+
+    out = args.out or Path(tempfile.mkdtemp(prefix=f"pilco-bench-{args.scenario}-"))
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    print(
+        f"{args.scenario}: seeds {seeds[0]}..{seeds[-1]}, {args.workers} worker(s), "
+        f"overrides {args.overrides or 'none'}, run directories in {out}",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        results = list(pool.map(lambda s: _run_seed(args.scenario, s, out, args.overrides), seeds))
+    rows = [_summarise_seed(r, args.long_s) for r in results]
+
+    print(
+        f"\n{'seed':>4}  {'rc':>2}  {'trials':>6}  {'1st success':>11}  {'interaction s':>13}  "
+        f"{'last ok':>7}  {f'{args.long_s:g} s ok':>7}  {'wall s':>7}"
+    )
+    for r in rows:
+        print(
+            f"{r['seed']:>4}  {r['rc']:>2}  {r['trials']:>6}  "
+            f"{r['first_success'] if r['first_success'] else '-':>11}  "
+            f"{r['interaction_s'] if r['interaction_s'] is not None else '-':>13}  "
+            f"{'yes' if r['last_success'] else 'no':>7}  "
+            f"{'-' if r['long_success'] is None else ('yes' if r['long_success'] else 'no'):>7}  "
+            f"{r['wall_s']:>7.1f}"
+        )
+    solved = [r for r in rows if r["first_success"] is not None]
+    inter = [r["interaction_s"] for r in solved]
+    print(f"\nsuccess rate {len(solved)}/{len(rows)} = {100 * len(solved) / len(rows):.0f} %")
+    if inter:
+        print(
+            f"interaction time to first success: median {statistics.median(inter):.1f} s, "
+            f"worst {max(inter):.1f} s"
+        )
+    print(
+        f"still succeeding at the end: {sum(r['last_success'] for r in rows)}/{len(rows)}; "
+        f"{args.long_s:g} s trial balanced: {sum(bool(r['long_success']) for r in rows)}/"
+        f"{len(rows)}"
+    )
+    print(
+        f"wall time per run: median {statistics.median(r['wall_s'] for r in rows):.1f} s; "
+        f"whole benchmark {time.perf_counter() - t0:.1f} s"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""The plug-in example examples/heavy_pendulum.py (``system.kind = "python"``) through the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from core.systems.base import System
+from examples.heavy_pendulum import HeavyPendulum
+from pilco_cli.config import load_config
+from pilco_cli.rundir import RunDir
+from pilco_cli.systems import build_system
+from pilco_cli.trials import read_trial
+from tests.cli.conftest import REPO
+
+EXAMPLE = REPO / "examples" / "heavy_pendulum.toml"
+TINY = (
+    "system.horizon=1.0",
+    "model.restarts=0",
+    "model.max_iter=20",
+    "policy.n_basis=5",
+    "optimizer.max_iter=5",
+)
+
+
+def ok(result):
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result.stdout
+
+
+def sets(*items):
+    out = []
+    for item in items:
+        out += ["--set", item]
+    return out
+
+
+def test_rk4_matches_a_tight_ode_solution():
+    p = HeavyPendulum(dt=0.1, init_mean=[0.5, 2.0], init_std=[0.0, 0.0], noise_std=0.0)
+    x = p.reset(np.random.default_rng(0))
+    controls = np.random.default_rng(1).uniform(-6, 6, 30)  # beyond the bound: clipped to ±5
+    for u in controls:
+        uc = float(np.clip(u, -5.0, 5.0))
+        ref = solve_ivp(
+            lambda t, y, uc=uc: p.derivative(y, uc), (0.0, 0.1), x, rtol=1e-12, atol=1e-12
+        ).y[:, -1]
+        x = p.step(np.array([u]))
+        np.testing.assert_allclose(x, ref, rtol=0, atol=1e-8)
+    # the model itself: m l² θ̈ = u - b θ̇ - m g l sin θ, at a few points
+    m, l, b, g = 1.5, 1.2, 0.1, 9.81
+    for w, th, u in [(0.0, 0.0, 1.0), (1.0, np.pi / 2, 0.0), (-2.0, 3.0, -5.0)]:
+        acc = (u - b * w - m * g * l * np.sin(th)) / (m * l**2)
+        np.testing.assert_allclose(p.derivative(np.array([w, th]), u), [acc, w], rtol=1e-14)
+
+
+def test_the_example_config_builds_the_plugin():
+    config = load_config(EXAMPLE)
+    assert (config.system.kind, config.system.entry) == (
+        "python",
+        "examples.heavy_pendulum:HeavyPendulum",
+    )
+    system = build_system(config, source=str(EXAMPLE))
+    assert isinstance(system, HeavyPendulum) and isinstance(system, System)
+    assert config.cost.length == system.length  # the cost's tip is the plug-in's tip
+    # reset and noise come from the generator alone
+    a, b = (system.reset(np.random.default_rng(3)) for _ in range(2))
+    np.testing.assert_array_equal(a, b)
+    assert np.abs(a).max() < 0.5
+
+
+def test_plugin_through_init_collect_fit_and_run(cli, tmp_path):
+    run = tmp_path / "R"
+    out = ok(cli("init", EXAMPLE, "--run", run, *sets(*TINY)))
+    assert "initialised" in out
+    ok(cli("collect", run, "--random"))
+    ok(cli("fit", run))
+    trial = read_trial(run / "trials" / "trial-000.mcap")
+    assert trial.info.scenario == "examples.heavy_pendulum:HeavyPendulum"
+    assert trial.steps == 10 and np.all(np.abs(trial.controls) <= 5.0)
+    # the whole loop, one iteration: init, the random trial, fit, optimize, rollout
+    loop = tmp_path / "L"
+    out = ok(cli("run", EXAMPLE, "--run", loop, "-n", "1", *sets(*TINY)))
+    assert "stopped after 1 iteration(s)" in out
+    ledger = RunDir.open(loop).ledger
+    assert [(t.source, t.iteration) for t in ledger.trials] == [("random", None), ("policy", 1)]
+    assert all(ledger.iterations[1].stages[s].state == "done" for s in ("fit", "optimize"))
+    assert (loop / "iter-001" / "policy.npz").is_file()
+    # the loop's random trial is the one `pilco collect` recorded with the same seed
+    np.testing.assert_array_equal(
+        read_trial(loop / "trials" / "trial-000.mcap").states, trial.states
+    )

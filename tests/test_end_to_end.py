@@ -1,0 +1,44 @@
+"""End to end: PILCO learns the pendulum swing-up from scratch, in the test suite.
+
+The pendulum of configs/pendulum.toml (|u| <= 2.5 N m cannot lift the 1 kg, 1 m rod directly,
+so the policy must pump energy), with the learning budget cut so the test fits the CI time:
+10 basis functions, no GP restarts, 40 optimiser iterations, at most 4 learning iterations,
+stopping at the first success. The success criterion is the configured one (every immediate
+cost of the last 1.0 s below 0.2). Seed 0 is fixed; it solved the task at the 3rd learned
+trial, as seeds 1 and 2 did at the 2nd and 3rd when this test was written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pilco_cli.rundir import RunDir
+from pilco_cli.stages.run import run
+
+REPO = Path(__file__).resolve().parents[1]
+
+REDUCED = (
+    "policy.n_basis=10",
+    "model.restarts=0",
+    "optimizer.max_iter=40",
+    "loop.iterations=4",
+    "loop.success.consecutive=1",
+)
+
+
+def test_pendulum_swing_up_is_learned(tmp_path):
+    summary = run(
+        REPO / "configs" / "pendulum.toml",
+        run_dir=tmp_path / "pendulum",
+        seed=0,
+        overrides=REDUCED,
+    )
+    assert summary.reason == "solved", summary
+    ledger = RunDir.open(tmp_path / "pendulum").ledger
+    last = ledger.trials[-1]
+    assert last.source == "policy" and last.figures["success"] is True
+    # learned from scratch: one random trial, then at most 3 learned trials
+    assert ledger.trials[0].source == "random" and len(ledger.trials) <= 4
+    # the model's prediction agreed with what happened: predicted J near the actual cost
+    it = ledger.iterations[max(ledger.iterations)]
+    assert abs(it.figures["J"] - last.figures["cost_sum"]) < 0.25 * last.figures["cost_sum"]
