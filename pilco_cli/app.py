@@ -6,7 +6,8 @@ traceback. Ctrl-C ends a command with exit code 130 and one message (the interru
 left incomplete, to be redone). Any other exception is a bug and keeps its traceback.
 
 Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
-works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout`` and ``run``.
+works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout`` and ``run``
+(``rollout --dry-run`` and ``export`` change nothing there and take no lock).
 """
 
 from __future__ import annotations
@@ -254,6 +255,22 @@ def rollout(
     force: Annotated[
         bool, typer.Option("--force", help="Run the trial again (it replaces the old one).")
     ] = False,
+    confirm: Annotated[
+        bool,
+        typer.Option(
+            "--confirm",
+            help="Show the model's predicted trajectory and ask before the trial starts "
+            "(answering no runs and records nothing).",
+        ),
+    ] = False,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            "--dry-run",
+            help="Only print the predicted trajectory and the controls the policy would apply "
+            "along its mean; the system and the run directory are not touched.",
+        ),
+    ] = False,
 ) -> None:
     """Run the iteration's policy on the system for one trial and judge it.
 
@@ -263,8 +280,40 @@ def rollout(
     from pilco_cli.lock import run_lock
     from pilco_cli.stages.rollout import rollout as run_rollout
 
-    with run_lock(run):
-        run_rollout(run, iteration=iteration, force=force)
+    with nullcontext() if dry_run else run_lock(run):
+        run_rollout(run, iteration=iteration, force=force, confirm=confirm, dry_run=dry_run)
+
+
+@app.command()
+def export(
+    run: RunArg,
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            metavar="FILE",
+            help="The file to write, e.g. policy.json (its directory must exist).",
+        ),
+    ],
+    iteration: Annotated[
+        int | None,
+        typer.Option(
+            "--iteration",
+            metavar="III",
+            min=1,
+            help="Learning iteration whose policy to export (default: the last optimised one).",
+        ),
+    ] = None,
+) -> None:
+    """Write the iteration's policy as one self-contained JSON file for a robot's computer.
+
+    The file holds the policy's parameters (RBF weights precomputed), input augmentation,
+    squashing, control bounds, names and dt; core/export.py evaluates it with numpy alone
+    (`load_policy_file(FILE)(x)`). The run directory is not changed.
+    """
+    from pilco_cli.stages.export import export as export_policy
+
+    export_policy(run, out=out, iteration=iteration)
 
 
 @app.command("run")

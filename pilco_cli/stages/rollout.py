@@ -24,6 +24,18 @@ Judging a trial (:func:`judge_trial`)
 run.json records them in the trial's ``figures`` (``success`` a boolean under that key), and
 the rollout's in the stage figures and the iteration figures (``trial_cost``, ``success``).
 
+Looking before running (``--confirm``, ``--dry-run``)
+---------------------------------------------------
+For an operator at a real machine. ``--confirm`` prints the model's predicted trajectory of
+the trial (:func:`prediction_table`: per step the mean ± 2σ of every state, the expected
+immediate cost ± 2σ and the control the policy gives at the mean state) and asks "Run this
+trial on the system? [y/N]" before the trial starts; "no" (the default) runs and records
+nothing, and the stage stays as it was. ``--dry-run`` prints the same table and stops: it
+neither builds the system (a plug-in's driver is not even constructed) nor writes to the run
+directory (the CLI takes no lock for it). The controls are those of the deterministic
+controller at the predicted means, ``u_t = squash(π̃(augment(μ_t)))``, t = 0..T-1: what
+would be applied if the system followed the mean prediction.
+
 Idempotence
 -----------
 A rollout recorded as done whose trial and rollout.npz are intact and whose policy is
@@ -65,6 +77,8 @@ __all__ = [
     "collect_with_policy",
     "interaction_seconds",
     "judge_trial",
+    "mean_controls",
+    "prediction_table",
     "rollout",
 ]
 
@@ -251,55 +265,212 @@ def _up_to_date(rd: RunDir, it: int, policy_sha: str) -> str | None:
     return None
 
 
-def rollout(run_path: Path, *, iteration: int | None = None, force: bool = False) -> RolloutOutcome:
-    """Run the policy of one iteration for one trial; record and judge it.
-
-    Steps
-    -----
-    1. Open the run, its config, its system and the cost.
-    2. Choose the iteration (default: the last one whose optimize is done).
-    3. Load its policy and prediction.
-    4. Skip if done, intact and from the same policy (unless ``force``); else say why.
-    5. Run the trial with ``rng("rollout", III)``; judge it (:func:`judge_trial`).
-    6. Inside the ``rollout`` stage of run.json: write the trial (a new index, or the index
-       of the rollout being redone), then rollout.npz; record the trial and the figures.
-
-    Returns
-    -------
-    RolloutOutcome
-
-    Raises
-    ------
-    UserError
-        No policy for the iteration (naming the stage to run), unusable artifacts.
-    """
-    # 1) run, config, system, cost
-    rd = RunDir.open(run_path)
-    config = rd.load_config()
-    system = build_system(config, source=str(rd.config_path))
-    cost = build_cost(config, system)
+def _rollout_iteration(rd: RunDir, iteration: int | None) -> int:
+    """The given iteration (its optimize done) or the last optimised one."""
     ledger = rd.ledger
-    # 2) iteration
     if iteration is None:
         optimized = [i for i in ledger.iterations if done(ledger, "optimize", i)]
         if not optimized:
             raise _missing_policy(rd, None)
-        it = max(optimized)
-    else:
-        it = iteration
-        if not done(ledger, "optimize", it):
-            raise _missing_policy(rd, it)
-    # 3) policy and prediction
-    policy, policy_doc = _load_iteration_policy(rd, system, it)
-    pred, _ = load_prediction(rd.iter_dir(it) / PREDICTION_FILE)
-    T = config.system.steps
-    D = len(system.state_names)
+        return max(optimized)
+    if not done(ledger, "optimize", iteration):
+        raise _missing_policy(rd, iteration)
+    return iteration
+
+
+def _load_iteration_prediction(
+    rd: RunDir, it: int, T: int, D: int
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The prediction of ``it`` (arrays, JSON document), checked against T steps of D states."""
+    pred, doc = load_prediction(rd.iter_dir(it) / PREDICTION_FILE)
     if pred["mu"].shape != (T + 1, D):
         raise UserError(
             f"{rd.iter_dir(it) / PREDICTION_FILE}: a prediction of {pred['mu'].shape[0] - 1} "
             f"steps and {pred['mu'].shape[1]} states, but a trial has {T} steps and {D} states; "
             f"remake it with `pilco optimize {rd.path} --iteration {it} --force`"
         )
+    return pred, doc
+
+
+def mean_controls(
+    policy: RBFPolicy | LinearPolicy, u_max: np.ndarray, angle_indices, mu: np.ndarray
+) -> np.ndarray:
+    """The controls the policy applies at the predicted mean states ``μ_0..μ_{T-1}``.
+
+    Parameters
+    ----------
+    policy : RBFPolicy or LinearPolicy
+    u_max : ndarray of shape (F,)
+    angle_indices : sequence of int
+    mu : ndarray of shape (T+1, D)
+        Predicted means (the last state gets no control).
+
+    Returns
+    -------
+    ndarray of shape (T, F)
+        ``clip(squash(π̃(augment(μ_t))), -u_max, u_max)``, the rollout's controller
+        (:func:`core.rollout.policy_controller`) and clipping (:func:`core.rollout.run_trial`).
+    """
+    u_max = np.asarray(u_max, dtype=np.float64)
+    controller = policy_controller(policy, u_max, tuple(angle_indices))
+    u = [np.clip(controller(m), -u_max, u_max) for m in mu[:-1]]
+    return np.array(u).reshape(len(mu) - 1, u_max.size)
+
+
+def prediction_table(
+    pred: dict[str, np.ndarray],
+    state_names: tuple[str, ...],
+    control_names: tuple[str, ...],
+    dt: float,
+    controls: np.ndarray,
+) -> list[str]:
+    """The predicted trajectory as text lines: one header line and one line per step.
+
+    Parameters
+    ----------
+    pred : dict
+        ``mu`` (T+1, D), ``Sigma`` (T+1, D, D), ``cost_mean`` (T+1,), ``cost_var`` (T+1,).
+    state_names : tuple of str of length D
+    control_names : tuple of str of length F
+    dt : float
+    controls : ndarray of shape (T, F)
+        The controls at the mean states (:func:`mean_controls`).
+
+    Returns
+    -------
+    list of str
+        Columns ``t s``, every state as ``mean ± 2σ`` (4 significant digits, the spread 3),
+        ``E[cost]`` as ``mean ± 2σ``, every control (4 significant digits; ``—`` at t = T),
+        right-aligned.
+    """
+    sd = np.sqrt(np.maximum(np.diagonal(pred["Sigma"], axis1=1, axis2=2), 0.0))
+    cost_sd = np.sqrt(np.maximum(pred["cost_var"], 0.0))
+    T = controls.shape[0]
+    rows = [["t s", *state_names, "E[cost]", *control_names]]
+    for t in range(T + 1):
+        states = [f"{m:.4g} ± {2 * s:.3g}" for m, s in zip(pred["mu"][t], sd[t], strict=True)]
+        u = [f"{v:.4g}" for v in controls[t]] if t < T else ["—"] * len(control_names)
+        cost = f"{pred['cost_mean'][t]:.4g} ± {2 * cost_sd[t]:.3g}"
+        rows.append([f"{t * dt:.4g}", *states, cost, *u])
+    widths = [max(len(r[j]) for r in rows) for j in range(len(rows[0]))]
+    return ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+
+
+def _show_prediction(
+    rd: RunDir,
+    it: int,
+    pred: dict[str, np.ndarray],
+    propagation: str,
+    policy: RBFPolicy | LinearPolicy,
+    policy_doc: dict[str, Any],
+    dt: float,
+) -> None:
+    """Print the title and :func:`prediction_table` of the trial about to run."""
+    mu = pred["mu"]
+    controls = mean_controls(
+        policy, np.asarray(policy_doc["u_max"]), policy_doc["angle_indices"], mu
+    )
+    typer.echo(
+        f"iteration {it}: the model's prediction of the trial ({mu.shape[0] - 1} steps of "
+        f"{dt:g} s, {propagation}; predicted J = {float(pred['J']):.4g}): per step the mean ± "
+        f"2σ of each state, the expected immediate cost ± 2σ, and the control "
+        f"[{', '.join(policy_doc['control_names'])}] the policy of "
+        f"{rd.relative(rd.iter_dir(it) / POLICY_FILE)} applies at the mean state"
+    )
+    lines = prediction_table(
+        pred,
+        tuple(policy_doc["state_names"]),
+        tuple(policy_doc["control_names"]),
+        dt,
+        controls,
+    )
+    typer.echo("\n".join(lines))
+
+
+def _dry_run(rd: RunDir, config: Config, iteration: int | None) -> None:
+    """``pilco rollout --dry-run``: the prediction table, then stop (nothing is touched)."""
+    it = _rollout_iteration(rd, iteration)
+    policy, policy_doc = load_policy(rd.iter_dir(it) / POLICY_FILE)
+    T = config.system.steps
+    pred, pred_doc = _load_iteration_prediction(rd, it, T, len(policy_doc["state_names"]))
+    propagation = pred_doc.get("propagation", "?")
+    _show_prediction(rd, it, pred, propagation, policy, policy_doc, config.system.dt)
+    flag = "" if iteration is None else f" --iteration {it}"
+    todo = f"`pilco rollout {rd.path}{flag}` runs this trial"
+    if done(rd.ledger, STAGE, it):
+        todo = (
+            f"the rollout of iteration {it} is already done; `pilco rollout {rd.path}{flag} "
+            "--force` runs it again"
+        )
+    typer.echo(f"dry run: nothing was run on the system and nothing was written; {todo}")
+
+
+def rollout(
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    force: bool = False,
+    confirm: bool = False,
+    dry_run: bool = False,
+) -> RolloutOutcome | None:
+    """Run the policy of one iteration for one trial; record and judge it.
+
+    Parameters
+    ----------
+    run_path : Path
+    iteration : int, optional
+        Default: the last iteration whose optimize is done.
+    force : bool
+        Run the trial again even if the rollout is up to date.
+    confirm : bool
+        Print the prediction and ask before the trial starts (module docstring).
+    dry_run : bool
+        Print the prediction and the controls at the mean states, and stop without building
+        the system or writing anything.
+
+    Steps
+    -----
+    1. Open the run, its config, its system and the cost (``dry_run``: the run and config
+       only, then the prediction table, and return).
+    2. Choose the iteration (default: the last one whose optimize is done).
+    3. Load its policy and prediction.
+    4. Skip if done, intact and from the same policy (unless ``force``); else say why.
+    5. ``confirm``: print the prediction table and ask; on "no" return without running.
+    6. Run the trial with ``rng("rollout", III)``; judge it (:func:`judge_trial`).
+    7. Inside the ``rollout`` stage of run.json: write the trial (a new index, or the index
+       of the rollout being redone), then rollout.npz; record the trial and the figures.
+
+    Returns
+    -------
+    RolloutOutcome or None
+        None when nothing was run: a dry run, or a trial declined at the prompt.
+
+    Raises
+    ------
+    UserError
+        No policy for the iteration (naming the stage to run), unusable artifacts,
+        ``confirm`` with ``dry_run``.
+    """
+    if confirm and dry_run:
+        raise UserError(
+            "--confirm and --dry-run exclude each other: --dry-run only prints the prediction, "
+            "--confirm prints it and asks before running the trial"
+        )
+    # 1) run, config, system, cost
+    rd = RunDir.open(run_path)
+    config = rd.load_config()
+    if dry_run:
+        _dry_run(rd, config, iteration)
+        return None
+    system = build_system(config, source=str(rd.config_path))
+    cost = build_cost(config, system)
+    ledger = rd.ledger
+    # 2) iteration
+    it = _rollout_iteration(rd, iteration)
+    # 3) policy and prediction
+    policy, policy_doc = _load_iteration_policy(rd, system, it)
+    T = config.system.steps
+    pred, pred_doc = _load_iteration_prediction(rd, it, T, len(system.state_names))
     policy_sha = policy_doc["arrays_sha256"]
     # 4) idempotence
     rec_old = ledger.iterations[it].stages.get(STAGE)
@@ -320,11 +491,22 @@ def rollout(run_path: Path, *, iteration: int | None = None, force: bool = False
         typer.echo(
             f"iteration {it}: running the rollout again ({'--force' if reason is None else reason})"
         )
+    # 5) look before running
+    if confirm:
+        propagation = pred_doc.get("propagation", "?")
+        _show_prediction(rd, it, pred, propagation, policy, policy_doc, system.dt)
+        if not typer.confirm("Run this trial on the system?", default=False):
+            state = "as it was" if done(ledger, STAGE, it) else "pending"
+            typer.echo(
+                f"not run: nothing was run on the system or recorded; the rollout of "
+                f"iteration {it} stays {state}"
+            )
+            return None
     # the trial's index: the one of the rollout being redone, else the next one
     old_index = rec_old.figures.get("trial") if rec_old is not None else None
     position = next((p for p, t in enumerate(ledger.trials) if t.index == old_index), None)
     k = ledger.trials[position].index if position is not None else rd.next_trial_index()
-    # 5) run and judge
+    # 6) run and judge
     t0 = time.perf_counter()
     u_max = np.asarray(policy_doc["u_max"], dtype=np.float64)
     states, controls = _policy_trial(system, policy, u_max, T, rd.rng(STAGE, it))
@@ -334,7 +516,7 @@ def rollout(run_path: Path, *, iteration: int | None = None, force: bool = False
         if position is not None
         else interaction_seconds(ledger, config.system.dt) + T * config.system.dt
     )
-    # 6) write and record
+    # 7) write and record
     trial_path = rd.trial_path(k)
     record = TrialRecord(
         index=k,
