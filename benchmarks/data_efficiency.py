@@ -10,6 +10,7 @@ time. Ablations of the seed: `--set model.propagation=linearization` or `=mean`.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/data_efficiency.py \
         --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--out DIR]
+    .venv/bin/python benchmarks/data_efficiency.py --config examples/gym_pendulum.toml --seeds 5
 
 Each seed's process uses one BLAS thread, so W workers use about W cores.
 """
@@ -33,14 +34,17 @@ REPO = Path(__file__).resolve().parents[1]
 PILCO = Path(sys.executable).with_name("pilco")
 
 
-def _run_seed(scenario: str, seed: int, out: Path, overrides: list[str]) -> dict:
+def _run_seed(config: Path, seed: int, out: Path, overrides: list[str]) -> dict:
     """One `pilco run` in a subprocess; returns its wall time and exit status."""
+    scenario = config.stem
     run_dir = out / f"{scenario}-seed{seed:03d}"
-    cmd = [str(PILCO), "run", str(REPO / "configs" / f"{scenario}.toml"), "--run", str(run_dir)]
+    cmd = [str(PILCO), "run", str(config), "--run", str(run_dir)]
     cmd += ["--seed", str(seed)]
     for item in overrides:
         cmd += ["--set", item]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    # configs outside the package (examples/) may name systems importable from the repo root
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     t0 = time.perf_counter()
     with open(out / f"{scenario}-seed{seed:03d}.log", "w") as log:
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -99,6 +103,9 @@ def _summarise_seed(res: dict, long_s: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="cartpole", help="configs/NAME.toml")
+    ap.add_argument(
+        "--config", type=Path, default=None, help="another config file (overrides --scenario)"
+    )
     ap.add_argument("--seeds", type=int, default=20, help="seeds 0..K-1")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
@@ -107,17 +114,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="where the run directories go")
     args = ap.parse_args()
 
-    out = args.out or Path(tempfile.mkdtemp(prefix=f"pilco-bench-{args.scenario}-"))
+    config = (args.config or REPO / "configs" / f"{args.scenario}.toml").resolve()
+    name = config.stem
+    out = args.out or Path(tempfile.mkdtemp(prefix=f"pilco-bench-{name}-"))
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     print(
-        f"{args.scenario}: seeds {seeds[0]}..{seeds[-1]}, {args.workers} worker(s), "
+        f"{name}: seeds {seeds[0]}..{seeds[-1]}, {args.workers} worker(s), "
         f"overrides {args.overrides or 'none'}, run directories in {out}",
         flush=True,
     )
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        results = list(pool.map(lambda s: _run_seed(args.scenario, s, out, args.overrides), seeds))
+        results = list(pool.map(lambda s: _run_seed(config, s, out, args.overrides), seeds))
     rows = [_summarise_seed(r, args.long_s) for r in results]
 
     print(
