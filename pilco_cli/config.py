@@ -392,6 +392,13 @@ class OptimizerConfig(_Section):
     tol: PosFloat = Field(
         1e-8, description="convergence tolerance passed to scipy (relative decrease of J)"
     )
+    restarts: int = Field(
+        0,
+        ge=0,
+        description="extra policy optimisations per iteration, each from a fresh initial policy "
+        "(generator 'policy-init' of the iteration and restart); the policy with the lowest "
+        "predicted J is kept, so a warm start stuck in a local minimum can be left (count)",
+    )
 
 
 class SuccessConfig(_Section):

@@ -8,7 +8,10 @@ starts from the policy of iteration III - 1 when run.json records its ``optimize
 warm start; that policy must then load), else from the config's initial policy
 (:func:`pilco_cli.build.initial_policy` with ``RunDir.rng("policy-init", 1)``). It minimises
 J(θ) with :func:`core.learn.improve_policy` (``[optimizer]``; the RBF length scales bounded by
-``policy.lengthscale_range``).
+``policy.lengthscale_range``). With ``optimizer.restarts = R`` it then optimises R more times,
+each from a fresh initial policy drawn with ``RunDir.rng("policy-init", III, r)``, r = 1..R,
+and keeps the policy of lowest predicted J (J0 stays J of the start policy; the evaluations
+of every start are counted and traced, ``start`` numbering them from 0).
 
 Outputs (each written atomically; run.json records the stage as done only after all of them)
 -------------------------------------------------------------------------------------------
@@ -18,7 +21,7 @@ Outputs (each written atomically; run.json records the stage as done only after 
 * ``iter-III/prediction.npz`` + ``prediction.json``: the predicted state distribution and
   immediate cost at t = 0..H of the optimised policy under the model, and J;
 * ``iter-III/optimize.jsonl``: one JSON object per evaluation of J and dJ/dθ,
-  ``{"eval": k, "J": ..., "grad_norm": ..., "seconds": ...}``, streamed to
+  ``{"eval": k, "start": r, "J": ..., "grad_norm": ..., "seconds": ...}``, streamed to
   ``optimize.jsonl.partial`` and renamed when the stage completes.
 
 Determinism, idempotence, interruption
@@ -37,7 +40,7 @@ import json
 import os
 import time
 from contextlib import suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -211,9 +214,16 @@ class _Trace:
         self.final = directory / TRACE_FILE
         directory.mkdir(parents=True, exist_ok=True)
         self._f: IO[str] | None = open(self.partial, "w", encoding="utf-8")
+        self.start = 0  # which optimisation of the stage: 0 the start policy, r a restart
 
     def write(self, ev: Evaluation) -> None:
-        line = {"eval": ev.index, "J": ev.J, "grad_norm": ev.grad_norm, "seconds": ev.seconds}
+        line = {
+            "eval": ev.index,
+            "start": self.start,
+            "J": ev.J,
+            "grad_norm": ev.grad_norm,
+            "seconds": ev.seconds,
+        }
         self._f.write(json.dumps(line, allow_nan=False) + "\n")
         self._f.flush()
 
@@ -328,6 +338,19 @@ def optimize(
             policy, result = _run_optimizer(
                 console, trace, problem, policy0, config, budget, lengthscale_range
             )
+            restart_J = []
+            for r in range(1, oc.restarts + 1):
+                trace.start = r
+                fresh = initial_policy(config, system, rd.rng(POLICY_INIT_STAGE, it, r))
+                cand, res_r = _run_optimizer(
+                    console, trace, problem, fresh, config, budget, lengthscale_range
+                )
+                restart_J.append(res_r.J)
+                if res_r.J < result.J:
+                    policy = cand
+                    result = replace(res_r, J0=result.J0, n_evals=result.n_evals + res_r.n_evals)
+                else:
+                    result = replace(result, n_evals=result.n_evals + res_r.n_evals)
         except KeyboardInterrupt:
             trace.discard()
             typer.echo(
@@ -356,6 +379,8 @@ def optimize(
                     "max_evals": budget,
                     "tol": oc.tol,
                     "lengthscale_range": lengthscale_range,
+                    "restarts": oc.restarts,
+                    "restart_J": restart_J,
                 },
                 "propagation": config.model.propagation,
                 "H": problem.H,
@@ -395,6 +420,7 @@ def optimize(
             "seconds": round(seconds, 3),
             "warm_start": start["kind"] == "warm",
             "message": result.message,
+            "restart_J": restart_J,
         }
         ledger.iterations[it].figures.update({"J0": result.J0, "J": result.J})
     typer.echo(

@@ -281,3 +281,42 @@ def test_bounds_need_lbfgsb(cli, tmp_path):
     run = make_run(cli, tmp_path, "optimizer.method=CG", "policy.kind=linear", name="S")
     ok(cli("optimize", run))
     assert doc(run, "policy.json")["optimizer"]["lengthscale_range"] is None
+
+
+def test_restarts_keep_the_lowest_predicted_J_of_every_start(cli, tmp_path):
+    """optimizer.restarts = 2: the start policy and two fresh initial policies are optimised;
+    the kept policy is the one of lowest J, J0 is the start policy's, all are traced."""
+    from core.learn import improve_policy
+    from pilco_cli.stages.optimize import max_evals
+
+    run = make_run(cli, tmp_path, "optimizer.restarts=2", max_iter=5)
+    ok(cli("optimize", run))
+    pdoc = doc(run, "policy.json")
+    tr = trace(run)
+    assert sorted({t["start"] for t in tr}) == [0, 1, 2]
+    assert len(tr) == pdoc["n_evals"]
+    # each start optimised independently here gives the recorded J values
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    problem, start = problem_and_start(run)
+    kw = dict(
+        method="L-BFGS-B",
+        max_iter=5,
+        max_evals=max_evals(config),
+        tol=config.optimizer.tol,
+        lengthscale_range=(0.05, 10.0),
+    )
+    Js = [improve_policy(problem, start, **kw)[1].J]
+    for r in (1, 2):
+        fresh = initial_policy(config, system, rd.rng("policy-init", 1, r))
+        Js.append(improve_policy(problem, fresh, **kw)[1].J)
+    assert pdoc["optimizer"]["restart_J"] == pytest.approx(Js[1:], rel=1e-12)
+    assert pdoc["J"] == pytest.approx(min(Js), rel=1e-12)
+    assert pdoc["J0"] == pytest.approx(problem.predict(start).J, rel=1e-12)
+    policy, _ = load_policy(run / "iter-001" / "policy.npz")
+    assert problem.predict(policy).J == pytest.approx(min(Js), rel=1e-10)
+    # the fresh starts differ from the run's initial policy
+    assert not np.array_equal(
+        initial_policy(config, system, rd.rng("policy-init", 1, 1)).params, start.params
+    )
