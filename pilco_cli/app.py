@@ -7,7 +7,9 @@ left incomplete, to be redone). Any other exception is a bug and keeps its trace
 
 Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
 works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout`` and ``run``
-(``rollout --dry-run`` and ``export`` change nothing there and take no lock).
+(``rollout --dry-run`` and ``export`` change nothing there and take no lock; nor do ``view``
+and ``report``, which only write their own files, recording.rrd / recording.rbl and report/,
+atomically).
 """
 
 from __future__ import annotations
@@ -379,6 +381,45 @@ def status(run: RunArg) -> None:
     from pilco_cli.stages.status import status as show_status
 
     show_status(run)
+
+
+@app.command()
+def view(
+    run: RunArg,
+    iteration: Annotated[
+        int | None,
+        typer.Option(
+            "--iteration",
+            metavar="III",
+            min=1,
+            help="Iteration whose tab opens (default: the latest with a rollout).",
+        ),
+    ] = None,
+    web: Annotated[
+        bool,
+        typer.Option("--web", help="Serve the web viewer on 127.0.0.1 (until Ctrl-C)."),
+    ] = False,
+) -> None:
+    """Open the run's rerun recording (RUN/recording.rrd) in the rerun viewer.
+
+    Builds the recording first if it is missing or older than the run's files. Without a
+    display (no $DISPLAY / $WAYLAND_DISPLAY) and without --web it prints how to open it.
+    """
+    from pilco_cli.stages.view import view as open_view
+
+    open_view(run, iteration=iteration, web=web)
+
+
+@app.command()
+def report(run: RunArg) -> None:
+    """Write the run's report: RUN/report/index.html, *.png and summary.json.
+
+    The learning curve, predicted versus actual (mean ± 2σ) for the latest and the first
+    successful trial, the iterations, the GP hyperparameters and the timings per stage.
+    """
+    from pilco_cli.stages.report import report as write_report
+
+    write_report(run)
 
 
 def main() -> None:

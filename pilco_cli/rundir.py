@@ -199,7 +199,7 @@ class RunDir:
     CONFIG = "config.toml"
     #: What :meth:`clear` removes: pilco's own files and directories in a run directory.
     ARTIFACTS = ("run.json", "config.toml", "trials", "report")
-    ARTIFACT_GLOBS = ("iter-[0-9][0-9][0-9]*", "*.rrd", ".*.tmp")
+    ARTIFACT_GLOBS = ("iter-[0-9][0-9][0-9]*", "*.rrd", "*.rbl", ".*.tmp")
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)

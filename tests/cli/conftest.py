@@ -1,4 +1,4 @@
-"""Fixtures of the CLI tests: a CliRunner wrapper and config files."""
+"""Fixtures of the CLI tests: a CliRunner wrapper, config files, a tiny run, no telemetry."""
 
 from __future__ import annotations
 
@@ -50,6 +50,52 @@ def write(tmp_path):
         return path
 
     return _write
+
+
+#: ``pilco run`` options of a tiny real cart-pole run (1 s trials, 2 iterations, ~2 s).
+TINY_RUN = (
+    "--iterations",
+    "2",
+    "--set",
+    "system.horizon=1.0",
+    "--set",
+    "policy.n_basis=5",
+    "--set",
+    "model.restarts=0",
+    "--set",
+    "optimizer.max_iter=5",
+)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_rerun_telemetry(tmp_path_factory):
+    """No analytics or usage data from rerun in the tests.
+
+    rerun's analytics switch off when the ``CI`` variable is set (unless
+    ``FORCE_RERUN_ANALYTICS`` is); its config and data directories ($XDG_CONFIG_HOME/rerun,
+    $XDG_DATA_HOME/rerun) go to a throw-away place, so nothing is written to the home
+    directory either. Subprocesses (the ``rerun`` CLI, a viewer) inherit the environment.
+    """
+    mp = pytest.MonkeyPatch()
+    home = tmp_path_factory.mktemp("rerun-home")
+    mp.setenv("CI", "1")
+    mp.delenv("FORCE_RERUN_ANALYTICS", raising=False)
+    mp.setenv("XDG_CONFIG_HOME", str(home / "config"))
+    mp.setenv("XDG_DATA_HOME", str(home / "data"))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> Path:
+    """A finished tiny cart-pole run (:data:`TINY_RUN`), made once per session.
+
+    Copy it (``shutil.copytree`` keeps the files' times) before changing anything in it.
+    """
+    path = tmp_path_factory.mktemp("tiny") / "cartpole"
+    result = CliRunner().invoke(app, ["run", str(CARTPOLE), "--run", str(path), *TINY_RUN])
+    assert result.exit_code == 0, (result.output, result.exception)
+    return path
 
 
 def user_error(result, *needles: str) -> str:
