@@ -83,7 +83,7 @@ def main() -> None:
     per_eval = t_opt / res.n_evals
     print(
         f"{args.iterations}-iteration L-BFGS-B  {t_opt:7.2f} s   ({res.n_evals} evaluations, "
-        f"{per_eval:.3f} s each; J {res.J0:.3f} -> {res.J:.3f}; target <= 30 s)"
+        f"{per_eval:.3f} s each; J {res.J0:.3f} -> {res.J:.3f}; {res.message}; target <= 30 s)"
     )
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory {peak:7.1f} MB   (target < 300 MB)")

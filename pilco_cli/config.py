@@ -609,10 +609,31 @@ def _is_section(field: FieldInfo) -> bool:
 # ----------------------------------------------------------------------------- writing
 
 
+def _prune(d: dict[str, Any]) -> dict[str, Any]:
+    """Drop the sections that hold nothing but defaults (empty after ``exclude_defaults``)."""
+    out = {}
+    for key, value in d.items():
+        if isinstance(value, dict):
+            value = _prune(value)
+            if not value:
+                continue
+        out[key] = value
+    return out
+
+
 def config_hash(config: Config) -> str:
-    """SHA-256 (hex) of the canonical JSON of the validated config (defaults included)."""
+    """SHA-256 (hex) of the canonical JSON of the validated config, defaults left out.
+
+    Only the values that differ from their defaults enter the hash, so a key that a later
+    version of pilco adds with a default keeping the earlier behaviour does not make the run
+    directories of that earlier version look edited. (A changed default would; the ledger
+    records the package versions that made a run.)
+    """
     text = json.dumps(
-        config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"), allow_nan=False
+        _prune(config.model_dump(mode="json", exclude_defaults=True)),
+        sort_keys=True,
+        separators=(",", ":"),
+        allow_nan=False,
     )
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 

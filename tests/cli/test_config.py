@@ -100,6 +100,17 @@ def test_hash_depends_on_values_not_on_spelling_of_defaults(write):
     assert len(config_hash(a)) == 64
 
 
+def test_a_key_added_with_its_default_leaves_older_hashes_alone(write):
+    """A run made before a key existed keeps its hash when a later schema adds that key with
+    a default (simulated by a Config grown by one key); a non-default value changes it."""
+    from pydantic import create_model
+
+    cfg = load_config(write("a.toml", SYSTEM))
+    grown = create_model("Config", __base__=Config, added_later=(int, 0))
+    assert config_hash(grown(**cfg.model_dump())) == config_hash(cfg)
+    assert config_hash(grown(**cfg.model_dump(), added_later=1)) != config_hash(cfg)
+
+
 def test_misspelled_key_names_file_key_and_suggestion(write):
     msg = error_of(write, SYSTEM + "\n[model]\nrestrats = 3\n")
     assert "model.restrats" in msg and "did you mean model.restarts?" in msg
