@@ -2,10 +2,10 @@
 
 The pendulum of configs/pendulum.toml (|u| <= 2.5 N m cannot lift the 1 kg, 1 m rod directly,
 so the policy must pump energy), with the learning budget cut so the test fits the CI time:
-10 basis functions, no GP restarts, 40 optimiser iterations, at most 4 learning iterations,
-stopping at the first success. The success criterion is the configured one (every immediate
-cost of the last 1.0 s below 0.2). Seed 0 is fixed; it solved the task at the 3rd learned
-trial, as seeds 1 and 2 did at the 2nd and 3rd when this test was written.
+10 basis functions, no GP or policy-optimisation restarts, 40 optimiser iterations, at most 4
+learning iterations, stopping at the first success. The success criterion is the configured
+one (every immediate cost of the last 1.0 s below 0.2). Seed 0 is fixed; it solved the task
+at the 3rd learned trial, as seeds 1 and 2 did at the 2nd and 3rd when this test was written.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 REDUCED = (
     "policy.n_basis=10",
     "model.restarts=0",
+    "optimizer.restarts=0",
     "optimizer.max_iter=40",
     "loop.iterations=4",
     "loop.success.consecutive=1",

@@ -18,6 +18,7 @@ from tests.cli.conftest import CARTPOLE, user_error
 FAST = (
     "system.horizon=1.0",
     "model.restarts=0",
+    "optimizer.restarts=0",  # one start per optimisation; restarts have their own test
     "model.max_iter=20",
     "policy.n_basis=10",
 )
