@@ -65,7 +65,7 @@ def init_run(
         removed = rd.clear()
         if removed:
             typer.echo(f"--force: removed {', '.join(removed)} from {rd.path}")
-    elif rd.path.exists() and (not rd.path.is_dir() or any(rd.path.iterdir())):
+    elif rd.path.exists() and not _empty_or_interrupted_init(rd):
         raise UserError(
             f"{rd.path} exists and is not a pilco run directory (no run.json); pick another "
             "--run, or add --force to initialise it anyway"
@@ -89,3 +89,14 @@ def init_run(
     rd.save_ledger()
     typer.echo(f"initialised {rd.path} from {config_path} (seed {config.run.seed})")
     return rd
+
+
+def _empty_or_interrupted_init(rd: RunDir) -> bool:
+    """True for an empty directory, or one an ``init`` killed before writing run.json left:
+    nothing but its config snapshot and temporary files (which this init then replaces)."""
+    if not rd.path.is_dir():
+        return False
+    return all(
+        p.name == RunDir.CONFIG or (p.name.startswith(".") and p.name.endswith(".tmp"))
+        for p in rd.path.iterdir()
+    )

@@ -81,6 +81,25 @@ def test_non_run_directory_refused(cli, tmp_path):
     user_error(cli("init", CARTPOLE, "--run", tmp_path / "R"), "not a pilco run directory")
 
 
+def test_init_killed_before_run_json_is_redone(cli, tmp_path):
+    """An init killed between its config snapshot and run.json left only the snapshot (and
+    perhaps a temporary file): the next init completes it instead of refusing."""
+    run = tmp_path / "R"
+    run.mkdir()
+    (run / "config.toml").write_text("# half of an interrupted init\n")
+    (run / ".run.json.123.abcd.tmp").write_text("{")
+    r = cli("init", CARTPOLE, "--run", run)
+    assert r.exit_code == 0, r.output
+    assert load_config(run / "config.toml") == load_config(CARTPOLE)
+    assert RunDir.open(run).ledger.config_hash == config_hash(load_config(CARTPOLE))
+    # anything else in the directory still makes it "not a run directory"
+    other = tmp_path / "S"
+    other.mkdir()
+    (other / "config.toml").write_text("")
+    (other / "notes.txt").write_text("mine")
+    assert "not a pilco run directory" in user_error(cli("init", CARTPOLE, "--run", other))
+
+
 def test_misspelled_key_exit_2_names_key_and_suggestion(cli, write, tmp_path):
     bad = write("bad.toml", CARTPOLE.read_text().replace("restarts = 2", "restrats = 2"))
     err = user_error(
