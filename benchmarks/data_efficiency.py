@@ -4,13 +4,17 @@ For each seed it runs the whole learning loop (`pilco run configs/NAME.toml --se
 own process and run directory, then reads the ledger and reports: the first successful
 trial, the interaction time until then (counting the random trials), whether the last trial
 still succeeded, whether the final policy also balances for a longer trial (--long-s, 5 s by
-default, judged by the same success criterion), and the wall time. A summary gives the
-success rate, the median and worst interaction time to the first success and the median wall
-time. Ablations of the seed: `--set model.propagation=linearization` or `=mean`.
+default, judged by the same success criterion), in how many of --long-draws such longer
+trials from fresh draws of the initial state it does (its robustness over p(x0)), the median
+ratio of predicted J to the actual cost of the learned trials until the first success (below
+1: the model was optimistic) and the wall time. A summary gives the success rate, the median
+and worst interaction time to the first success and the median wall time. Ablations of the
+seed: `--set model.propagation=linearization` or `=mean`.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/data_efficiency.py \
         --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--out DIR]
     .venv/bin/python benchmarks/data_efficiency.py --config examples/gym_pendulum.toml --seeds 5
+    .venv/bin/python benchmarks/data_efficiency.py --seeds 20 --out DIR --no-run  # re-report
 
 Each seed's process uses one BLAS thread, so W workers use about W cores.
 """
@@ -51,8 +55,13 @@ def _run_seed(config: Path, seed: int, out: Path, overrides: list[str]) -> dict:
     return {"seed": seed, "run": run_dir, "rc": proc.returncode, "wall_s": time.perf_counter() - t0}
 
 
-def _long_trial(run_dir: Path, long_s: float, seed: int) -> bool | None:
-    """Run the final policy for ``long_s`` seconds on the system; judge the success criterion."""
+def _long_trials(run_dir: Path, long_s: float, seed: int, draws: int) -> tuple[bool, int] | None:
+    """Run the final policy for ``long_s`` seconds on the system; judge the success criterion.
+
+    Returns whether the one longer trial (generator ``[seed, 5005]``) succeeded and in how
+    many of ``draws`` further trials (generators ``[seed, 5005, k]``: fresh initial states and
+    noise) it did; None when the run has no optimised policy.
+    """
     from core.rollout import policy_controller, run_trial
     from pilco_cli.artifacts import load_policy
     from pilco_cli.build import build_cost
@@ -72,20 +81,22 @@ def _long_trial(run_dir: Path, long_s: float, seed: int) -> bool | None:
     policy, _ = load_policy(rd.iter_dir(max(done)) / "policy.npz")
     system = build_system(config, str(rd.config_path))
     controller = policy_controller(policy, system.u_max, system.angle_indices)
+    cost = build_cost(config, system)
     T = int(round(long_s / config.system.dt))
-    rng = np.random.default_rng([seed, 5005])
-    states, _ = run_trial(system, controller, T, rng)
-    outcome = judge_trial(
-        build_cost(config, system),
-        states,
-        config.system.dt,
-        system.angle_indices,
-        config.loop.success,
-    )
-    return bool(outcome.success)
+
+    def trial_ok(rng: np.random.Generator) -> bool:
+        states, _ = run_trial(system, controller, T, rng)
+        outcome = judge_trial(
+            cost, states, config.system.dt, system.angle_indices, config.loop.success
+        )
+        return bool(outcome.success)
+
+    first = trial_ok(np.random.default_rng([seed, 5005]))
+    robust = sum(trial_ok(np.random.default_rng([seed, 5005, k])) for k in range(draws))
+    return first, robust
 
 
-def _summarise_seed(res: dict, long_s: float) -> dict:
+def _summarise_seed(res: dict, long_s: float, draws: int) -> dict:
     ledger = json.loads((res["run"] / "run.json").read_text())
     trials = ledger["trials"]
     first = next((k for k, t in enumerate(trials) if t["figures"].get("success") is True), None)
@@ -94,9 +105,19 @@ def _summarise_seed(res: dict, long_s: float) -> dict:
     row["first_success"] = None if first is None else first + 1  # 1-based, random trials count
     row["interaction_s"] = None if first is None else trials[first]["figures"]["interaction_s"]
     row["last_success"] = bool(trials and trials[-1]["figures"].get("success") is True)
-    row["long_success"] = (
-        _long_trial(res["run"], long_s, res["seed"]) if first is not None else None
-    )
+    long = _long_trials(res["run"], long_s, res["seed"], draws) if first is not None else None
+    row["long_success"], row["long_robust"] = (None, None) if long is None else long
+    # model bias: predicted J over the actual cost of each learned trial up to the first
+    # successful one (all learned trials when none succeeded)
+    last = len(trials) if first is None else first + 1
+    ratios = [
+        it["stages"]["rollout"]["figures"]["predicted_J"]
+        / it["stages"]["rollout"]["figures"]["cost_sum"]
+        for it in ledger["iterations"].values()
+        if it["stages"].get("rollout", {}).get("state") == "done"
+        and it["stages"]["rollout"]["figures"]["trial"] < last
+    ]
+    row["bias"] = statistics.median(ratios) if ratios else None
     return row
 
 
@@ -111,7 +132,15 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V")
     ap.add_argument("--long-s", type=float, default=5.0, help="duration of the longer trial, s")
+    ap.add_argument(
+        "--long-draws", type=int, default=20, help="longer trials from fresh initial states"
+    )
     ap.add_argument("--out", type=Path, default=None, help="where the run directories go")
+    ap.add_argument(
+        "--no-run",
+        action="store_true",
+        help="only report the run directories already in --out (wall time: -)",
+    )
     args = ap.parse_args()
 
     config = (args.config or REPO / "configs" / f"{args.scenario}.toml").resolve()
@@ -125,22 +154,34 @@ def main() -> None:
         flush=True,
     )
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        results = list(pool.map(lambda s: _run_seed(config, s, out, args.overrides), seeds))
-    rows = [_summarise_seed(r, args.long_s) for r in results]
+    if args.no_run:
+        if args.out is None:
+            ap.error("--no-run needs --out, the directory of an earlier benchmark")
+        results = [
+            {"seed": s, "run": out / f"{name}-seed{s:03d}", "rc": 0, "wall_s": float("nan")}
+            for s in seeds
+        ]
+    else:
+        with ThreadPoolExecutor(max_workers=args.workers) as pool:
+            results = list(pool.map(lambda s: _run_seed(config, s, out, args.overrides), seeds))
+    rows = [_summarise_seed(r, args.long_s, args.long_draws) for r in results]
 
+    L = f"{args.long_s:g} s"
     print(
         f"\n{'seed':>4}  {'rc':>2}  {'trials':>6}  {'1st success':>11}  {'interaction s':>13}  "
-        f"{'last ok':>7}  {f'{args.long_s:g} s ok':>7}  {'wall s':>7}"
+        f"{'last ok':>7}  {L + ' ok':>7}  {L + ' robust':>10}  {'J/cost':>6}  {'wall s':>7}"
     )
     for r in rows:
+        robust = "-" if r["long_robust"] is None else f"{r['long_robust']}/{args.long_draws}"
         print(
             f"{r['seed']:>4}  {r['rc']:>2}  {r['trials']:>6}  "
             f"{r['first_success'] if r['first_success'] else '-':>11}  "
             f"{r['interaction_s'] if r['interaction_s'] is not None else '-':>13}  "
             f"{'yes' if r['last_success'] else 'no':>7}  "
             f"{'-' if r['long_success'] is None else ('yes' if r['long_success'] else 'no'):>7}  "
-            f"{r['wall_s']:>7.1f}"
+            f"{robust:>10}  "
+            f"{'-' if r['bias'] is None else format(r['bias'], '.2f'):>6}  "
+            f"{'-' if np.isnan(r['wall_s']) else format(r['wall_s'], '.1f'):>7}"
         )
     solved = [r for r in rows if r["first_success"] is not None]
     inter = [r["interaction_s"] for r in solved]
@@ -150,15 +191,23 @@ def main() -> None:
             f"interaction time to first success: median {statistics.median(inter):.1f} s, "
             f"worst {max(inter):.1f} s"
         )
+    robust = sum(r["long_robust"] or 0 for r in rows)
     print(
         f"still succeeding at the end: {sum(r['last_success'] for r in rows)}/{len(rows)}; "
-        f"{args.long_s:g} s trial balanced: {sum(bool(r['long_success']) for r in rows)}/"
-        f"{len(rows)}"
+        f"{L} trial balanced: {sum(bool(r['long_success']) for r in rows)}/{len(rows)}; "
+        f"{L} trials from fresh initial states balanced: {robust}/{args.long_draws * len(rows)}"
     )
-    print(
-        f"wall time per run: median {statistics.median(r['wall_s'] for r in rows):.1f} s; "
-        f"whole benchmark {time.perf_counter() - t0:.1f} s"
-    )
+    biases = [r["bias"] for r in rows if r["bias"] is not None]
+    if biases:
+        print(
+            "predicted J / actual cost of the learned trials to the first success: median "
+            f"{statistics.median(biases):.2f}"
+        )
+    if not args.no_run:
+        print(
+            f"wall time per run: median {statistics.median(r['wall_s'] for r in rows):.1f} s; "
+            f"whole benchmark {time.perf_counter() - t0:.1f} s"
+        )
 
 
 if __name__ == "__main__":
