@@ -7,9 +7,10 @@ still succeeded, whether the final policy also balances for a longer trial (--lo
 default, judged by the same success criterion), in how many of --long-draws such longer
 trials from fresh draws of the initial state it does (its robustness over p(x0)), the median
 ratio of predicted J to the actual cost of the learned trials until the first success (below
-1: the model was optimistic) and the wall time. A summary gives the success rate, the median
-and worst interaction time to the first success and the median wall time. Ablations of the
-seed: `--set model.propagation=linearization` or `=mean`.
+1: the model was optimistic) and the wall time. A summary gives the success rate, how many
+runs met the stopping rule (the last K trials in a row succeeded), the median and worst
+interaction time to the first success and the median wall time. Ablations of the seed:
+`--set model.propagation=linearization` or `=mean`.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/data_efficiency.py \
         --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--out DIR]
@@ -105,6 +106,13 @@ def _summarise_seed(res: dict, long_s: float, draws: int) -> dict:
     row["first_success"] = None if first is None else first + 1  # 1-based, random trials count
     row["interaction_s"] = None if first is None else trials[first]["figures"]["interaction_s"]
     row["last_success"] = bool(trials and trials[-1]["figures"].get("success") is True)
+    # solved: the loop's own stopping rule, the last K trials in a row succeeded
+    from pilco_cli.config import load_config
+
+    K = load_config(res["run"] / "config.toml").loop.success.consecutive
+    row["solved"] = len(trials) >= K and all(
+        t["figures"].get("success") is True for t in trials[-K:]
+    )
     long = _long_trials(res["run"], long_s, res["seed"], draws) if first is not None else None
     row["long_success"], row["long_robust"] = (None, None) if long is None else long
     # model bias: predicted J over the actual cost of each learned trial up to the first
@@ -196,6 +204,10 @@ def main() -> None:
         f"still succeeding at the end: {sum(r['last_success'] for r in rows)}/{len(rows)}; "
         f"{L} trial balanced: {sum(bool(r['long_success']) for r in rows)}/{len(rows)}; "
         f"{L} trials from fresh initial states balanced: {robust}/{args.long_draws * len(rows)}"
+    )
+    print(
+        "solved (the run's last K trials in a row succeeded): "
+        f"{sum(r['solved'] for r in rows)}/{len(rows)}"
     )
     biases = [r["bias"] for r in rows if r["bias"] is not None]
     if biases:
