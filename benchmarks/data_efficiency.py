@@ -8,7 +8,8 @@ default, judged by the same success criterion), in how many of --long-draws such
 trials from fresh draws of the initial state it does (its robustness over p(x0)), the median
 ratio of predicted J to the actual cost of the learned trials until the first success (below
 1: the model was optimistic) and the wall time. A summary gives the success rate, how many
-runs met the stopping rule (the last K trials in a row succeeded), the median and worst
+learned trials failed although the model predicted them to succeed, how many runs met the
+stopping rule (the last K trials in a row succeeded), the median and worst
 interaction time to the first success and the median wall time. Ablations of the seed:
 `--set model.propagation=linearization` or `=mean`.
 
@@ -126,7 +127,31 @@ def _summarise_seed(res: dict, long_s: float, draws: int) -> dict:
         and it["stages"]["rollout"]["figures"]["trial"] < last
     ]
     row["bias"] = statistics.median(ratios) if ratios else None
+    row["failed"], row["false_ok"] = _predicted_successes(res["run"], ledger)
     return row
+
+
+def _predicted_successes(run_dir: Path, ledger: dict) -> tuple[int, int]:
+    """Failed learned trials, and how many of them the model predicted to succeed.
+
+    A predicted success: the predicted expected immediate cost (rollout.npz) is below the
+    success threshold at every step of the success window, the criterion the trial failed.
+    """
+    from pilco_cli.artifacts import load_rollout
+    from pilco_cli.config import load_config
+
+    success = load_config(run_dir / "config.toml").loop.success
+    failed = false_ok = 0
+    for i, it in ledger["iterations"].items():
+        rollout = it["stages"].get("rollout", {})
+        if rollout.get("state") != "done" or rollout["figures"]["success"]:
+            continue
+        arrays, _ = load_rollout(run_dir / f"iter-{int(i):03d}" / "rollout.npz")
+        t = arrays["t"]
+        window = t >= t[-1] - success.window_s - 1e-9 * max(1.0, t[-1])
+        failed += 1
+        false_ok += bool(np.all(arrays["predicted_cost_mean"][window] < success.threshold))
+    return failed, false_ok
 
 
 def main() -> None:
@@ -204,6 +229,11 @@ def main() -> None:
         f"still succeeding at the end: {sum(r['last_success'] for r in rows)}/{len(rows)}; "
         f"{L} trial balanced: {sum(bool(r['long_success']) for r in rows)}/{len(rows)}; "
         f"{L} trials from fresh initial states balanced: {robust}/{args.long_draws * len(rows)}"
+    )
+    print(
+        f"failed learned trials: {sum(r['failed'] for r in rows)}, of which the model predicted "
+        f"success (expected cost below the threshold in the window): "
+        f"{sum(r['false_ok'] for r in rows)}"
     )
     print(
         "solved (the run's last K trials in a row succeeded): "
