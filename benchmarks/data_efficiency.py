@@ -9,9 +9,9 @@ trials from fresh draws of the initial state it does (its robustness over p(x0))
 ratio of predicted J to the actual cost of the learned trials until the first success (below
 1: the model was optimistic) and the wall time. A summary gives the success rate, how many
 learned trials failed although the model predicted them to succeed, how many runs met the
-stopping rule (the last K trials in a row succeeded), the median and worst
-interaction time to the first success and the median wall time. Ablations of the seed:
-`--set model.propagation=linearization` or `=mean`.
+stopping rule (the last K trials in a row succeeded), the median and worst interaction time
+and wall time (ledger timestamps) to the first success and the median wall time of a whole
+run. Ablations of the seed: `--set model.propagation=linearization` or `=mean`.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/data_efficiency.py \
         --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--out DIR]
@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +129,13 @@ def _summarise_seed(res: dict, long_s: float, draws: int) -> dict:
     ]
     row["bias"] = statistics.median(ratios) if ratios else None
     row["failed"], row["false_ok"] = _predicted_successes(res["run"], ledger)
+    # wall time from `pilco init` to the end of the first successful trial's rollout
+    row["wall_first_s"] = None
+    for it in ledger["iterations"].values():
+        rollout = it["stages"].get("rollout", {})
+        if first is not None and rollout.get("figures", {}).get("trial") == first:
+            created = datetime.fromisoformat(ledger["created"])
+            row["wall_first_s"] = (datetime.fromisoformat(rollout["finished"]) - created).seconds
     return row
 
 
@@ -244,6 +252,12 @@ def main() -> None:
         print(
             "predicted J / actual cost of the learned trials to the first success: median "
             f"{statistics.median(biases):.2f}"
+        )
+    firsts = [r["wall_first_s"] for r in rows if r["wall_first_s"] is not None]
+    if firsts:
+        print(
+            f"wall time to the first success (ledger timestamps): median "
+            f"{statistics.median(firsts):.0f} s, worst {max(firsts):.0f} s"
         )
     if not args.no_run:
         print(
