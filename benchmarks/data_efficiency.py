@@ -135,7 +135,9 @@ def _summarise_seed(res: dict, long_s: float, draws: int) -> dict:
         rollout = it["stages"].get("rollout", {})
         if first is not None and rollout.get("figures", {}).get("trial") == first:
             created = datetime.fromisoformat(ledger["created"])
-            row["wall_first_s"] = (datetime.fromisoformat(rollout["finished"]) - created).seconds
+            row["wall_first_s"] = (
+                datetime.fromisoformat(rollout["finished"]) - created
+            ).total_seconds()
     return row
 
 
