@@ -149,6 +149,7 @@ def _predicted_successes(run_dir: Path, ledger: dict) -> tuple[int, int]:
     """
     from pilco_cli.artifacts import load_rollout
     from pilco_cli.config import load_config
+    from pilco_cli.stages.rollout import success_window
 
     success = load_config(run_dir / "config.toml").loop.success
     failed = false_ok = 0
@@ -157,8 +158,7 @@ def _predicted_successes(run_dir: Path, ledger: dict) -> tuple[int, int]:
         if rollout.get("state") != "done" or rollout["figures"]["success"]:
             continue
         arrays, _ = load_rollout(run_dir / f"iter-{int(i):03d}" / "rollout.npz")
-        t = arrays["t"]
-        window = t >= t[-1] - success.window_s - 1e-9 * max(1.0, t[-1])
+        window = success_window(arrays["t"], success)
         failed += 1
         false_ok += bool(np.all(arrays["predicted_cost_mean"][window] < success.threshold))
     return failed, false_ok

@@ -164,8 +164,8 @@ def judge_trial(
     t = dt * np.arange(states.shape[0])
     # 1) immediate costs
     c = np.asarray(cost.evaluate(augment(states, angle_indices)), dtype=np.float64)
-    # 2) the window (a small tolerance so that t_T - window_s on the grid is included)
-    in_window = t >= t[-1] - success.window_s - 1e-9 * max(1.0, t[-1])
+    # 2) the window
+    in_window = success_window(t, success)
     window_max = float(c[in_window].max())
     return TrialOutcome(
         t=t,
@@ -174,6 +174,24 @@ def judge_trial(
         success=bool(window_max < success.threshold),
         window_max=window_max,
     )
+
+
+def success_window(t: np.ndarray, success: SuccessConfig) -> np.ndarray:
+    """Mask of the times ``t_k >= t_T - window_s`` that the success criterion judges.
+
+    Parameters
+    ----------
+    t : ndarray of shape (T+1,)
+        Times of the trial's states, s.
+    success : SuccessConfig
+
+    Returns
+    -------
+    ndarray of bool, shape (T+1,)
+        All True when the trial is shorter than the window. A small tolerance keeps
+        ``t_T - window_s`` itself in the window when it lies on the time grid.
+    """
+    return t >= t[-1] - success.window_s - 1e-9 * max(1.0, float(t[-1]))
 
 
 def interaction_seconds(ledger: Ledger, dt: float, position: int | None = None) -> float:
