@@ -11,7 +11,9 @@ J(θ) with :func:`core.learn.improve_policy` (``[optimizer]``; the RBF length sc
 ``policy.lengthscale_range``). With ``optimizer.restarts = R`` it then optimises R more times,
 each from a fresh initial policy drawn with ``RunDir.rng("policy-init", III, r)``, r = 1..R,
 and keeps the policy of lowest predicted J (J0 stays J of the start policy; the evaluations
-of every start are counted and traced, ``start`` numbering them from 0).
+of every start are counted and traced, ``start`` numbering them from 0). The restarts are
+skipped when the warm start succeeded in its own trial (the rollout of iteration III - 1),
+unless ``optimizer.restart_after_success`` is true.
 
 Outputs (each written atomically; run.json records the stage as done only after all of them)
 -------------------------------------------------------------------------------------------
@@ -173,6 +175,30 @@ def _start_policy(
     return policy, start, f"the initial {config.policy.kind} policy"
 
 
+def _restarts(ledger: Ledger, config: Config, start: dict[str, Any], it: int) -> tuple[int, str]:
+    """How many restarts iteration ``it`` runs, and a phrase for the log.
+
+    ``optimizer.restarts``, or none when the start is the warm start of iteration ``it - 1``,
+    that iteration's rollout is done and succeeded, and ``optimizer.restart_after_success``
+    is false: the warm start then already solves the task on the system.
+    """
+    oc = config.optimizer
+    if oc.restarts == 0:
+        return 0, ""
+    prev = it - 1
+    solved = (
+        start["kind"] == "warm"
+        and done(ledger, "rollout", prev)
+        and bool(ledger.iterations[prev].stages["rollout"].figures.get("success", False))
+    )
+    if solved and not oc.restart_after_success:
+        return 0, (
+            f"; no restart: the warm start succeeded in its trial of iteration {prev} "
+            "(optimizer.restart_after_success = false)"
+        )
+    return oc.restarts, f"; then {oc.restarts} restart(s) from fresh initial policies"
+
+
 def _up_to_date(rd: RunDir, it: int, inputs: dict[str, Any]) -> str | None:
     """None if the done stage's artifacts load and were made from ``inputs``; else why not."""
     d = rd.iter_dir(it)
@@ -321,14 +347,16 @@ def optimize(
             )
         why = "--force" if reason is None else reason
         typer.echo(f"iteration {it}: optimising {rel} again ({why})")
-    # 5) the problem
+    # 5) the problem and the number of restarts
     problem = policy_problem(config, system, gp)
     oc = config.optimizer
     budget = max_evals(config)
+    n_restarts, restart_text = _restarts(ledger, config, start, it)
     typer.echo(
         f"iteration {it}: optimising a {config.policy.kind} policy of {policy0.n_params} "
         f"parameters over H = {problem.H} steps ({config.model.propagation}), from "
         f"{start_text}; {oc.method}, at most {oc.max_iter} iterations and {budget} evaluations"
+        f"{restart_text}"
     )
     # 6) optimise, predict, write, record
     with rd.stage(STAGE, it) as rec:
@@ -339,7 +367,7 @@ def optimize(
                 console, trace, problem, policy0, config, budget, lengthscale_range
             )
             restart_J = []
-            for r in range(1, oc.restarts + 1):
+            for r in range(1, n_restarts + 1):
                 trace.start = r
                 fresh = initial_policy(config, system, rd.rng(POLICY_INIT_STAGE, it, r))
                 cand, res_r = _run_optimizer(
@@ -380,6 +408,8 @@ def optimize(
                     "tol": oc.tol,
                     "lengthscale_range": lengthscale_range,
                     "restarts": oc.restarts,
+                    "restart_after_success": oc.restart_after_success,
+                    "restarts_run": n_restarts,
                     "restart_J": restart_J,
                 },
                 "propagation": config.model.propagation,
@@ -420,6 +450,7 @@ def optimize(
             "seconds": round(seconds, 3),
             "warm_start": start["kind"] == "warm",
             "message": result.message,
+            "restarts_run": n_restarts,
             "restart_J": restart_J,
         }
         ledger.iterations[it].figures.update({"J0": result.J0, "J": result.J})

@@ -321,3 +321,30 @@ def test_restarts_keep_the_lowest_predicted_J_of_every_start(cli, tmp_path):
     assert not np.array_equal(
         initial_policy(config, system, rd.rng("policy-init", 1, 1)).params, start.params
     )
+
+
+@pytest.mark.parametrize(
+    "sets, starts",
+    [
+        (("loop.success.threshold=2.0",), [0]),  # every trial succeeds: no restart
+        (("loop.success.threshold=2.0", "optimizer.restart_after_success=true"), [0, 1]),
+        ((), [0, 1]),  # the trial of iteration 1 fails: the restart runs
+    ],
+)
+def test_restarts_are_skipped_after_the_warm_start_succeeded(cli, tmp_path, sets, starts):
+    """Iteration 2 starts from the policy of iteration 1; its restart runs unless that policy
+    succeeded in its own trial (or optimizer.restart_after_success asks for it anyway)."""
+    run = make_run(cli, tmp_path, "optimizer.restarts=1", *sets, max_iter=3)
+    ok(cli("optimize", run))
+    assert sorted({t["start"] for t in trace(run)}) == [0, 1]  # iteration 1: initial start
+    ok(cli("rollout", run))
+    succeeded = RunDir.open(run).ledger.iterations[1].figures["success"]
+    assert succeeded == ("loop.success.threshold=2.0" in sets)
+    ok(cli("fit", run))
+    out = ok(cli("optimize", run))
+    assert sorted({t["start"] for t in trace(run, 2)}) == starts
+    pdoc = doc(run, "policy.json", 2)
+    assert pdoc["optimizer"]["restarts_run"] == len(starts) - 1
+    assert len(pdoc["optimizer"]["restart_J"]) == len(starts) - 1
+    if starts == [0]:
+        assert "no restart: the warm start succeeded in its trial of iteration 1" in out
