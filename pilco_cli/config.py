@@ -398,13 +398,14 @@ class OptimizerConfig(_Section):
         description="extra policy optimisations per iteration, each from a fresh initial policy "
         "(generator 'policy-init' of the iteration and restart); the policy with the lowest "
         "predicted J is kept, so a warm start stuck in a local minimum can be left (count); "
-        "skipped when the warm start's own trial succeeded, see restart_after_success",
+        "see restart_after_success",
     )
     restart_after_success: bool = Field(
-        False,
-        description="also run the restarts when the warm start (the policy of the previous "
-        "iteration) succeeded in its own trial; by default they are skipped then, as a fresh "
-        "policy seldom beats one that already solves the task (true/false)",
+        True,
+        description="run the restarts also when the warm start (the policy of the previous "
+        "iteration) succeeded in its own trial; false skips them then, which halves the "
+        "optimisation time of the iterations after a success where a fresh policy seldom "
+        "beats the warm start (true/false)",
     )
 
 

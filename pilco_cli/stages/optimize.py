@@ -12,8 +12,8 @@ J(θ) with :func:`core.learn.improve_policy` (``[optimizer]``; the RBF length sc
 each from a fresh initial policy drawn with ``RunDir.rng("policy-init", III, r)``, r = 1..R,
 and keeps the policy of lowest predicted J (J0 stays J of the start policy; the evaluations
 of every start are counted and traced, ``start`` numbering them from 0). The restarts are
-skipped when the warm start succeeded in its own trial (the rollout of iteration III - 1),
-unless ``optimizer.restart_after_success`` is true.
+skipped when ``optimizer.restart_after_success`` is false and the warm start succeeded in its
+own trial (the rollout of iteration III - 1).
 
 Outputs (each written atomically; run.json records the stage as done only after all of them)
 -------------------------------------------------------------------------------------------
@@ -178,9 +178,9 @@ def _start_policy(
 def _restarts(ledger: Ledger, config: Config, start: dict[str, Any], it: int) -> tuple[int, str]:
     """How many restarts iteration ``it`` runs, and a phrase for the log.
 
-    ``optimizer.restarts``, or none when the start is the warm start of iteration ``it - 1``,
-    that iteration's rollout is done and succeeded, and ``optimizer.restart_after_success``
-    is false: the warm start then already solves the task on the system.
+    ``optimizer.restarts``, or none when ``optimizer.restart_after_success`` is false, the
+    start is the warm start of iteration ``it - 1`` and that iteration's rollout is done and
+    succeeded: the warm start then already solves the task on the system.
     """
     oc = config.optimizer
     if oc.restarts == 0:

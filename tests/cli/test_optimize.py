@@ -323,23 +323,27 @@ def test_restarts_keep_the_lowest_predicted_J_of_every_start(cli, tmp_path):
     )
 
 
+SUCCEED = "loop.success.threshold=2.0"  # above every immediate cost: each trial succeeds
+
+
 @pytest.mark.parametrize(
     "sets, starts",
     [
-        (("loop.success.threshold=2.0",), [0]),  # every trial succeeds: no restart
-        (("loop.success.threshold=2.0", "optimizer.restart_after_success=true"), [0, 1]),
-        ((), [0, 1]),  # the trial of iteration 1 fails: the restart runs
+        # every trial succeeds: no restart after the successful trial of iteration 1 ...
+        ((SUCCEED, "optimizer.restart_after_success=false"), [0]),
+        ((SUCCEED, "optimizer.restart_after_success=true"), [0, 1]),  # ... unless asked for
+        (("optimizer.restart_after_success=false",), [0, 1]),  # the trial failed: restart
     ],
 )
 def test_restarts_are_skipped_after_the_warm_start_succeeded(cli, tmp_path, sets, starts):
-    """Iteration 2 starts from the policy of iteration 1; its restart runs unless that policy
-    succeeded in its own trial (or optimizer.restart_after_success asks for it anyway)."""
+    """Iteration 2 starts from the policy of iteration 1; with restart_after_success = false
+    its restart runs only if that policy failed in its own trial."""
     run = make_run(cli, tmp_path, "optimizer.restarts=1", *sets, max_iter=3)
     ok(cli("optimize", run))
     assert sorted({t["start"] for t in trace(run)}) == [0, 1]  # iteration 1: initial start
     ok(cli("rollout", run))
     succeeded = RunDir.open(run).ledger.iterations[1].figures["success"]
-    assert succeeded == ("loop.success.threshold=2.0" in sets)
+    assert succeeded == (SUCCEED in sets)
     ok(cli("fit", run))
     out = ok(cli("optimize", run))
     assert sorted({t["start"] for t in trace(run, 2)}) == starts
