@@ -137,7 +137,7 @@ def test_policy_problem():
     config, system = setup(CARTPOLE, "model.propagation=linearization", "cost.exploration=-0.2")
     gp = small_gp(np.random.default_rng(0), 6, 4)
     problem = policy_problem(config, system, gp)
-    assert problem.H == 25 and problem.exploration == -0.2
+    assert problem.H == 40 and problem.exploration == -0.2
     assert np.array_equal(problem.mu0, np.zeros(4))
     assert np.array_equal(problem.Sigma0, np.diag(np.full(4, 0.1**2)))
     assert np.array_equal(problem.u_max, [10.0])
@@ -146,7 +146,7 @@ def test_policy_problem():
     # J of a policy is finite and the prediction has the horizon's length
     policy = initial_policy(config, system, np.random.default_rng(1))
     pred = problem.predict(policy)
-    assert pred.mu.shape == (26, 4) and np.isfinite(pred.J)
+    assert pred.mu.shape == (41, 4) and np.isfinite(pred.J)
 
 
 def test_policy_problem_needs_every_state_predicted():

@@ -18,7 +18,8 @@ def init(cli, run, *args):
 
 
 def test_cartpole_trial_readable_with_plain_mcap(cli, tmp_path):
-    """The issue's check: 25 steps of 4-D states 0.1 s apart, |u| <= 10 N, schemas everywhere."""
+    """The issue's check: 40 steps (4 s) of 4-D states 0.1 s apart, |u| <= 10 N, schemas
+    everywhere."""
     run = tmp_path / "R"
     init(cli, run)
     r = cli("collect", run, "--random")
@@ -33,10 +34,10 @@ def test_cartpole_trial_readable_with_plain_mcap(cli, tmp_path):
         assert ch.schema_id in summary.schemas
         assert summary.schemas[ch.schema_id].encoding == "jsonschema"
     steps = [json.loads(m.data) for _, _, m in records]
-    assert len(steps) == 26  # 25 steps: x_0 .. x_25
+    assert len(steps) == 41  # 40 steps: x_0 .. x_40
     states = np.array([s["state"] for s in steps])
     controls = np.array([s["control"] for s in steps[:-1]])
-    assert states.shape == (26, 4) and controls.shape == (25, 1)
+    assert states.shape == (41, 4) and controls.shape == (40, 1)
     assert "control" not in steps[-1]
     assert np.allclose(np.diff([s["t"] for s in steps]), 0.1, rtol=0, atol=1e-12)
     assert np.all(np.diff([m.log_time for _, _, m in records]) == 100_000_000)
@@ -48,7 +49,7 @@ def test_cartpole_trial_readable_with_plain_mcap(cli, tmp_path):
     assert json.loads(p["state_names"]) == ["x", "x_dot", "theta_dot", "theta"]
     ledger = RunDir.open(run).ledger
     assert [(t.index, t.file, t.source, t.steps) for t in ledger.trials] == [
-        (0, "trials/trial-000.mcap", "random", 25)
+        (0, "trials/trial-000.mcap", "random", 40)
     ]
     assert ledger.stages["collect"].state == "done"
 

@@ -40,7 +40,7 @@ def error_of(write, text: str, overrides=()) -> str:
 def test_published_cartpole_settings():
     c = load_config(CARTPOLE)
     s = c.system
-    assert (s.kind, s.name, s.dt, s.horizon, s.steps) == ("mujoco", "cartpole", 0.1, 2.5, 25)
+    assert (s.kind, s.name, s.dt, s.horizon, s.steps) == ("mujoco", "cartpole", 0.1, 4.0, 40)
     assert s.init_mean == [0.0] * 4 and s.init_std == [0.1] * 4 and s.noise_std == 0.01
     assert c.policy.kind == "rbf" and c.policy.n_basis == 50
     assert c.policy.init_log_lengthscales == pytest.approx(
