@@ -1,0 +1,124 @@
+"""The report helpers of benchmarks/data_efficiency.py and benchmarks/robustness.py, on tiny
+pendulum runs whose success is fixed by the threshold: 2.0 lies above every immediate cost
+(each trial succeeds), 1e-9 below every one (each fails)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import statistics
+
+import numpy as np
+import pytest
+
+from tests.cli.conftest import PENDULUM, REPO
+
+TINY = (
+    "system.horizon=1.0",
+    "model.restarts=0",
+    "model.max_iter=20",
+    "policy.n_basis=5",
+    "optimizer.max_iter=5",
+    "optimizer.restarts=0",
+    "loop.success.consecutive=2",
+)
+
+
+def bench(name):
+    """benchmarks/NAME.py as a module (the benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(
+        f"bench_{name}", REPO / "benchmarks" / f"{name}.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Two 2-iteration pendulum runs (seed 3): every trial succeeds / every trial fails."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    out = {}
+    for label, threshold in (("ok", "2.0"), ("fail", "1e-9")):
+        run = tmp_path_factory.mktemp("bench") / f"pendulum-seed003-{label}"
+        args = ["run", str(PENDULUM), "--run", str(run), "--seed", "3", "--iterations", "2"]
+        for item in (*TINY, f"loop.success.threshold={threshold}"):
+            args += ["--set", item]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        out[label] = run
+    return out
+
+
+def ledger(run):
+    return json.loads((run / "run.json").read_text())
+
+
+def test_summary_of_a_run_whose_trials_all_succeed(runs):
+    de = bench("data_efficiency")
+    run = runs["ok"]
+    row = de._summarise_seed({"seed": 3, "run": run, "rc": 0, "wall_s": 1.0}, 2.0, 4)
+    led = ledger(run)
+    # the random trial, then two learned trials that both succeed: solved (2 in a row)
+    assert [t["figures"].get("success") for t in led["trials"]] == [None, True, True]
+    assert (row["trials"], row["first_success"], row["interaction_s"]) == (3, 2, 2.0)
+    assert row["last_success"] and row["solved"]
+    assert (row["long_success"], row["long_robust"]) == (True, 4)
+    assert (row["failed"], row["false_ok"]) == (0, 0)
+    # model bias up to the first success: the first learned trial only
+    fig = led["iterations"]["1"]["stages"]["rollout"]["figures"]
+    assert row["bias"] == pytest.approx(fig["predicted_J"] / fig["cost_sum"], rel=1e-12)
+    assert 0.0 <= row["wall_first_s"] <= 600.0
+
+
+def test_summary_of_a_run_whose_trials_all_fail(runs):
+    de = bench("data_efficiency")
+    run = runs["fail"]
+    row = de._summarise_seed({"seed": 3, "run": run, "rc": 0, "wall_s": 1.0}, 2.0, 4)
+    led = ledger(run)
+    assert row["trials"] == 3 and row["first_success"] is None and row["interaction_s"] is None
+    assert not row["last_success"] and not row["solved"]
+    assert (row["long_success"], row["long_robust"]) == (None, None)  # no success: not run
+    # both learned trials failed; the predicted expected cost is never below 1e-9
+    assert (row["failed"], row["false_ok"]) == (2, 0)
+    ratios = [
+        it["stages"]["rollout"]["figures"]["predicted_J"]
+        / it["stages"]["rollout"]["figures"]["cost_sum"]
+        for it in led["iterations"].values()
+    ]
+    assert len(ratios) == 2 and row["bias"] == pytest.approx(statistics.median(ratios))
+    assert row["wall_first_s"] is None
+
+
+def test_robustness_rows(runs):
+    rb = bench("robustness")
+    k, row = rb._seed_row(runs["ok"], 3, 5, 2.0)
+    assert k == 2 and row.tolist() == [5, 5, 0, 0]
+    k, row = rb._seed_row(runs["fail"], 3, 5, 2.0)
+    assert k == 2 and row.tolist() == [0, 0, 5, 0]
+
+
+def test_gp_mean_states_retrace_a_training_trial(runs):
+    """The GP of iteration 2 was trained on trial 1 (policy of iteration 1): its posterior
+    mean, simulated under that policy from trial 1's first state, retraces trial 1."""
+    from core.rollout import policy_controller
+    from pilco_cli.artifacts import load_model, load_policy
+    from pilco_cli.trials import read_trial
+
+    rb = bench("robustness")
+    run = runs["ok"]
+    gp = load_model(run / "iter-002" / "model.npz")
+    policy, doc = load_policy(run / "iter-001" / "policy.npz")
+    u_max, angles = np.asarray(doc["u_max"]), doc["angle_indices"]
+    controller = policy_controller(policy, u_max, angles)
+    trial = read_trial(run / "trials" / "trial-001.mcap")
+    states = rb._gp_mean_states(gp, controller, trial.states[0], 10, u_max, angles)
+    assert states.shape == trial.states.shape and np.array_equal(states[0], trial.states[0])
+    # one step from a measured state: within a few noise levels (noise std 0.01)
+    assert np.abs(states[1] - trial.states[1]).max() < 0.05
+    # and the whole 1 s trial stays close, far closer than the motion itself
+    err = np.abs(states - trial.states).max()
+    assert err < 0.2 * np.abs(trial.states - trial.states[0]).max()
