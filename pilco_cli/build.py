@@ -58,18 +58,25 @@ def input_map(system: System) -> InputMap:
     return InputMap(len(system.state_names), len(system.control_names), system.angle_indices)
 
 
-def initial_state(config: Config) -> tuple[np.ndarray, np.ndarray]:
+def initial_state(config: Config, std_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """The initial state distribution ``x0 ~ N(mu0, Sigma0)`` of the config.
+
+    Parameters
+    ----------
+    config : Config
+    std_scale : float
+        Factor on ``system.init_std`` (``optimizer.init_std_scale`` for the distribution the
+        policy is optimised for; 1 for the trials' own).
 
     Returns
     -------
     mu0 : ndarray of shape (D,)
         ``system.init_mean``.
     Sigma0 : ndarray of shape (D, D)
-        ``diag(system.init_std²)``.
+        ``diag((std_scale * system.init_std)²)``.
     """
     mu0 = np.asarray(config.system.init_mean, dtype=np.float64)
-    Sigma0 = np.diag(np.asarray(config.system.init_std, dtype=np.float64) ** 2)
+    Sigma0 = np.diag((std_scale * np.asarray(config.system.init_std, dtype=np.float64)) ** 2)
     return mu0, Sigma0
 
 
@@ -179,7 +186,9 @@ def initial_policy(
     return LinearPolicy(A, np.zeros(imap.F))
 
 
-def policy_problem(config: Config, system: System, gp: GP) -> PolicyProblem:
+def policy_problem(
+    config: Config, system: System, gp: GP, *, std_scale: float = 1.0
+) -> PolicyProblem:
     """J(θ)'s ingredients: the GP block, the cost, the initial state, the horizon.
 
     Parameters
@@ -189,6 +198,10 @@ def policy_problem(config: Config, system: System, gp: GP) -> PolicyProblem:
     system : System
     gp : core.gp.GP
         Trained on inputs ``[augmented state, u]`` with one output per state, in state order.
+    std_scale : float
+        Factor on ``system.init_std`` in the initial state distribution
+        (:func:`initial_state`): ``optimizer.init_std_scale`` for the problem the policy is
+        optimised on, 1 (the default) for the prediction of a trial.
 
     Raises
     ------
@@ -205,7 +218,7 @@ def policy_problem(config: Config, system: System, gp: GP) -> PolicyProblem:
             f"order [{', '.join(names)}] from {imap.gp_dim} inputs; this model has {gp.E} "
             f"output(s) [{', '.join(targets)}] and {gp.D} inputs (leave model.targets unset)"
         )
-    mu0, Sigma0 = initial_state(config)
+    mu0, Sigma0 = initial_state(config, std_scale)
     return PolicyProblem(
         u_max=np.asarray(system.u_max, dtype=np.float64),
         dynamics=GPBlock(gp, config.model.propagation),

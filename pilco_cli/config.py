@@ -400,6 +400,14 @@ class OptimizerConfig(_Section):
         "predicted J is kept, so a warm start stuck in a local minimum can be left (count); "
         "see restart_after_success",
     )
+    init_std_scale: PosFloat = Field(
+        1.0,
+        description="the policy is optimised for initial states x0 ~ N(system.init_mean, "
+        "diag((init_std_scale * system.init_std)^2)): above 1, a start distribution wider "
+        "than the trials' makes it robust to initial states no trial has visited; the "
+        "predictions (prediction.npz, the predicted J) stay those of the trials' own "
+        "distribution (dimensionless)",
+    )
     restart_after_success: bool = Field(
         True,
         description="run the restarts also when the warm start (the policy of the previous "

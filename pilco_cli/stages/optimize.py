@@ -13,7 +13,10 @@ each from a fresh initial policy drawn with ``RunDir.rng("policy-init", III, r)`
 and keeps the policy of lowest predicted J (J0 stays J of the start policy; the evaluations
 of every start are counted and traced, ``start`` numbering them from 0). The restarts are
 skipped when ``optimizer.restart_after_success`` is false and the warm start succeeded in its
-own trial (the rollout of iteration III - 1).
+own trial (the rollout of iteration III - 1). J is that of x0 ~ N(init_mean,
+diag((optimizer.init_std_scale * init_std)²)), the distribution the policy is optimised for;
+the prediction and ``predicted_J`` are those of the trials' own distribution (the same J when
+the scale is 1).
 
 Outputs (each written atomically; run.json records the stage as done only after all of them)
 -------------------------------------------------------------------------------------------
@@ -347,16 +350,21 @@ def optimize(
             )
         why = "--force" if reason is None else reason
         typer.echo(f"iteration {it}: optimising {rel} again ({why})")
-    # 5) the problem and the number of restarts
-    problem = policy_problem(config, system, gp)
+    # 5) the problems (optimised on, predicted with) and the number of restarts
     oc = config.optimizer
+    problem = policy_problem(config, system, gp)
+    plan = problem
+    scale_text = ""
+    if oc.init_std_scale != 1.0:
+        plan = policy_problem(config, system, gp, std_scale=oc.init_std_scale)
+        scale_text = f", for x0 of {oc.init_std_scale:g} x system.init_std"
     budget = max_evals(config)
     n_restarts, restart_text = _restarts(ledger, config, start, it)
     typer.echo(
         f"iteration {it}: optimising a {config.policy.kind} policy of {policy0.n_params} "
-        f"parameters over H = {problem.H} steps ({config.model.propagation}), from "
-        f"{start_text}; {oc.method}, at most {oc.max_iter} iterations and {budget} evaluations"
-        f"{restart_text}"
+        f"parameters over H = {problem.H} steps ({config.model.propagation}{scale_text}), "
+        f"from {start_text}; {oc.method}, at most {oc.max_iter} iterations and {budget} "
+        f"evaluations{restart_text}"
     )
     # 6) optimise, predict, write, record
     with rd.stage(STAGE, it) as rec:
@@ -364,14 +372,14 @@ def optimize(
         t0 = time.perf_counter()
         try:
             policy, result = _run_optimizer(
-                console, trace, problem, policy0, config, budget, lengthscale_range
+                console, trace, plan, policy0, config, budget, lengthscale_range
             )
             restart_J = []
             for r in range(1, n_restarts + 1):
                 trace.start = r
                 fresh = initial_policy(config, system, rd.rng(POLICY_INIT_STAGE, it, r))
                 cand, res_r = _run_optimizer(
-                    console, trace, problem, fresh, config, budget, lengthscale_range
+                    console, trace, plan, fresh, config, budget, lengthscale_range
                 )
                 restart_J.append(res_r.J)
                 if res_r.J < result.J:
@@ -398,6 +406,7 @@ def optimize(
                 "iteration": it,
                 "J0": result.J0,
                 "J": result.J,
+                "predicted_J": pred.J,
                 "n_evals": result.n_evals,
                 "message": result.message,
                 "inputs": inputs,
@@ -407,6 +416,7 @@ def optimize(
                     "max_evals": budget,
                     "tol": oc.tol,
                     "lengthscale_range": lengthscale_range,
+                    "init_std_scale": oc.init_std_scale,
                     "restarts": oc.restarts,
                     "restart_after_success": oc.restart_after_success,
                     "restarts_run": n_restarts,
@@ -446,6 +456,7 @@ def optimize(
         rec.figures = {
             "J0": result.J0,
             "J": result.J,
+            "predicted_J": pred.J,
             "n_evals": result.n_evals,
             "seconds": round(seconds, 3),
             "warm_start": start["kind"] == "warm",
@@ -453,7 +464,9 @@ def optimize(
             "restarts_run": n_restarts,
             "restart_J": restart_J,
         }
-        ledger.iterations[it].figures.update({"J0": result.J0, "J": result.J})
+        ledger.iterations[it].figures.update(
+            {"J0": result.J0, "J": result.J, "predicted_J": pred.J}
+        )
     typer.echo(
         f"iteration {it}: J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations "
         f"({seconds:.1f} s; {result.message}); wrote {rel}, "

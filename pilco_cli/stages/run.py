@@ -156,7 +156,7 @@ def iteration_row(ledger: Ledger, iteration: int, dt: float) -> IterationRow | N
         trials=position + 1,
         interaction_s=interaction_seconds(ledger, dt, position),
         train_nll=float(it.figures.get("train_nll", float("nan"))),
-        predicted_J=float(it.figures.get("J", float("nan"))),
+        predicted_J=float(it.figures.get("predicted_J", it.figures.get("J", float("nan")))),
         trial_cost=float(trial.figures.get("cost_sum", float("nan"))),
         success=bool(trial.figures.get("success", False)),
         wall_s=wall,

@@ -19,6 +19,7 @@ FAST = (
     "system.horizon=1.0",
     "model.restarts=0",
     "optimizer.restarts=0",  # one start per optimisation; restarts have their own test
+    "optimizer.init_std_scale=1.0",  # J is the trials' distribution's; the scale has its test
     "model.max_iter=20",
     "policy.n_basis=10",
 )
@@ -352,3 +353,50 @@ def test_restarts_are_skipped_after_the_warm_start_succeeded(cli, tmp_path, sets
     assert len(pdoc["optimizer"]["restart_J"]) == len(starts) - 1
     if starts == [0]:
         assert "no restart: the warm start succeeded in its trial of iteration 1" in out
+
+
+def test_init_std_scale_widens_the_start_distribution_of_the_optimisation_only(cli, tmp_path):
+    """optimizer.init_std_scale = 1.5: J (and every traced evaluation) is that of x0 with 1.5
+    times system.init_std; the prediction and predicted_J are those of the trials' x0."""
+    from core.learn import improve_policy
+    from pilco_cli.stages.optimize import max_evals
+
+    run = make_run(cli, tmp_path, "optimizer.init_std_scale=1.5", max_iter=4)
+    out = ok(cli("optimize", run))
+    assert "(moment_matching, for x0 of 1.5 x system.init_std)" in out
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    gp = load_model(run / "iter-001" / "model.npz")
+    wide = policy_problem(config, system, gp, std_scale=1.5)
+    trial = policy_problem(config, system, gp)
+    assert np.allclose(wide.Sigma0, 1.5**2 * trial.Sigma0, rtol=1e-15, atol=0)
+    # the optimisation is the one on the wide problem, from the same start
+    start = initial_policy(config, system, rd.rng("policy-init", 1))
+    kw = dict(
+        method="L-BFGS-B",
+        max_iter=4,
+        max_evals=max_evals(config),
+        tol=config.optimizer.tol,
+        lengthscale_range=(0.05, 10.0),
+    )
+    expected, res = improve_policy(wide, start, **kw)
+    policy, pdoc = load_policy(run / "iter-001" / "policy.npz")
+    assert np.array_equal(policy.params, expected.params)
+    assert pdoc["J"] == pytest.approx(res.J, rel=1e-12)
+    assert pdoc["J0"] == pytest.approx(wide.predict(start).J, rel=1e-12)
+    assert pdoc["optimizer"]["init_std_scale"] == 1.5
+    # the prediction is the trial distribution's
+    p, _ = load_prediction(run / "iter-001" / "prediction.npz")
+    pred = trial.predict(policy)
+    assert np.allclose(p["Sigma"][0], trial.Sigma0, rtol=0, atol=1e-15)
+    assert float(p["J"]) == pytest.approx(pred.J, rel=1e-12)
+    figs = rd.ledger.iterations[1].figures
+    assert figs["predicted_J"] == pytest.approx(pred.J, rel=1e-12)
+    assert figs["J"] == pytest.approx(res.J, rel=1e-12)
+    assert abs(figs["J"] - figs["predicted_J"]) > 1e-6  # the two distributions differ
+    # with a scale of 1 the two are one problem: predicted_J is J
+    run = make_run(cli, tmp_path, "optimizer.init_std_scale=1.0", name="S", max_iter=4)
+    ok(cli("optimize", run))
+    figs = RunDir.open(run).ledger.iterations[1].figures
+    assert figs["predicted_J"] == pytest.approx(figs["J"], rel=1e-12)
