@@ -84,7 +84,7 @@ import rerun.blueprint as rrb
 from pilco_cli.artifacts import load_prediction, load_rollout, read_model
 from pilco_cli.config import Config, config_hash, load_config
 from pilco_cli.errors import UserError
-from pilco_cli.rundir import Ledger, RunDir, StageRecord, TrialRecord
+from pilco_cli.rundir import Ledger, RunDir, StageRecord, TrialRecord, predicted_J
 from pilco_cli.trials import Trial, read_trial
 
 __all__ = [
@@ -627,12 +627,15 @@ def _learning_curve(content: RunContent) -> dict[str, np.ndarray]:
     rows = []
     for i in its:
         it = content.iterations[i]
+        J = predicted_J(it.figures)
+        if np.isnan(J) and it.prediction:
+            J = float(it.prediction["J"])
         rows.append(
             (
                 i,
                 steps[positions[it.trial]] if it.trial in positions else np.nan,
                 float(it.figures.get("trial_cost", np.nan)),
-                float(it.figures.get("J", it.prediction["J"] if it.prediction else np.nan)),
+                J,
                 1.0 if it.figures.get("success") else 0.0,
             )
         )

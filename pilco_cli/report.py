@@ -51,7 +51,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from pilco_cli.recording import RunContent, load_run_content
-from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
+from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now, predicted_J
 from pilco_cli.systems import scenario_name
 
 __all__ = [
@@ -203,7 +203,7 @@ def summarize(content: RunContent) -> dict[str, Any]:
                 "interaction_s": None if p is None else _num(interaction[p]),
                 "train_nll": _num(it.figures.get("train_nll")),
                 "J0": _num(it.figures.get("J0")),
-                "predicted_J": _num(it.figures.get("J")),
+                "predicted_J": _num(predicted_J(it.figures)),
                 "trial_cost": _num(it.figures.get("trial_cost")),
                 "success": it.figures.get("success"),
                 "stages": {s: r.state for s, r in it.stages.items()},

@@ -164,6 +164,16 @@ class IterationRecord(_Record):
     figures: dict[str, Any] = Field(default_factory=dict)
 
 
+def predicted_J(figures: dict[str, Any]) -> float:
+    """The predicted J of an iteration's figures, NaN if none.
+
+    ``predicted_J``: J of the optimised policy for the trials' own initial-state
+    distribution; runs made before it was recorded have only ``J``, the optimiser's value,
+    which is the same number when ``optimizer.init_std_scale`` is 1.
+    """
+    return float(figures.get("predicted_J", figures.get("J", np.nan)))
+
+
 class Ledger(_Record):
     """The content of run.json."""
 

@@ -149,7 +149,7 @@ def export(run_path: Path, *, out: Path, iteration: int | None = None) -> Export
             "scenario": scenario_name(config),
             "seed": rd.ledger.seed,
             "config_hash": rd.ledger.config_hash,
-            "predicted_J": pdoc.get("J"),
+            "predicted_J": pdoc.get("predicted_J", pdoc.get("J")),
         },
         pilco_version=__version__,
         created=now(),

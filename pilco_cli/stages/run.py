@@ -38,7 +38,7 @@ from rich.console import Console
 
 from pilco_cli.errors import UserError
 from pilco_cli.lock import run_lock
-from pilco_cli.rundir import Ledger, RunDir
+from pilco_cli.rundir import Ledger, RunDir, predicted_J
 from pilco_cli.stages.collect import collect
 from pilco_cli.stages.fit import fit
 from pilco_cli.stages.init import init_run
@@ -156,7 +156,7 @@ def iteration_row(ledger: Ledger, iteration: int, dt: float) -> IterationRow | N
         trials=position + 1,
         interaction_s=interaction_seconds(ledger, dt, position),
         train_nll=float(it.figures.get("train_nll", float("nan"))),
-        predicted_J=float(it.figures.get("predicted_J", it.figures.get("J", float("nan")))),
+        predicted_J=predicted_J(it.figures),
         trial_cost=float(trial.figures.get("cost_sum", float("nan"))),
         success=bool(trial.figures.get("success", False)),
         wall_s=wall,

@@ -93,7 +93,7 @@ def test_file_contents(run, tmp_path):
     src = doc["source"]
     assert (src["iteration"], src["policy_file"]) == (1, "iter-001/policy.npz")
     assert src["policy_sha256"] == pdoc["arrays_sha256"]
-    assert src["run"] == str(run.resolve()) and src["predicted_J"] == pdoc["J"]
+    assert src["run"] == str(run.resolve()) and src["predicted_J"] == pdoc["predicted_J"]
     assert isinstance(doc["pilco_version"], str) and doc["created"].endswith("+00:00")
     # written atomically: no temporary file is left beside it; a second export replaces it
     ok(invoke("export", run, "--out", tmp_path / "p.json"))

@@ -184,7 +184,7 @@ def test_learning_curve_and_model(run, store, content):
     lc = {k: store[f"/learning/{k}"] for k in ("trial_cost", "predicted_J", "success")}
     assert lc["trial_cost"]["iteration"] == its
     np.testing.assert_array_equal(scalars(lc["trial_cost"]), [f["trial_cost"] for f in figs])
-    np.testing.assert_array_equal(scalars(lc["predicted_J"]), [f["J"] for f in figs])
+    np.testing.assert_array_equal(scalars(lc["predicted_J"]), [f["predicted_J"] for f in figs])
     np.testing.assert_array_equal(scalars(lc["success"]), [float(f["success"]) for f in figs])
     bars = [store[p]["static"] for p in store if p.startswith("/learning/bars/")]
     assert sum(len(b["BarChart:values"][0]["buffer"]) for b in bars) == 2 * len(its)

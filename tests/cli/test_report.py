@@ -151,7 +151,7 @@ def test_tables_iterations_hyperparameters_timings(run, written):
     assert [r[0] for r in iteration_rows] == ["1", "2"]
     for r in iteration_rows:
         figs = rd.ledger.iterations[int(r[0])].figures
-        assert r[7] == f"{figs['trial_cost']:.4g}" and r[6] == f"{figs['J']:.4g}"
+        assert r[7] == f"{figs['trial_cost']:.4g}" and r[6] == f"{figs['predicted_J']:.4g}"
         assert r[8] == ("yes" if figs["success"] else "no")
     _, doc = read_model(run / "iter-002" / "model.npz")
     for output in doc["output_names"]:
@@ -169,7 +169,7 @@ def test_summary_has_the_same_figures(run, written):
     assert s["run"]["config_matches"] is True
     for row in s["iterations"]:
         figs = rd.ledger.iterations[row["iteration"]].figures
-        assert row["trial_cost"] == figs["trial_cost"] and row["predicted_J"] == figs["J"]
+        assert row["trial_cost"] == figs["trial_cost"] and row["predicted_J"] == figs["predicted_J"]
         assert row["train_nll"] == figs["train_nll"] and row["success"] == figs["success"]
     assert s["learning_curve"]["iteration"] == [1, 2]
     assert s["latest_iteration"] == 2 and s["first_success_iteration"] is None
