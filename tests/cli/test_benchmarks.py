@@ -12,16 +12,9 @@ import numpy as np
 import pytest
 
 from tests.cli.conftest import PENDULUM, REPO
+from tests.cli.test_run import TINY as RUN_TINY
 
-TINY = (
-    "system.horizon=1.0",
-    "model.restarts=0",
-    "model.max_iter=20",
-    "policy.n_basis=5",
-    "optimizer.max_iter=5",
-    "optimizer.restarts=0",
-    "loop.success.consecutive=2",
-)
+TINY = (*RUN_TINY, "optimizer.restarts=0", "loop.success.consecutive=2")  # 2 iterations
 
 
 def bench(name):
@@ -44,7 +37,7 @@ def runs(tmp_path_factory):
     out = {}
     for label, threshold in (("ok", "2.0"), ("fail", "1e-9")):
         run = tmp_path_factory.mktemp("bench") / f"pendulum-seed003-{label}"
-        args = ["run", str(PENDULUM), "--run", str(run), "--seed", "3", "--iterations", "2"]
+        args = ["run", str(PENDULUM), "--run", str(run), "--seed", "3"]
         for item in (*TINY, f"loop.success.threshold={threshold}"):
             args += ["--set", item]
         result = CliRunner().invoke(app, args)

@@ -58,6 +58,19 @@ def trace(run, it=1):
     return [json.loads(line) for line in lines]
 
 
+def improve_kwargs(config, max_iter):
+    """The keyword arguments of core.learn.improve_policy that `pilco optimize` passes."""
+    from pilco_cli.stages.optimize import max_evals
+
+    return dict(
+        method="L-BFGS-B",
+        max_iter=max_iter,
+        max_evals=max_evals(config),
+        tol=config.optimizer.tol,
+        lengthscale_range=(0.05, 10.0),
+    )
+
+
 def problem_and_start(run):
     """The policy problem and the initial policy, rebuilt here from the run's files."""
     rd = RunDir.open(run)
@@ -289,7 +302,6 @@ def test_restarts_keep_the_lowest_predicted_J_of_every_start(cli, tmp_path):
     """optimizer.restarts = 2: the start policy and two fresh initial policies are optimised;
     the kept policy is the one of lowest J, J0 is the start policy's, all are traced."""
     from core.learn import improve_policy
-    from pilco_cli.stages.optimize import max_evals
 
     run = make_run(cli, tmp_path, "optimizer.restarts=2", max_iter=5)
     ok(cli("optimize", run))
@@ -302,13 +314,7 @@ def test_restarts_keep_the_lowest_predicted_J_of_every_start(cli, tmp_path):
     config = rd.load_config()
     system = build_system(config)
     problem, start = problem_and_start(run)
-    kw = dict(
-        method="L-BFGS-B",
-        max_iter=5,
-        max_evals=max_evals(config),
-        tol=config.optimizer.tol,
-        lengthscale_range=(0.05, 10.0),
-    )
+    kw = improve_kwargs(config, max_iter=5)
     Js = [improve_policy(problem, start, **kw)[1].J]
     for r in (1, 2):
         fresh = initial_policy(config, system, rd.rng("policy-init", 1, r))
@@ -359,7 +365,6 @@ def test_init_std_scale_widens_the_start_distribution_of_the_optimisation_only(c
     """optimizer.init_std_scale = 1.5: J (and every traced evaluation) is that of x0 with 1.5
     times system.init_std; the prediction and predicted_J are those of the trials' x0."""
     from core.learn import improve_policy
-    from pilco_cli.stages.optimize import max_evals
 
     run = make_run(cli, tmp_path, "optimizer.init_std_scale=1.5", max_iter=4)
     out = ok(cli("optimize", run))
@@ -373,13 +378,7 @@ def test_init_std_scale_widens_the_start_distribution_of_the_optimisation_only(c
     assert np.allclose(wide.Sigma0, 1.5**2 * trial.Sigma0, rtol=1e-15, atol=0)
     # the optimisation is the one on the wide problem, from the same start
     start = initial_policy(config, system, rd.rng("policy-init", 1))
-    kw = dict(
-        method="L-BFGS-B",
-        max_iter=4,
-        max_evals=max_evals(config),
-        tol=config.optimizer.tol,
-        lengthscale_range=(0.05, 10.0),
-    )
+    kw = improve_kwargs(config, max_iter=4)
     expected, res = improve_policy(wide, start, **kw)
     policy, pdoc = load_policy(run / "iter-001" / "policy.npz")
     assert np.array_equal(policy.params, expected.params)
