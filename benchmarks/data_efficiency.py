@@ -69,19 +69,16 @@ def _long_trials(run_dir: Path, long_s: float, seed: int, draws: int) -> tuple[b
     from pilco_cli.artifacts import load_policy
     from pilco_cli.build import build_cost
     from pilco_cli.rundir import RunDir
+    from pilco_cli.stages.optimize import done
     from pilco_cli.stages.rollout import judge_trial
     from pilco_cli.systems import build_system
 
     rd = RunDir.open(run_dir)
     config = rd.load_config()
-    done = [
-        int(i)
-        for i, it in rd.ledger.iterations.items()
-        if it.stages.get("optimize") and it.stages["optimize"].state == "done"
-    ]
-    if not done:
+    optimized = [i for i in rd.ledger.iterations if done(rd.ledger, "optimize", i)]
+    if not optimized:
         return None
-    policy, _ = load_policy(rd.iter_dir(max(done)) / "policy.npz")
+    policy, _ = load_policy(rd.iter_dir(max(optimized)) / "policy.npz")
     system = build_system(config, str(rd.config_path))
     controller = policy_controller(policy, system.u_max, system.angle_indices)
     cost = build_cost(config, system)

@@ -24,6 +24,7 @@ from core.rollout import policy_controller, run_trial
 from pilco_cli.artifacts import load_model, load_policy
 from pilco_cli.build import build_cost
 from pilco_cli.rundir import RunDir
+from pilco_cli.stages.optimize import done
 from pilco_cli.stages.rollout import judge_trial
 from pilco_cli.systems import build_system
 
@@ -43,14 +44,10 @@ def _seed_row(run_dir: Path, seed: int, draws: int, long_s: float) -> tuple[int,
     """The final iteration and [trial ok, long ok, trial failed, GP mean predicted ok] counts."""
     rd = RunDir.open(run_dir)
     config = rd.load_config()
-    done = [
-        int(i)
-        for i, it in rd.ledger.iterations.items()
-        if it.stages.get("optimize") and it.stages["optimize"].state == "done"
-    ]
-    if not done:
+    optimized = [i for i in rd.ledger.iterations if done(rd.ledger, "optimize", i)]
+    if not optimized:
         return 0, np.zeros(4, dtype=int)
-    k = max(done)
+    k = max(optimized)
     policy, _ = load_policy(rd.iter_dir(k) / "policy.npz")
     gp = load_model(rd.iter_dir(k) / "model.npz")
     system = build_system(config, str(rd.config_path))
