@@ -16,10 +16,10 @@ from __future__ import annotations
 
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, get_args
 
 import typer
-from typer.core import TyperGroup
+from typer.core import TyperArgument, TyperCommand, TyperGroup, TyperOption
 
 from pilco_cli import __version__
 from pilco_cli.errors import EXIT_USER_ERROR, UserError
@@ -30,8 +30,98 @@ EXIT_INTERRUPTED = 130
 __all__ = ["app", "main"]
 
 
+def _reflow(text: str | None) -> str | None:
+    """Join the lines of each paragraph of a docstring, so the help wraps them at its width.
+
+    Typer keeps the line breaks of every paragraph but the first, which cuts sentences in
+    the help; paragraphs are separated by blank lines, and one that starts with ``\\b``
+    (click's "keep as is" mark) is left alone.
+    """
+    if text is None:
+        return None
+    paragraphs = text.split("\n\n")
+    return "\n\n".join(p if p.startswith("\b") else " ".join(p.split()) for p in paragraphs)
+
+
+class _Argument(TyperArgument):
+    """A positional argument shown as ``NAME`` (``NAME...`` if repeatable) in the usage line,
+    ``[NAME]`` if optional, with its element type (``<path>``, not ``<list[Path]>``)."""
+
+    @property
+    def display_name_raw(self) -> str:
+        return self.metavar if self.metavar is not None else self.name.upper()
+
+    def _usage_display_name(self) -> str:
+        name = self.display_name_raw
+        if self.nargs != 1 and not name.endswith("..."):
+            name += "..."
+        return name if self.required else f"[{name}]"
+
+    def display_type_rich(self, ctx: Any) -> str | None:
+        desc = self.type_descriptor
+        if desc.is_list:
+            return f"<{self._bare_type(get_args(desc.annotation)[0]).lower()}>"
+        return super().display_type_rich(ctx)
+
+
+class _Option(TyperOption):
+    """An option shown without a type when it is a flag (no ``<bool>``), and ``<int>`` rather
+    than ``<int range>`` beside its range."""
+
+    def display_type_rich(self, ctx: Any) -> str | None:
+        if self.is_flag:
+            return None
+        if self.metavar is None and self.type_descriptor.is_ranged:
+            return f"<{self.type_descriptor.ranged_type_name}>"
+        return super().display_type_rich(ctx)
+
+
+def _plain(param: Any) -> Any:
+    """The same parameter with the help display of :class:`_Argument` / :class:`_Option`.
+
+    Only the class changes (the subclasses add no state, they override display methods), so
+    parsing is typer's own.
+    """
+    if type(param) is TyperArgument:
+        param.__class__ = _Argument
+    elif type(param) is TyperOption:
+        param.__class__ = _Option
+    return param
+
+
+class _Command(TyperCommand):
+    """Every command: its docstring reflowed (:func:`_reflow`), its parameters displayed as
+    :func:`_plain` makes them."""
+
+    def __init__(self, *args: Any, help: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, help=_reflow(help), **kwargs)
+        self.params = [_plain(p) for p in self.params]
+
+    def get_help_option(self, ctx: Any) -> Any:
+        option = super().get_help_option(ctx)
+        return None if option is None else _plain(option)
+
+
+class _Typer(typer.Typer):
+    """The app: its commands are :class:`_Command` unless a command names its own class."""
+
+    def command(self, *args: Any, cls: Any = None, **kwargs: Any) -> Any:
+        return super().command(*args, cls=cls or _Command, **kwargs)
+
+
 class _Group(TyperGroup):
-    """The command group: turns a :class:`UserError` into one message and exit code 2."""
+    """The command group: turns a :class:`UserError` into one message and exit code 2.
+
+    Its help is shown as :class:`_Command` shows a command's.
+    """
+
+    def __init__(self, *args: Any, help: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, help=_reflow(help), **kwargs)
+        self.params = [_plain(p) for p in self.params]
+
+    def get_help_option(self, ctx: Any) -> Any:
+        option = super().get_help_option(ctx)
+        return None if option is None else _plain(option)
 
     def invoke(self, ctx: Any) -> Any:
         try:
@@ -48,7 +138,7 @@ class _Group(TyperGroup):
             ctx.exit(EXIT_INTERRUPTED)
 
 
-app = typer.Typer(
+app = _Typer(
     cls=_Group,
     name="pilco",
     help="PILCO: learn a controller from a few trials with a Gaussian-process dynamics model. "
