@@ -588,7 +588,8 @@ def _format_errors(err: ValidationError, source: str, origins: dict[tuple, str])
         loc = tuple(e["loc"])
         path = _key_path(loc) or "(top level)"
         origin = next(
-            (f"--set {item}" for key, item in origins.items() if loc[: len(key)] == key), source
+            (f"--set {item}" for key, item in origins.items() if _set_caused(e, loc, key)),
+            source,
         )
         cls, field = _field_at(loc)
         msg = e["msg"].removeprefix("Value error, ")
@@ -615,6 +616,18 @@ def _format_errors(err: ValidationError, source: str, origins: dict[tuple, str])
     if len(lines) == 1:
         return lines[0]
     return f"invalid configuration ({len(lines)} problems):\n  " + "\n  ".join(lines)
+
+
+def _set_caused(error: dict, loc: tuple, key: tuple[str, ...]) -> bool:
+    """Whether the ``--set`` of ``key`` caused the validation ``error`` at ``loc``.
+
+    It did when the error is at the key or inside its value, or when the error is an unknown
+    key at ``loc`` and the ``--set`` key lies below it (``--set nosuch.key=1`` made the
+    unknown section ``nosuch``).
+    """
+    if loc[: len(key)] == key:
+        return True
+    return error["type"] == "extra_forbidden" and key[: len(loc)] == loc
 
 
 def _is_section(field: FieldInfo) -> bool:

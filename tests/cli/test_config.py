@@ -228,3 +228,16 @@ def test_config_is_frozen_and_strict():
     c = Config.model_validate(tomllib.loads(CARTPOLE.read_text()))
     with pytest.raises(Exception):  # noqa: B017 - pydantic's frozen-instance error
         c.model.restarts = 5
+
+
+def test_an_unknown_section_made_by_set_blames_the_set_item(write):
+    path = write("ok.toml", SYSTEM)
+    with pytest.raises(UserError) as e:
+        load_config(path, ["nosuch.key=1"])
+    msg = str(e.value)
+    assert msg.startswith("--set nosuch.key=1: unknown key nosuch"), msg
+    assert str(path) not in msg
+    # an unknown section of the file itself is still the file's
+    bad = write("bad.toml", SYSTEM + "\n[nosuch]\nkey = 1\n")
+    with pytest.raises(UserError, match=rf"^{bad}: unknown key nosuch"):
+        load_config(bad, ["model.restarts=1"])
