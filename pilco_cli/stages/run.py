@@ -222,6 +222,32 @@ def _finished(ledger: Ledger, N: int, K: int, n_random: int) -> str | None:
     return None
 
 
+#: The sources of trials in the ledger, in the order the start line lists them.
+_SOURCES = ("random", "policy", "imported")
+
+
+def _start_line(path: Path, ledger: Ledger, dt: float, N: int, K: int) -> str:
+    """The line before the iteration table: the trials so far, by source, and the plan.
+
+    A fresh run has only its random trials; a resumed one also lists its policy (and
+    imported) trials, each source with its own interaction time, then the total.
+    """
+    steps = {s: [t.steps for t in ledger.trials if t.source == s] for s in _SOURCES}
+    shown = ["random", *(s for s in _SOURCES[1:] if steps[s])]
+    if len(shown) == 1:
+        n, seconds = len(steps["random"]), sum(steps["random"]) * dt
+        trials = f"{n} random trial(s), {seconds:.1f} s of interaction"
+    else:
+        trials = ", ".join(
+            f"{len(steps[s])} {s} trial(s) ({sum(steps[s]) * dt:.1f} s)" for s in shown
+        )
+        trials += f", {interaction_seconds(ledger, dt):.1f} s of interaction in all"
+    return (
+        f"{path}: {trials}; learning for at most {N} iteration(s), until {K} "
+        "trial(s) in a row succeed"
+    )
+
+
 def run(
     target: Path,
     *,
@@ -295,13 +321,7 @@ def run(
 
         # 4) random trials
         stage("collecting the random trials ...", collect, path, random=True)
-        ledger = RunDir.open(path).ledger
-        n_random = sum(t.source == "random" for t in ledger.trials)
-        out(
-            f"{path}: {n_random} random trial(s), {interaction_seconds(ledger, dt):.1f} s of "
-            f"interaction; learning for at most {N} iteration(s), until {K} trial(s) in a row "
-            "succeed"
-        )
+        out(_start_line(path, RunDir.open(path).ledger, dt, N, K))
         # 5) iterations
         out(header())
         rows: list[IterationRow] = []

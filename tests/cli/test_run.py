@@ -21,7 +21,8 @@ import pytest
 
 from pilco_cli.artifacts import load_model, load_policy, load_prediction, load_rollout
 from pilco_cli.lock import LOCK_FILE
-from pilco_cli.rundir import RunDir
+from pilco_cli.rundir import Ledger, RunDir, TrialRecord, now
+from pilco_cli.stages.run import _start_line
 from pilco_cli.trials import read_trial
 from tests.cli.conftest import PENDULUM, user_error
 
@@ -150,12 +151,42 @@ def test_run_end_to_end_and_again(cli, tmp_path):
     # one more iteration continues from where it stopped
     before = (run / "iter-001" / "policy.npz").read_bytes()
     out = ok(cli("run", run, "--iterations", 3, "--verbose"))
+    assert (
+        f"{run}: 1 random trial(s) (1.0 s), 2 policy trial(s) (2.0 s), 3.0 s of interaction in "
+        "all; learning for at most 3" in out
+    )
     assert "iteration 3: fitting" in out and "iteration 1: iter-001/model.npz is up to date" in out
     assert (run / "iter-001" / "policy.npz").read_bytes() == before
     assert len(RunDir.open(run).ledger.trials) == 4
     # the same config again initialises nothing
     out = ok(cli("run", PENDULUM, "--run", run, *tiny(), "-n", 3))
     assert "already initialised" in out and "already finished" in out
+
+
+def test_the_start_line_counts_each_source_of_trials_apart(tmp_path):
+    ledger = Ledger(created=now(), config_hash="0" * 64, seed=0, versions={})
+    sources = [("random", None), ("random", None), ("policy", 1), ("imported", None)]
+    for k, (source, iteration) in enumerate(sources):
+        ledger.trials.append(
+            TrialRecord(
+                index=k,
+                file=f"trials/trial-{k:03d}.mcap",
+                source=source,
+                iteration=iteration,
+                steps=10 * (k + 1),
+                recorded=now(),
+            )
+        )
+    line = _start_line(tmp_path, ledger, 0.1, 5, 3)
+    assert line == (
+        f"{tmp_path}: 2 random trial(s) (3.0 s), 1 policy trial(s) (3.0 s), 1 imported trial(s) "
+        "(4.0 s), 10.0 s of interaction in all; learning for at most 5 iteration(s), until 3 "
+        "trial(s) in a row succeed"
+    )
+    del ledger.trials[2:]
+    assert _start_line(tmp_path, ledger, 0.1, 5, 3).startswith(
+        f"{tmp_path}: 2 random trial(s), 3.0 s of interaction; learning"
+    )
 
 
 def test_run_stops_when_the_last_trials_succeed(cli, tmp_path):
