@@ -47,7 +47,12 @@ def collect(
     list of TrialRecord
         The trials recorded by this call.
     """
-    if random == (policy is not None):
+    if random and policy is not None:
+        raise UserError(
+            f"--random and --policy {policy} exclude each other: use one of them (--random for "
+            f"random controls, --policy {policy} for the policy of iteration {policy})"
+        )
+    if not random and policy is None:
         raise UserError("say how to choose the controls: --random, or --policy III")
     # 1) run, config, system
     rd = RunDir.open(run_path)

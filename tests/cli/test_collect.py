@@ -106,7 +106,8 @@ def test_collect_error_paths(cli, tmp_path):
     user_error(cli("collect", run, "--random"), "is not a run directory", "pilco init")
     init(cli, run)
     user_error(cli("collect", run), "--random, or --policy III")
-    user_error(cli("collect", run, "--random", "--policy", 1), "--random, or --policy III")
+    err = user_error(cli("collect", run, "--random", "--policy", 1), "use one of them")
+    assert "--random and --policy 1 exclude each other" in err and "say how" not in err
     user_error(cli("collect", run, "--policy", 1), "not available until a policy exists")
     snap = run / "config.toml"
     snap.write_text(snap.read_text().replace("restarts = 2", "restarts = 3"))
