@@ -14,8 +14,12 @@ the run is unchanged. Otherwise each file becomes ``trials/trial-KKK.mcap`` (wri
 atomically, ``source = "imported"``) and all of them are recorded in run.json in one ledger
 save; a failure while writing removes the files this call wrote.
 
-A file whose bytes were already imported into the run (same SHA-256 as the ``sha256`` figure
-of an imported trial) is skipped, so running the same import twice adds nothing.
+A file whose trial is already in the run is skipped, so running the same import twice adds
+nothing. "The same trial" means the same parsed arrays (states and controls, at the run's
+dt; the ``data_sha256`` figure of an imported trial, :func:`trial_key`), whatever the bytes:
+the same CSV saved with a byte-order mark, other line endings or its columns in another order
+is the same trial. (Trials imported before ``data_sha256`` was recorded are still matched by
+their file's bytes, the ``sha256`` figure.)
 
 Trials of a learned policy
 --------------------------
@@ -40,7 +44,7 @@ from pilco_cli.rundir import RunDir, TrialRecord, now
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, read_trial, write_trial
 
-__all__ = ["ImportedTrial", "import_trials", "read_any"]
+__all__ = ["ImportedTrial", "import_trials", "read_any", "trial_key"]
 
 #: Characters of the file's SHA-256 kept in the trial's ``sha256`` figure.
 _SHA_CHARS = 16
@@ -69,6 +73,22 @@ class ImportedTrial:
     controls: np.ndarray
     t: np.ndarray
     sha256: str
+
+
+def trial_key(states: np.ndarray, controls: np.ndarray, dt: float) -> str:
+    """The identity of a trial's data: the first characters of a SHA-256 of its arrays.
+
+    Hashes the shapes and the float64 bytes of ``states`` (T+1, D) and ``controls`` (T, F)
+    and the time step ``dt`` (s), so two files that parse to the same trial (a CSV with and
+    without a byte-order mark, with its columns reordered, or its clock started elsewhere)
+    have the same key.
+    """
+    h = hashlib.sha256()
+    for a in (states, controls, np.array([dt])):
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(repr(a.shape).encode("ascii"))
+        h.update(a.tobytes())
+    return h.hexdigest()[:_SHA_CHARS]
 
 
 def _read_mcap(path: Path, spec: TrialSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,7 +147,8 @@ def import_trials(
     -----
     1. Open the run, its config and its system (names, dt, bounds); with ``iteration``,
        check that its policy exists.
-    2. Read and check every file (:func:`read_any`); skip files already imported.
+    2. Read and check every file (:func:`read_any`); skip those whose trial is already in the
+       run (:func:`trial_key`).
     3. Any rejected file: one :class:`UserError` with one line per rejected file; nothing
        is written.
     4. Write each trial as ``trials/trial-KKK.mcap`` (source ``imported``); on a failure
@@ -176,7 +197,9 @@ def import_trials(
         dt_rtol=dt_rtol,
     )
     # 2) read and check every file
-    known = {t.figures.get("sha256"): t.file for t in rd.ledger.trials if t.source == "imported"}
+    imported = [t for t in rd.ledger.trials if t.source == "imported"]
+    known = {t.figures["data_sha256"]: t.file for t in imported if "data_sha256" in t.figures}
+    known_bytes = {t.figures["sha256"]: t.file for t in imported if "data_sha256" not in t.figures}
     accepted: list[ImportedTrial] = []
     rejected: list[str] = []
     for path in files:
@@ -185,10 +208,12 @@ def import_trials(
         except BadTrialFile as e:
             rejected.append(f"{path}: {e}")
             continue
-        if trial.sha256 in known:
-            typer.echo(f"{path}: already imported as {known[trial.sha256]}: skipped")
+        key = trial_key(trial.states, trial.controls, spec.dt)
+        same = known.get(key, known_bytes.get(trial.sha256))
+        if same is not None:
+            typer.echo(f"{path}: already imported as {same}: skipped")
             continue
-        known[trial.sha256] = str(path)
+        known[key] = str(path)
         accepted.append(trial)
     # 3) all or nothing
     if rejected:
@@ -226,7 +251,11 @@ def import_trials(
                     iteration=iteration,
                     steps=trial.controls.shape[0],
                     recorded=now(),
-                    figures={"imported_from": trial.path.name, "sha256": trial.sha256},
+                    figures={
+                        "imported_from": trial.path.name,
+                        "sha256": trial.sha256,
+                        "data_sha256": trial_key(trial.states, trial.controls, spec.dt),
+                    },
                 )
             )
         # 5) one ledger save

@@ -125,6 +125,34 @@ def test_the_same_file_twice_is_imported_once(cli, run, write):
     assert snapshot(run) == before
 
 
+def test_the_same_trial_in_other_bytes_is_imported_once(cli, run, write, tmp_path):
+    path, _, _ = good_csv(write)
+    ok(cli("import", run, path))
+    before = snapshot(run)
+    text = path.read_text()
+    # a byte-order mark, Windows line endings, the columns reordered, the times shifted
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    crlf = tmp_path / "crlf.csv"
+    crlf.write_bytes(text.replace("\n", "\r\n").encode("utf-8"))
+    states, controls = recorded(7, 0)
+    moved = write("moved.csv", csv_text(states, controls, 3.0 + 0.1 * np.arange(8), COLUMNS[::-1]))
+    out = ok(cli("import", run, bom, crlf, moved))
+    for p in (bom, crlf, moved):
+        assert f"{p}: already imported as trials/trial-000.mcap: skipped" in out
+    assert snapshot(run) == before
+    # twice in one call: the second is skipped; another trial is not
+    other, _, _ = good_csv(write, "other.csv", seed=1)
+    other_bom = tmp_path / "other-bom.csv"
+    other_bom.write_bytes(b"\xef\xbb\xbf" + other.read_bytes())
+    out = ok(cli("import", run, other, other_bom))
+    assert f"{other_bom}: already imported as {other}: skipped" in out
+    assert [t.figures["imported_from"] for t in RunDir.open(run).ledger.trials] == [
+        "good.csv",
+        "other.csv",
+    ]
+
+
 def _rows(text):
     return text.splitlines()
 
