@@ -70,6 +70,7 @@ from core.gp import GP, GPError
 from core.policy import LinearPolicy, RBFPolicy
 from pilco_cli import __version__
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
 
 __all__ = [
@@ -435,7 +436,7 @@ def _model_remedy(path: Path) -> str:
     m = re.fullmatch(r"iter-(\d+)", path.parent.name)
     if m is None:
         return "remake it with `pilco fit RUN --force`"
-    return f"remake it with `pilco fit {path.parent.parent} --iteration {int(m[1])} --force`"
+    return f"remake it with `pilco fit {arg(path.parent.parent)} --iteration {int(m[1])} --force`"
 
 
 def save_model(
@@ -601,7 +602,8 @@ def _iteration_remedy(path: Path, command: str) -> str:
     m = re.fullmatch(r"iter-(\d+)", path.parent.name)
     if m is None:
         return f"remake it with `pilco {command} RUN --force`"
-    return f"remake it with `pilco {command} {path.parent.parent} --iteration {int(m[1])} --force`"
+    run = arg(path.parent.parent)
+    return f"remake it with `pilco {command} {run} --iteration {int(m[1])} --force`"
 
 
 def policy_arrays(policy: RBFPolicy | LinearPolicy) -> tuple[str, dict[str, np.ndarray]]:

@@ -84,6 +84,7 @@ import rerun.blueprint as rrb
 from pilco_cli.artifacts import load_prediction, load_rollout, read_model
 from pilco_cli.config import Config, config_hash, load_config
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.rundir import Ledger, RunDir, StageRecord, TrialRecord, predicted_J
 from pilco_cli.trials import Trial, read_trial
 
@@ -275,7 +276,7 @@ def load_run_content(run_path: str | Path) -> RunContent:
     if not ledger.trials:
         raise UserError(
             f"{rd.path}: the run has no trials yet, so there is nothing to show; record some "
-            f"with `pilco collect {rd.path} --random` or `pilco run {rd.path}`"
+            f"with `pilco collect {arg(rd.path)} --random` or `pilco run {arg(rd.path)}`"
         )
     trials = [(t, read_trial(rd.path / t.file)) for t in ledger.trials]
     info = trials[0][1].info

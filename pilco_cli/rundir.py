@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pilco_cli.config import Config, config_hash, load_config
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 
 __all__ = [
     "IterationRecord",
@@ -270,7 +271,7 @@ class RunDir:
             what = "does not exist" if not run.path.exists() else "has no run.json"
             raise UserError(
                 f"{run.path} is not a run directory ({what}); create one with "
-                f"`pilco init CONFIG --run {run.path}`"
+                f"`pilco init CONFIG --run {arg(run.path)}`"
             )
         run.ledger = run.load_ledger()
         return run
@@ -303,7 +304,7 @@ class RunDir:
             raise UserError(
                 f"{self.config_path} was changed after `pilco init` (its hash no longer "
                 f"matches {self.ledger_path}); restore it, or edit the source config and run "
-                f"`pilco init CONFIG --run {self.path} --force`"
+                f"`pilco init CONFIG --run {arg(self.path)} --force`"
             )
         return config
 

@@ -28,6 +28,7 @@ from core.rollout import policy_controller
 from pilco_cli import __version__
 from pilco_cli.artifacts import load_policy, load_prediction, policy_arrays
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.rundir import RunDir, atomic_write_text, now
 from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
 from pilco_cli.systems import scenario_name
@@ -67,9 +68,12 @@ def _iteration(rd: RunDir, iteration: int | None) -> int:
         return iteration
     it = 1 if iteration is None else iteration
     flag = "" if iteration is None else f" --iteration {it}"
-    todo = f"run `pilco optimize {rd.path}{flag}` first"
+    todo = f"run `pilco optimize {arg(rd.path)}{flag}` first"
     if not done(ledger, "fit", it):
-        todo = f"run `pilco fit {rd.path}{flag}`, then `pilco optimize {rd.path}{flag}` first"
+        todo = (
+            f"run `pilco fit {arg(rd.path)}{flag}`, then `pilco optimize {arg(rd.path)}{flag}` "
+            "first"
+        )
     what = (
         "no policy has been optimised yet"
         if iteration is None

@@ -45,6 +45,7 @@ from core.gp import fit as gp_fit
 from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
 from pilco_cli.config import ModelConfig
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
@@ -185,7 +186,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             raise UserError(
                 f"{rd.config_path}: model.{key} = {getattr(mc, key)} must be greater than 1 "
                 "(it is a ratio bounding the GP's hyperparameters); fix the source config and "
-                f"run `pilco init CONFIG --run {rd.path} --force`"
+                f"run `pilco init CONFIG --run {arg(rd.path)} --force`"
             )
     # 2) iteration
     ledger = rd.ledger
@@ -200,14 +201,14 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         )
         raise UserError(
             f"{rd.path}: cannot fit iteration {it} yet: {done}, so the next model is "
-            f"iteration {default} (`pilco fit {rd.path}` fits it)"
+            f"iteration {default} (`pilco fit {arg(rd.path)}` fits it)"
         )
     path = rd.iter_dir(it) / MODEL_FILE
     # 3) training set
     records = training_trials(ledger, it)
     if not records:
         raise UserError(
-            f"{rd.path} has no trials to train the model on: run `pilco collect {rd.path} "
+            f"{rd.path} has no trials to train the model on: run `pilco collect {arg(rd.path)} "
             "--random` first"
         )
     pairs = []
@@ -259,13 +260,13 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         prev, prev_doc = read_model(
             prev_path,
             remedy=f"the warm start of iteration {it} needs it; remake it with "
-            f"`pilco fit {rd.path} --iteration {it - 1} --force`",
+            f"`pilco fit {arg(rd.path)} --iteration {it - 1} --force`",
         )
         if prev["log_ell"].shape != (E, D):
             raise UserError(
                 f"{prev_path}: a model of {prev_doc['E']} outputs and {prev_doc['D']} inputs, "
                 f"but iteration {it} has {E} outputs and {D} inputs; remake it with "
-                f"`pilco fit {rd.path} --iteration {it - 1} --force`"
+                f"`pilco fit {arg(rd.path)} --iteration {it - 1} --force`"
             )
         H0 = np.column_stack([prev["log_ell"], prev["log_sf"], prev["log_sn"]])
         init = {

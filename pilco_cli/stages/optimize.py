@@ -68,6 +68,7 @@ from pilco_cli.artifacts import (
 from pilco_cli.build import POLICY_INIT_STAGE, initial_policy, input_map, policy_problem
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.rundir import Ledger, RunDir
 from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
@@ -154,7 +155,7 @@ def _start_policy(
     if it > 1 and done(rd.ledger, STAGE, it - 1):
         remedy = (
             f"the warm start of iteration {it} needs it; remake it with "
-            f"`pilco optimize {rd.path} --iteration {it - 1} --force`"
+            f"`pilco optimize {arg(rd.path)} --iteration {it - 1} --force`"
         )
         policy, doc = load_policy(prev, remedy=remedy)
         if (doc["policy_kind"], policy.D, policy.F) != (config.policy.kind, imap.D_aug, imap.F):
@@ -230,7 +231,7 @@ def _check_settings(rd: RunDir, config: Config) -> tuple[float, float] | None:
             f"{rd.config_path}: policy.lengthscale_range = {lr} needs optimizer.method = "
             f"'L-BFGS-B' (CG takes no bounds), not {config.optimizer.method!r}; set "
             "policy.lengthscale_range = [] or change the method in the source config and run "
-            f"`pilco init CONFIG --run {rd.path} --force`"
+            f"`pilco init CONFIG --run {arg(rd.path)} --force`"
         )
     return (float(lr[0]), float(lr[1]))
 
@@ -313,12 +314,13 @@ def optimize(
     if it > current:
         raise UserError(
             f"{rd.path}: cannot optimize iteration {it} yet: the current iteration is "
-            f"{current} (run `pilco fit {rd.path}`, then `pilco optimize {rd.path}`)"
+            f"{current} (run `pilco fit {arg(rd.path)}`, then `pilco optimize {arg(rd.path)}`)"
         )
     if not done(ledger, "fit", it):
         raise UserError(
             f"{rd.path}: iteration {it} has no model to optimise the policy on: run "
-            f"`pilco fit {rd.path}` first" + ("" if it == current else f" (with --iteration {it})")
+            f"`pilco fit {arg(rd.path)}` first"
+            + ("" if it == current else f" (with --iteration {it})")
         )
     # 3) model, start policy, inputs
     model_path = rd.iter_dir(it) / MODEL_FILE
@@ -391,8 +393,8 @@ def optimize(
             trace.discard()
             typer.echo(
                 f"interrupted: the optimize stage of iteration {it} is left incomplete and "
-                f"nothing of it was written; `pilco optimize {rd.path}` (or `pilco run "
-                f"{rd.path}`) redoes it from its start",
+                f"nothing of it was written; `pilco optimize {arg(rd.path)}` (or `pilco run "
+                f"{arg(rd.path)}`) redoes it from its start",
                 err=True,
             )
             raise typer.Exit(EXIT_INTERRUPTED) from None

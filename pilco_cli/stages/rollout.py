@@ -62,6 +62,7 @@ from pilco_cli.artifacts import load_policy, load_prediction, load_rollout, save
 from pilco_cli.build import build_cost
 from pilco_cli.config import Config, SuccessConfig
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord, now
 from pilco_cli.stages.fit import default_iteration
 from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
@@ -236,7 +237,7 @@ def _load_iteration_policy(
         raise UserError(
             f"{path}: a policy for states [{', '.join(names[0])}] and controls "
             f"[{', '.join(names[1])}], not for the run's system; remake it with "
-            f"`pilco optimize {rd.path} --iteration {iteration} --force`"
+            f"`pilco optimize {arg(rd.path)} --iteration {iteration} --force`"
         )
     return policy, doc
 
@@ -259,9 +260,12 @@ def _missing_policy(rd: RunDir, it: int | None) -> UserError:
     current = default_iteration(ledger) if it is None else it
     flag = "" if it is None else f" --iteration {it}"
     if done(ledger, "fit", current):
-        todo = f"run `pilco optimize {rd.path}{flag}` first"
+        todo = f"run `pilco optimize {arg(rd.path)}{flag}` first"
     else:
-        todo = f"run `pilco fit {rd.path}{flag}`, then `pilco optimize {rd.path}{flag}` first"
+        todo = (
+            f"run `pilco fit {arg(rd.path)}{flag}`, then `pilco optimize {arg(rd.path)}{flag}` "
+            "first"
+        )
     what = f"iteration {it} has no policy" if it is not None else "no policy has been optimised"
     return UserError(f"{rd.path}: {what} to run on the system: {todo}")
 
@@ -305,7 +309,7 @@ def _load_iteration_prediction(
         raise UserError(
             f"{rd.iter_dir(it) / PREDICTION_FILE}: a prediction of {pred['mu'].shape[0] - 1} "
             f"steps and {pred['mu'].shape[1]} states, but a trial has {T} steps and {D} states; "
-            f"remake it with `pilco optimize {rd.path} --iteration {it} --force`"
+            f"remake it with `pilco optimize {arg(rd.path)} --iteration {it} --force`"
         )
     return pred, doc
 
@@ -414,10 +418,10 @@ def _dry_run(rd: RunDir, config: Config, iteration: int | None) -> None:
     propagation = pred_doc.get("propagation", "?")
     _show_prediction(rd, it, pred, propagation, policy, policy_doc, config.system.dt)
     flag = "" if iteration is None else f" --iteration {it}"
-    todo = f"`pilco rollout {rd.path}{flag}` runs this trial"
+    todo = f"`pilco rollout {arg(rd.path)}{flag}` runs this trial"
     if done(rd.ledger, STAGE, it):
         todo = (
-            f"the rollout of iteration {it} is already done; `pilco rollout {rd.path}{flag} "
+            f"the rollout of iteration {it} is already done; `pilco rollout {arg(rd.path)}{flag} "
             "--force` runs it again"
         )
     typer.echo(f"dry run: nothing was run on the system and nothing was written; {todo}")
@@ -498,9 +502,9 @@ def rollout(
             trial = next(t for t in ledger.trials if t.index == rec_old.figures["trial"])
             hint = ""
             if default_iteration(ledger) > it and not done(ledger, "fit", it + 1):
-                hint = f"; the next iteration starts with `pilco fit {rd.path}`"
+                hint = f"; the next iteration starts with `pilco fit {arg(rd.path)}`"
             elif default_iteration(ledger) > it and not done(ledger, "optimize", it + 1):
-                hint = f"; the next policy is made by `pilco optimize {rd.path}`"
+                hint = f"; the next policy is made by `pilco optimize {arg(rd.path)}`"
             typer.echo(
                 f"iteration {it}: the rollout is up to date ({trial.file}): nothing to do; "
                 f"--force runs it again{hint}"

@@ -37,6 +37,7 @@ import typer
 from rich.console import Console
 
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.lock import run_lock
 from pilco_cli.rundir import Ledger, RunDir, predicted_J
 from pilco_cli.stages.collect import collect
@@ -183,7 +184,7 @@ def _resolve(
             raise UserError(
                 f"{target} is a run directory; --set only applies when starting from a config "
                 f"(its config is fixed at `pilco init`; change it with `pilco init CONFIG --run "
-                f"{target} --force --set ...`)"
+                f"{arg(target)} --force --set ...`)"
             )
         return rd.path
     if not target.exists():

@@ -36,6 +36,7 @@ from pathlib import Path
 import typer
 
 from pilco_cli.errors import UserError
+from pilco_cli.hints import arg
 from pilco_cli.recording import (
     CONFIG_NOTE,
     RECORDING_FILE,
@@ -147,9 +148,8 @@ def _serve(argv: Sequence[str]) -> int:
 
 
 def _shown(path: Path) -> str:
-    """A path as the user typed it (relative paths stay relative), quoted if needed."""
-    text = str(path)
-    return f'"{text}"' if any(c.isspace() for c in text) else text
+    """A path as the user typed it (relative paths stay relative), quoted for the shell."""
+    return arg(path)
 
 
 def view(run_path: Path, *, iteration: int | None = None, web: bool = False) -> ViewOutcome:
