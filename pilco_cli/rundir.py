@@ -26,10 +26,11 @@ from contextlib import contextmanager, suppress
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
-from typing import Any, BinaryIO, Literal
+from typing import Annotated, Any, BinaryIO, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError
+from typing_extensions import TypedDict
 
 from pilco_cli.config import Config, config_hash, load_config
 from pilco_cli.errors import UserError
@@ -45,6 +46,7 @@ __all__ = [
     "atomic_savez",
     "atomic_write_bytes",
     "atomic_write_text",
+    "ledger_problems",
     "now",
     "package_versions",
 ]
@@ -137,32 +139,114 @@ class _Record(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+# The key figures pilco writes, with their types and ranges. A figure not listed here (one a
+# later version adds) is kept as it is; a listed one of the wrong type or range makes run.json
+# invalid, naming the key. Numbers are strict: a JSON string is never read as a number.
+_Number = Annotated[float, Strict()]
+_NonNeg = Annotated[float, Strict(), Field(ge=0)]
+_Count = Annotated[int, Strict(), Field(ge=0)]
+_Positive = Annotated[int, Strict(), Field(ge=1)]
+_Flag = Annotated[bool, Strict()]
+_Text = Annotated[str, Strict()]
+_PerOutput = dict[str, _Number]
+
+
+class StageFigures(TypedDict, total=False):
+    """The figures of a stage record (fit, optimize, rollout); any other key is kept as is.
+
+    ``seconds`` wall time (s, ≥ 0); fit: ``n`` training pairs (≥ 1), ``nll`` and ``snr`` per
+    output, ``data_sha256``, ``warm_start``; optimize: ``J0``, ``J``, ``predicted_J``,
+    ``n_evals`` (≥ 0), ``restarts_run`` (≥ 0), ``restart_J``, ``message``, ``warm_start``;
+    rollout: ``trial`` (an index, ≥ 0), ``cost_sum``, ``predicted_J``, ``success``,
+    ``interaction_s`` (s, ≥ 0).
+    """
+
+    __pydantic_config__ = ConfigDict(extra="allow")  # type: ignore[misc]
+
+    seconds: _NonNeg
+    n: _Positive
+    nll: _PerOutput
+    snr: _PerOutput
+    data_sha256: _Text
+    warm_start: _Flag
+    J0: _Number
+    J: _Number
+    predicted_J: _Number
+    n_evals: _Count
+    restarts_run: _Count
+    restart_J: list[_Number]
+    message: _Text
+    trial: _Count
+    cost_sum: _Number
+    success: _Flag
+    interaction_s: _NonNeg
+
+
+class TrialFigures(TypedDict, total=False):
+    """The figures of a trial record; any other key is kept as is.
+
+    Judged trials: ``cost_sum``, ``success``, ``interaction_s`` (s, ≥ 0), ``window_max_cost``;
+    imported trials: ``imported_from``, ``sha256``, ``data_sha256``.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="allow")  # type: ignore[misc]
+
+    cost_sum: _Number
+    success: _Flag
+    interaction_s: _NonNeg
+    window_max_cost: _Number
+    imported_from: _Text
+    sha256: _Text
+    data_sha256: _Text
+
+
+class IterationFigures(TypedDict, total=False):
+    """The key figures of an iteration; any other key is kept as is.
+
+    ``train_nll`` and ``train_n`` (≥ 1) from fit, ``J0``, ``J``, ``predicted_J`` from optimize,
+    ``trial_cost`` and ``success`` from rollout.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="allow")  # type: ignore[misc]
+
+    train_nll: _Number
+    train_n: _Positive
+    J0: _Number
+    J: _Number
+    predicted_J: _Number
+    trial_cost: _Number
+    success: _Flag
+
+
 class StageRecord(_Record):
     """State of one stage: ``pending`` (not run or interrupted), ``running``, ``done``."""
 
     state: Literal["pending", "running", "done"] = "pending"
     started: str | None = None
     finished: str | None = None
-    figures: dict[str, Any] = Field(default_factory=dict)
+    figures: StageFigures = Field(default_factory=dict)  # type: ignore[arg-type]
 
 
 class TrialRecord(_Record):
-    """One trial file of the run, relative to the run directory."""
+    """One trial file of the run, relative to the run directory.
 
-    index: int
-    file: str
+    ``index`` ≥ 0, ``steps`` (control steps T) ≥ 1, ``iteration`` (of a policy's trial) ≥ 1.
+    """
+
+    index: _Count
+    file: str = Field(min_length=1)
     source: Literal["random", "policy", "imported"]
-    iteration: int | None = None
-    steps: int
+    iteration: _Positive | None = None
+    steps: _Positive
     recorded: str
-    figures: dict[str, Any] = Field(default_factory=dict)
+    figures: TrialFigures = Field(default_factory=dict)  # type: ignore[arg-type]
 
 
 class IterationRecord(_Record):
     """Stages and key figures (train NLL, J before/after, trial cost, ...) of one iteration."""
 
     stages: dict[str, StageRecord] = Field(default_factory=dict)
-    figures: dict[str, Any] = Field(default_factory=dict)
+    figures: IterationFigures = Field(default_factory=dict)  # type: ignore[arg-type]
 
 
 def predicted_J(figures: dict[str, Any]) -> float:
@@ -182,11 +266,32 @@ class Ledger(_Record):
     created: str
     config_source: str | None = None
     config_hash: str
-    seed: int
+    seed: _Count
     versions: dict[str, str]
     stages: dict[str, StageRecord] = Field(default_factory=dict)
     trials: list[TrialRecord] = Field(default_factory=list)
-    iterations: dict[int, IterationRecord] = Field(default_factory=dict)
+    iterations: dict[Annotated[int, Field(ge=1)], IterationRecord] = Field(default_factory=dict)
+
+
+def ledger_problems(err: ValidationError) -> str:
+    """What is wrong with a run.json, naming each field: ``trials[0].steps = -5: ...``.
+
+    A JSON syntax error keeps pydantic's line and column.
+    """
+    out = []
+    for e in err.errors(include_url=False):
+        loc = e["loc"]
+        path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc).lstrip(".")
+        path = path.replace(".[key]", " key")
+        if e["type"] == "json_invalid":
+            out.append(f"not valid JSON: {e['msg'].removeprefix('Invalid JSON: ')}")
+        elif e["type"] == "missing":
+            out.append(f"{path}: required field missing")
+        else:
+            value = json.dumps(e["input"]) if not isinstance(e["input"], dict) else "{...}"
+            out.append(f"{path or 'the ledger'} = {value[:40]}: {e['msg']}")
+    more = f" (and {len(out) - 3} more)" if len(out) > 3 else ""
+    return "; ".join(out[:3]) + more
 
 
 # ----------------------------------------------------------------------------- the directory
@@ -281,8 +386,9 @@ class RunDir:
         try:
             return Ledger.model_validate_json(self.ledger_path.read_bytes())
         except (OSError, ValidationError) as e:
+            what = ledger_problems(e) if isinstance(e, ValidationError) else str(e).splitlines()[0]
             raise UserError(
-                f"{self.ledger_path}: unreadable run ledger ({str(e).splitlines()[0]}); "
+                f"{self.ledger_path}: unreadable run ledger ({what}); "
                 "restore it from a copy or start a new run with `pilco init --force`"
             ) from None
 

@@ -61,11 +61,11 @@ def test_ledger_round_trip_and_versions(tmp_path):
             index=0, file="trials/trial-000.mcap", source="random", steps=25, recorded=now()
         )
     )
-    rd.stage_record("fit", 1).figures["nll"] = -3.5
+    rd.stage_record("fit", 1).figures["nll"] = {"theta": -3.5}
     rd.save_ledger()
     again = RunDir.open(rd.path)
     assert again.ledger == rd.ledger and again.ledger.seed == 5
-    assert again.ledger.iterations[1].stages["fit"].figures == {"nll": -3.5}
+    assert again.ledger.iterations[1].stages["fit"].figures == {"nll": {"theta": -3.5}}
     assert json.loads(rd.ledger_path.read_text())["iterations"]["1"]["stages"]["fit"]
     assert again.next_trial_index() == 1
     v = package_versions()
@@ -121,3 +121,59 @@ def test_clear_removes_only_pilco_artifacts(tmp_path):
     (rd.path / "notes.txt").write_text("mine")
     assert sorted(rd.clear()) == ["config.toml", "iter-003", "run.json", "trials"]
     assert [p.name for p in rd.path.iterdir()] == ["notes.txt"]
+
+
+def _ledger_with_figures(tmp_path) -> tuple[RunDir, dict]:
+    rd = make_run(tmp_path)
+    rd.add_trial(
+        TrialRecord(
+            index=0,
+            file="trials/trial-000.mcap",
+            source="policy",
+            iteration=1,
+            steps=10,
+            recorded=now(),
+            figures={"cost_sum": 3.5, "success": False, "interaction_s": 1.0, "later": "kept"},
+        )
+    )
+    rd.stage_record("fit", 1).figures.update({"seconds": 0.5, "n": 9, "nll": {"x": -1.0}})
+    rd.ledger.iterations[1].figures.update({"train_nll": -2.0, "train_n": 9, "J": 4})
+    rd.save_ledger()
+    return rd, json.loads(rd.ledger_path.read_text())
+
+
+@pytest.mark.parametrize(
+    "edit, field",
+    [
+        (lambda d: d["trials"][0].update(steps=-5), "trials[0].steps = -5"),
+        (lambda d: d["trials"][0].update(steps=0), "trials[0].steps = 0"),
+        (lambda d: d["trials"][0].update(index=-1), "trials[0].index = -1"),
+        (lambda d: d["trials"][0].update(iteration=0), "trials[0].iteration = 0"),
+        (lambda d: d["trials"][0].update(steps="10"), 'trials[0].steps = "10"'),
+        (lambda d: d["iterations"]["1"]["figures"].update(train_nll="abc"), "train_nll"),
+        (lambda d: d["iterations"]["1"]["figures"].update(train_n=0), "train_n = 0"),
+        (lambda d: d["trials"][0]["figures"].update(success="yes"), "figures.success"),
+        (lambda d: d["trials"][0]["figures"].update(cost_sum="3.5"), "figures.cost_sum"),
+        (lambda d: d["trials"][0]["figures"].update(interaction_s=-1), "interaction_s = -1"),
+        (lambda d: d["iterations"]["1"]["stages"]["fit"]["figures"].update(seconds=-1), "seconds"),
+        (lambda d: d["iterations"]["1"]["stages"]["fit"]["figures"].update(n=1.5), "figures.n"),
+        (lambda d: d["iterations"]["1"]["stages"]["fit"]["figures"].update(nll={"x": "a"}), "nll"),
+        (lambda d: d.update(seed=-3), "seed = -3"),
+        (lambda d: d["iterations"].update({"0": d["iterations"]["1"]}), "iterations.0 key"),
+    ],
+)
+def test_the_ledger_rejects_bad_types_and_ranges_naming_the_field(tmp_path, edit, field):
+    rd, doc = _ledger_with_figures(tmp_path)
+    edit(doc)
+    rd.ledger_path.write_text(json.dumps(doc))
+    with pytest.raises(UserError) as e:
+        RunDir.open(rd.path)
+    assert field in str(e.value) and "unreadable run ledger" in str(e.value), str(e.value)
+
+
+def test_the_ledger_keeps_unknown_figures_and_reads_back_what_it_wrote(tmp_path):
+    rd, doc = _ledger_with_figures(tmp_path)
+    ledger = RunDir.open(rd.path).ledger
+    assert ledger.trials[0].figures["later"] == "kept"
+    assert ledger.iterations[1].figures == {"train_nll": -2.0, "train_n": 9, "J": 4.0}
+    assert json.loads(rd.ledger_path.read_text()) == doc
