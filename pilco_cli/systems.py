@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import math
+import numbers
 
 import numpy as np
 
@@ -65,6 +66,32 @@ def _load_entry(entry: str, source: str) -> type:
     return cls
 
 
+def _angle_problems(system: object, D: int) -> list[str]:
+    """Check ``system.angle_indices`` and make it a tuple of int (what is wrong, or [])."""
+    raw = system.angle_indices
+    try:
+        items = list(raw)
+    except TypeError:
+        return [f"angle_indices must be a tuple of state indices, got {raw!r}"]
+    if not all(isinstance(i, numbers.Integral) and not isinstance(i, bool) for i in items):
+        bad = next(i for i in items if not isinstance(i, numbers.Integral) or isinstance(i, bool))
+        return [
+            f"angle_indices must hold integer state indices (any integral type, e.g. int or "
+            f"numpy.int64), got {bad!r} of type {type(bad).__name__}"
+        ]
+    indices = tuple(int(i) for i in items)
+    if not all(0 <= i < D for i in indices):
+        return [f"angle_indices {list(indices)} must index the {D} states (0 to {D - 1})"]
+    if len(set(indices)) != len(indices):
+        return [f"angle_indices {list(indices)} name a state twice"]
+    if raw != indices or type(raw) is not tuple or any(type(i) is not int for i in raw):
+        try:  # one form from here on (JSON artifacts, index arithmetic)
+            system.angle_indices = indices
+        except AttributeError:
+            return [f"angle_indices {raw!r} must be a tuple of int (it cannot be set to one)"]
+    return []
+
+
 def _check_protocol(system: object, what: str) -> None:
     """Check that ``system`` implements :class:`System` with consistent attribute values."""
     missing = [
@@ -95,8 +122,7 @@ def _check_protocol(system: object, what: str) -> None:
         problems.append(f"state_names {system.state_names} are not distinct")
     else:
         D, F = len(system.state_names), len(system.control_names)
-        if not all(isinstance(i, int) and 0 <= i < D for i in system.angle_indices):
-            problems.append(f"angle_indices {system.angle_indices} must index the {D} states")
+        problems += _angle_problems(system, D)
         u_max = np.asarray(system.u_max)
         if u_max.shape != (F,) or not np.all(np.isfinite(u_max)) or not np.all(u_max > 0):
             problems.append(f"u_max must be {F} positive finite bounds, got {system.u_max!r}")

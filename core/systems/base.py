@@ -26,7 +26,9 @@ class System(Protocol):
     control_names : tuple of str
         Names of the F control dimensions.
     angle_indices : tuple of int
-        Indices of state dimensions that are angles (augmented with sin/cos by PILCO).
+        Indices of state dimensions that are angles (augmented with sin/cos by PILCO). Any
+        integral type will do (``int``, ``numpy.int64``, ...); pilco keeps them as a tuple of
+        int.
     u_max : ndarray of shape (F,)
         Symmetric control bounds: every applied control lies in ``[-u_max, u_max]``.
     """

@@ -54,6 +54,18 @@ class NaNPendulum(Pendulum):
         return np.full(2, np.nan) if self._k > 3 else x
 
 
+class NumpyAngles(Pendulum):
+    """Like :class:`Pendulum`, its angle index a numpy integer (as ``np.flatnonzero`` gives)."""
+
+    angle_indices = tuple(np.flatnonzero([False, True]))
+
+
+class FloatAngles(Pendulum):
+    """Its angle index is a float: not an index."""
+
+    angle_indices = (1.0,)
+
+
 class NoStep:
     """Lacks ``step``: breaks the protocol."""
 

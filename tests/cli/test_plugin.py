@@ -11,7 +11,7 @@ from pilco_cli.config import load_config
 from pilco_cli.rundir import RunDir
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
-from tests.cli.conftest import REPO
+from tests.cli.conftest import PYTHON_SYSTEM, REPO, user_error
 
 EXAMPLE = REPO / "examples" / "heavy_pendulum.toml"
 TINY = (
@@ -89,3 +89,16 @@ def test_plugin_through_init_collect_fit_and_run(cli, tmp_path):
     np.testing.assert_array_equal(
         read_trial(loop / "trials" / "trial-000.mcap").states, trial.states
     )
+
+
+def test_angle_indices_of_any_integral_type(cli, write, tmp_path):
+    config = write("np.toml", PYTHON_SYSTEM.format(cls="NumpyAngles"))
+    system = build_system(load_config(config))
+    assert system.angle_indices == (1,) and type(system.angle_indices[0]) is int
+    run = tmp_path / "R"
+    ok(cli("init", config, "--run", run))
+    ok(cli("collect", run, "--random"))
+    ok(cli("fit", run))  # writes angle_indices into model.json
+    bad = write("float.toml", PYTHON_SYSTEM.format(cls="FloatAngles"))
+    err = user_error(cli("init", bad, "--run", tmp_path / "F"), "breaks the system protocol")
+    assert "integer state indices" in err and "1.0 of type float" in err
