@@ -32,17 +32,42 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["HeavyPendulum"]
+from core.systems.base import ParamError
+
+__all__ = ["PARAMS", "HeavyPendulum"]
 
 #: RK4 steps per control period.
 SUBSTEPS = 10
 
 
+#: The physical parameters: name -> (default, smallest allowed value, unit). A parameter is
+#: a finite number; only ``friction`` may be 0.
+PARAMS = {
+    "mass": (1.5, "positive", "kg"),
+    "length": (1.2, "positive", "m"),
+    "friction": (0.1, "non-negative", "N m s / rad"),
+    "gravity": (9.81, "positive", "m/s²"),
+    "u_max": (5.0, "positive", "N m"),
+}
+
+
+def _param(name: str, value) -> float:
+    """``value`` as the float of parameter ``name``, or :class:`ParamError` saying why not."""
+    _, sign, unit = PARAMS[name]
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and np.isfinite(value)
+    if not ok or value < 0 or (sign == "positive" and value == 0):
+        raise ParamError(name, f"must be a {sign} number ({unit}), got {value!r}")
+    return float(value)
+
+
 class HeavyPendulum:
     """A damped point-mass pendulum implementing :class:`core.systems.base.System`.
 
-    pilco builds it as ``HeavyPendulum(dt=..., init_mean=..., init_std=..., noise_std=...)``
-    from the config's ``[system]`` section.
+    pilco builds it as ``HeavyPendulum(dt=..., init_mean=..., init_std=..., noise_std=...,
+    **params)`` from the config's ``[system]`` section, ``params`` being the
+    ``[system.params]`` table (any of mass, length, friction, gravity, u_max; the others keep
+    their defaults). ``pole_length`` is ``length``: the tip cost's ``cost.length`` must equal
+    it, which pilco checks at ``pilco init``.
 
     Parameters
     ----------
@@ -55,7 +80,13 @@ class HeavyPendulum:
     noise_std : float or array_like of shape (2,)
         Standard deviation of the measurement noise.
     mass, length, friction, gravity, u_max : float, optional
-        m (kg), l (m), b (N m s / rad), g (m/s²) and the torque bound (N m).
+        m (kg), l (m), b (N m s / rad), g (m/s²) and the torque bound (N m); defaults in
+        :data:`PARAMS`.
+
+    Raises
+    ------
+    ParamError
+        For a parameter that is not a finite number of the allowed sign.
     """
 
     state_names = ("theta_dot", "theta")
@@ -69,15 +100,16 @@ class HeavyPendulum:
         init_mean,
         init_std,
         noise_std,
-        mass=1.5,
-        length=1.2,
-        friction=0.1,
-        gravity=9.81,
-        u_max=5.0,
+        mass=PARAMS["mass"][0],
+        length=PARAMS["length"][0],
+        friction=PARAMS["friction"][0],
+        gravity=PARAMS["gravity"][0],
+        u_max=PARAMS["u_max"][0],
     ):
         self.dt = float(dt)
-        self.mass, self.length, self.friction, self.gravity = mass, length, friction, gravity
-        self.u_max = np.array([float(u_max)])
+        self.mass, self.length = _param("mass", mass), _param("length", length)
+        self.friction, self.gravity = _param("friction", friction), _param("gravity", gravity)
+        self.u_max = np.array([_param("u_max", u_max)])
         self.init_mean = np.asarray(init_mean, dtype=np.float64)
         self.init_std = np.asarray(init_std, dtype=np.float64)
         self.noise_std = np.broadcast_to(np.asarray(noise_std, dtype=np.float64), (2,))
@@ -85,6 +117,11 @@ class HeavyPendulum:
             raise ValueError("init_mean and init_std need 2 entries: [theta_dot, theta]")
         self._rng: np.random.Generator | None = None
         self._x: np.ndarray | None = None
+
+    @property
+    def pole_length(self) -> float:
+        """Distance from the pivot to the tip, m (the ``length`` parameter)."""
+        return self.length
 
     def derivative(self, x: np.ndarray, u: float) -> np.ndarray:
         """dx/dt = [θ̈, θ̇] of the state ``x = [θ̇, θ]`` under the torque ``u``.

@@ -123,7 +123,22 @@ _KIND_KEYS = {
     "observation_map": "gymnasium",
     "control_names": "gymnasium",
     "init": "gymnasium",
+    "params": "python",
 }
+#: Keywords every system class gets from [system] itself, so not allowed in system.params.
+_SYSTEM_KEYWORDS = ("dt", "init_mean", "init_std", "noise_std")
+_PARAM_NAME_RE = re.compile(r"^[A-Za-z_]\w*$")
+
+
+def _param_value_ok(value: Any) -> bool:
+    """A TOML value pilco can forward and write back: bool, int, float, str, list, table."""
+    if isinstance(value, bool | int | float | str):
+        return True
+    if isinstance(value, list):
+        return all(_param_value_ok(v) for v in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _param_value_ok(v) for k, v in value.items())
+    return False
 
 
 class SystemConfig(_Section):
@@ -142,7 +157,14 @@ class SystemConfig(_Section):
     entry: str | None = Field(
         None,
         description="'package.module:Class' of your own system (kind = 'python'); it is called "
-        "with the keywords dt, init_mean, init_std, noise_std",
+        "with the keywords dt, init_mean, init_std, noise_std and those of system.params",
+    )
+    params: dict[str, Any] | None = Field(
+        None,
+        description="your own system's parameters (kind = 'python'), a table such as "
+        "[system.params] mass = 1.5: each key is passed to the class as one more keyword "
+        "argument (Class(dt=..., ..., mass=1.5)), and the class checks the values (not set: "
+        "none)",
     )
     id: str | None = Field(
         None,
@@ -195,6 +217,26 @@ class SystemConfig(_Section):
     @classmethod
     def _noise_form(cls, v: Any) -> float | list[float]:
         return _nonneg_number_or_list(v)
+
+    @field_validator("params")
+    @classmethod
+    def _params_form(cls, v: dict[str, Any] | None) -> dict[str, Any] | None:
+        for name, value in (v or {}).items():
+            if name in _SYSTEM_KEYWORDS:
+                raise ValueError(
+                    f"system.params.{name}: {name} is given by system.{name} itself; set it there"
+                )
+            if not _PARAM_NAME_RE.match(name):
+                raise ValueError(
+                    f"system.params.{name}: a parameter's name must be a Python identifier "
+                    "(letters, digits, _), as it becomes a keyword argument of the class"
+                )
+            if not _param_value_ok(value):
+                raise ValueError(
+                    f"system.params.{name}: must be a number, string, boolean, array or table "
+                    f"(got {type(value).__name__})"
+                )
+        return v
 
     @field_validator("entry")
     @classmethod
@@ -621,13 +663,17 @@ def _format_errors(err: ValidationError, source: str, origins: dict[tuple, str])
 def _set_caused(error: dict, loc: tuple, key: tuple[str, ...]) -> bool:
     """Whether the ``--set`` of ``key`` caused the validation ``error`` at ``loc``.
 
-    It did when the error is at the key or inside its value, or when the error is an unknown
-    key at ``loc`` and the ``--set`` key lies below it (``--set nosuch.key=1`` made the
-    unknown section ``nosuch``).
+    It did when the error is at the key or inside its value, or when the ``--set`` key lies
+    below ``loc`` and the error is an unknown key there (``--set nosuch.key=1`` made the
+    unknown section ``nosuch``) or a bad value of a table-valued key
+    (``--set system.params.dt=1``).
     """
     if loc[: len(key)] == key:
         return True
-    return error["type"] == "extra_forbidden" and key[: len(loc)] == loc
+    if key[: len(loc)] != loc:
+        return False
+    field = _field_at(loc)[1]
+    return error["type"] == "extra_forbidden" or (field is not None and not _is_section(field))
 
 
 def _is_section(field: FieldInfo) -> bool:
@@ -667,6 +713,11 @@ def config_hash(config: Config) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+def _toml_key(key: str) -> str:
+    """A TOML key: bare if it may be, else a quoted string."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -676,6 +727,8 @@ def _toml_value(value: Any) -> str:
         return json.dumps(value)
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):  # an inline table (system.params)
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
     if isinstance(value, BaseModel):  # an inline table of the keys that differ from the default
         fields = type(value).model_fields
         items = [(k, v) for k, v in value.model_dump().items() if v != fields[k].default]

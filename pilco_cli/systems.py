@@ -3,9 +3,12 @@
 * ``kind = "mujoco"``: a packaged scenario, built by :func:`core.systems.make_system`.
 * ``kind = "python"``: ``entry = "package.module:Class"``, a class of your own (e.g. one that
   drives a real machine). It must be importable (installed, or on ``PYTHONPATH``) and is
-  called as ``Class(dt=..., init_mean=..., init_std=..., noise_std=...)`` with the config's
-  values (arrays of shape (D,), ``noise_std`` a float or an array); the object must implement
-  the protocol of :mod:`core.systems.base`. ``examples/heavy_pendulum.py`` is one.
+  called as ``Class(dt=..., init_mean=..., init_std=..., noise_std=..., **params)`` with the
+  config's values (arrays of shape (D,), ``noise_std`` a float or an array) and each entry of
+  the ``[system.params]`` table as one more keyword argument (masses, lengths, limits, a
+  port); the class checks those and raises :class:`core.systems.base.ParamError` (or a
+  ``ValueError``) for a bad one. The object must implement the protocol of
+  :mod:`core.systems.base`. ``examples/heavy_pendulum.py`` is one.
 * ``kind = "gymnasium"``: ``id = "Pendulum-v1"``, a Gymnasium environment with a Box action
   space, wrapped by :class:`core.systems.gym_system.GymSystem` with the named
   ``observation`` map or the config's ``observation_map``; needs the optional extra
@@ -25,7 +28,7 @@ import numbers
 
 import numpy as np
 
-from core.systems.base import System
+from core.systems.base import ParamError, System
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 
@@ -175,6 +178,62 @@ def _gym_system(config: Config, kwargs: dict, source: str) -> System:
         ) from None
 
 
+def _python_system(cls: type, kwargs: dict, params: dict, source: str) -> System:
+    """``cls(**kwargs, **params)``: a user's class with the config's keywords and parameters.
+
+    Raises
+    ------
+    UserError
+        If the class takes no keyword of that name (``system.params.NAME``), cannot be
+        called with the keywords, or rejects a parameter (:class:`ParamError`, named
+        ``system.params.NAME``) or the settings (any other ``ValueError``).
+
+    Steps
+    -----
+    1. Check every parameter's name against the class's signature.
+    2. Bind all keywords (a missing required argument is an error naming it).
+    3. Call the class, turning its ParamError / ValueError into one message.
+    """
+    name = cls.__name__
+    what = f"system.entry = '{cls.__module__}:{name}'"
+    # 1) names
+    try:
+        signature = inspect.signature(cls)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{source}: {what} cannot be inspected as a class: {e}") from None
+    keywords = [
+        p.name
+        for p in signature.parameters.values()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name not in kwargs
+    ]
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in signature.parameters.values())
+    for key in params:
+        if not takes_any and key not in keywords:
+            known = ", ".join(keywords) or "none"
+            raise UserError(
+                f"{source}: system.params.{key}: {name} takes no parameter {key!r} (its "
+                f"parameters: {known})"
+            )
+    # 2) bind
+    try:
+        signature.bind(**kwargs, **params)
+    except TypeError as e:
+        raise UserError(
+            f"{source}: {what} cannot be called as {name}(dt=..., init_mean=..., "
+            f"init_std=..., noise_std=...{', ' if params else ''}{', '.join(params)}): {e} "
+            "(its own parameters go in [system.params])"
+        ) from None
+    # 3) call
+    try:
+        return cls(**kwargs, **params)
+    except ParamError as e:
+        value = f" = {params[e.name]!r}" if e.name in params else ""
+        where = "" if e.name in params else f" (not set in [system.params]: {name}'s default)"
+        raise UserError(f"{source}: system.params.{e.name}{value}: {e.reason}{where}") from None
+    except ValueError as e:
+        raise UserError(f"{source}: {what} rejects the [system] settings: {e}") from None
+
+
 def check_config_against_system(config: Config, system: System, source: str) -> None:
     """Check the config's vectors and names against the built system.
 
@@ -220,8 +279,9 @@ def build_system(config: Config, source: str = "config") -> System:
     Steps
     -----
     1. Build it: ``core.systems.make_system`` for ``kind = "mujoco"``, the entry's class for
-       ``kind = "python"``, :func:`_gym_system` for ``kind = "gymnasium"``, with dt,
-       init_mean, init_std and noise_std from the config.
+       ``kind = "python"`` (:func:`_python_system`, with ``system.params`` too),
+       :func:`_gym_system` for ``kind = "gymnasium"``, with dt, init_mean, init_std and
+       noise_std from the config.
     2. Check it implements the protocol (:func:`_check_protocol`).
     3. Check the config against it (:func:`check_config_against_system`).
 
@@ -261,15 +321,7 @@ def build_system(config: Config, source: str = "config") -> System:
         system = _gym_system(config, kwargs, source)
     else:
         what = f"system.entry = {sc.entry!r}"
-        cls = _load_entry(sc.entry, source)
-        try:
-            inspect.signature(cls).bind(**kwargs)
-        except (TypeError, ValueError) as e:
-            raise UserError(
-                f"{source}: {what} cannot be called as {sc.entry.partition(':')[2]}(dt=..., "
-                f"init_mean=..., init_std=..., noise_std=...): {e}"
-            ) from None
-        system = cls(**kwargs)
+        system = _python_system(_load_entry(sc.entry, source), kwargs, sc.params or {}, source)
     # 2) protocol
     _check_protocol(system, what)
     # 3) config against system

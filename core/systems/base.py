@@ -10,7 +10,27 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["System"]
+__all__ = ["ParamError", "System"]
+
+
+class ParamError(ValueError):
+    """A system class's rejection of one of its parameters (``system.params.NAME``).
+
+    A plug-in system's constructor raises it for a bad keyword from the config's
+    ``[system.params]`` table; pilco reports it as ``system.params.NAME = VALUE: REASON``.
+
+    Parameters
+    ----------
+    name : str
+        The parameter (keyword argument) at fault.
+    reason : str
+        What is wrong and what is allowed, e.g. ``"must be a positive number of kg"``.
+    """
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f"{name}: {reason}")
+        self.name = name
+        self.reason = reason
 
 
 @runtime_checkable

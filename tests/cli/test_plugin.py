@@ -102,3 +102,38 @@ def test_angle_indices_of_any_integral_type(cli, write, tmp_path):
     bad = write("float.toml", PYTHON_SYSTEM.format(cls="FloatAngles"))
     err = user_error(cli("init", bad, "--run", tmp_path / "F"), "breaks the system protocol")
     assert "integer state indices" in err and "1.0 of type float" in err
+
+
+def test_system_params_reach_the_class(tmp_path):
+    default = build_system(load_config(EXAMPLE))
+    assert (default.mass, default.length, default.friction) == (1.5, 1.2, 0.1)
+    heavy = build_system(load_config(EXAMPLE, ["system.params.mass=3", "system.params.u_max=4.0"]))
+    assert (heavy.mass, float(heavy.u_max[0]), heavy.length) == (3.0, 4.0, 1.2)
+    u = np.array([2.0])
+    a, b = (s.reset(np.random.default_rng(0)) for s in (default, heavy))
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(default.step(u), heavy.step(u))  # the heavier one swings less
+
+
+def one_line_error(result, *needles):
+    err = user_error(result, *needles)
+    assert err.count("\n") == 1, err
+    return err
+
+
+def test_bad_system_params_are_one_line_errors_naming_the_key(cli, tmp_path):
+    run = tmp_path / "R"
+    for items, needles in [
+        (["system.params.mass=-1"], ["system.params.mass = -1: must be a positive number (kg)"]),
+        (["system.params.length=0"], ["system.params.length = 0: must be a positive"]),
+        (['system.params.mass="heavy"'], ["system.params.mass = 'heavy'"]),
+        (["system.params.mas=2"], ["system.params.mas: HeavyPendulum takes no parameter 'mas'"]),
+        (["system.params.dt=0.2"], ["--set system.params.dt=0.2", "set it there"]),
+    ]:
+        one_line_error(cli("init", EXAMPLE, "--run", run, *sets(*items)), *needles)
+        assert not run.exists()
+    mujoco = REPO / "configs" / "pendulum.toml"
+    one_line_error(
+        cli("init", mujoco, "--run", run, *sets("system.params.mass=2")),
+        "system.params only applies to kind = 'python'",
+    )
