@@ -43,6 +43,7 @@ from pilco_cli.errors import UserError
 __all__ = [
     "POLICY_INIT_STAGE",
     "build_cost",
+    "check_compatible",
     "initial_policy",
     "initial_state",
     "input_map",
@@ -141,6 +142,53 @@ def build_cost(config: Config, system: System) -> SaturatingCost | QuadraticCost
         cost = QuadraticCost(W / cc.width**2, z)
     # 3) on the whole augmented state
     return embed(cost, idx, imap.D_aug)
+
+
+#: Relative tolerance between cost.length and the system's pole_length.
+_LENGTH_RTOL = 1e-6
+
+
+def check_compatible(config: Config, system: System, source: str) -> None:
+    """Check that the config's cost and policy fit the system, before any trial runs.
+
+    Called by :func:`pilco_cli.systems.build_system`, so ``pilco init``, ``collect``, ``run``
+    and every other stage refuse a config whose cost or policy cannot work on the system,
+    instead of ``pilco optimize`` finding out after a trial has already run on the machine.
+
+    Steps
+    -----
+    1. Build the cost (:func:`build_cost`): a tip form needs exactly one angle, and
+       ``cartpole_tip`` a non-angle state named ``x``.
+    2. A tip form on a system that states its ``pole_length`` (m): ``cost.length`` must
+       equal it, or the cost would aim at a point that is not the tip.
+    3. Build the initial policy (:func:`initial_policy`; its input is the system's augmented
+       state).
+
+    Raises
+    ------
+    UserError
+        Naming ``source``, the key and what the system needs.
+    """
+    cc = config.cost
+    # 1) the cost's own requirements
+    try:
+        build_cost(config, system)
+    except UserError as e:
+        raise UserError(f"{source}: the cost does not fit the system: {e}") from None
+    # 2) the tip's length
+    pole = getattr(system, "pole_length", None)
+    if cc.form != "state" and pole is not None:
+        if not np.isclose(cc.length, pole, rtol=_LENGTH_RTOL, atol=0.0):
+            raise UserError(
+                f"{source}: cost.length = {cc.length:g} m but the system's pole is {pole:g} m "
+                f"long (pivot to tip, its pole_length): cost.form = '{cc.form}' would measure "
+                f"the distance of a point that is not the tip; set cost.length = {pole:g}"
+            )
+    # 3) the policy
+    try:
+        initial_policy(config, system, np.random.default_rng(0))
+    except ValueError as e:
+        raise UserError(f"{source}: the policy does not fit the system: {e}") from None
 
 
 def initial_policy(

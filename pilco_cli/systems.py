@@ -15,8 +15,10 @@
   (``pip install -e '.[gym]'``).
 
 Either way the built system is checked against the whole config
-(:func:`check_config_against_system`), so vector lengths, state names and ``dt`` mismatches
-are reported as configuration errors before any trial runs.
+(:func:`check_config_against_system`, :func:`pilco_cli.build.check_compatible`), so vector
+lengths, state names, ``dt`` mismatches and a cost or policy the system cannot have (a tip
+cost without its angle or ``x``, a ``cost.length`` other than the system's
+``pole_length``) are reported as configuration errors before any trial runs.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numbers
 import numpy as np
 
 from core.systems.base import ParamError, System
+from pilco_cli.build import check_compatible
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 
@@ -284,6 +287,7 @@ def build_system(config: Config, source: str = "config") -> System:
        noise_std from the config.
     2. Check it implements the protocol (:func:`_check_protocol`).
     3. Check the config against it (:func:`check_config_against_system`).
+    4. Check the cost and the policy against it (:func:`pilco_cli.build.check_compatible`).
 
     Parameters
     ----------
@@ -326,4 +330,6 @@ def build_system(config: Config, source: str = "config") -> System:
     _check_protocol(system, what)
     # 3) config against system
     check_config_against_system(config, system, source)
+    # 4) cost and policy against system
+    check_compatible(config, system, source)
     return system

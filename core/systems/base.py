@@ -51,6 +51,11 @@ class System(Protocol):
         int.
     u_max : ndarray of shape (F,)
         Symmetric control bounds: every applied control lies in ``[-u_max, u_max]``.
+
+    A system may also state ``pole_length`` (float, m; optional, not part of the protocol's
+    required members): the pivot-to-tip length of its one angle's pole. The tip cost forms
+    of the CLI (``cost.form = "cartpole_tip"`` / ``"pendulum_tip"``) then need
+    ``cost.length`` equal to it, which ``pilco init`` checks.
     """
 
     dt: float

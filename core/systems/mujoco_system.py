@@ -269,6 +269,22 @@ class MujocoSystem:
         """
         return self._data.site_xpos[self._tip_id].copy()
 
+    @property
+    def pole_length(self) -> float | None:
+        """Distance from the angle's hinge to the ``tip`` site, m (None unless one angle).
+
+        The ``l`` of the tip cost forms (``cost.length``), read from the model: the tip site's
+        distance from the hinge joint's anchor in the model's reference pose (the distance
+        does not depend on the pose).
+        """
+        if len(self.angle_indices) != 1:
+            return None
+        slot = self.spec.state[self.angle_indices[0]]
+        joint = _name_to_id(self._model, mujoco.mjtObj.mjOBJ_JOINT, slot.joint, "joint")
+        data = mujoco.MjData(self._model)  # the reference pose, not the running simulation
+        mujoco.mj_forward(self._model, data)
+        return float(np.linalg.norm(data.site_xpos[self._tip_id] - data.xanchor[joint]))
+
     # ------------------------------------------------------------------ dynamics
     def set_state(self, x) -> None:
         """Set the true state ``x`` (shape (D,), PILCO order) and recompute positions.

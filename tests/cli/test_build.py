@@ -86,9 +86,12 @@ def test_state_form_on_the_augmented_state():
 
 
 def test_tip_form_needs_its_states():
-    config, system = setup(PENDULUM, "cost.form=cartpole_tip")
+    config, system = load_config(PENDULUM, ["cost.form=cartpole_tip"]), setup(PENDULUM)[1]
     with pytest.raises(UserError, match="needs a \\(non-angle\\) state named 'x'"):
         build_cost(config, system)
+    # building the system checks it already, naming the file
+    with pytest.raises(UserError, match="pendulum.toml: the cost does not fit the system: "):
+        build_system(config, source=str(PENDULUM))
 
 
 def test_initial_rbf_policy_as_published():

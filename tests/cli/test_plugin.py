@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.integrate import solve_ivp
 
 from core.systems.base import System
@@ -11,6 +12,7 @@ from pilco_cli.config import load_config
 from pilco_cli.rundir import RunDir
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
+from tests.cli import fakesys
 from tests.cli.conftest import PYTHON_SYSTEM, REPO, user_error
 
 EXAMPLE = REPO / "examples" / "heavy_pendulum.toml"
@@ -137,3 +139,49 @@ def test_bad_system_params_are_one_line_errors_naming_the_key(cli, tmp_path):
         cli("init", mujoco, "--run", run, *sets("system.params.mass=2")),
         "system.params only applies to kind = 'python'",
     )
+
+
+@pytest.mark.parametrize(
+    "config, items, needles",
+    [
+        (
+            REPO / "configs" / "pendulum.toml",
+            ["cost.form=cartpole_tip"],
+            ["the cost does not fit the system", "state named 'x'"],
+        ),
+        (
+            REPO / "configs" / "cartpole.toml",
+            ["cost.length=0.6"],
+            ["cost.length = 0.6 m but the system's pole is 0.5 m long", "set cost.length = 0.5"],
+        ),
+        (
+            EXAMPLE,
+            ["system.params.length=1.0"],
+            ["cost.length = 1.2 m but the system's pole is 1 m long", "set cost.length = 1"],
+        ),
+    ],
+)
+def test_cost_and_system_are_checked_at_init_and_run(cli, tmp_path, config, items, needles):
+    for command in ("init", "run"):
+        run = tmp_path / command
+        one_line_error(cli(command, config, "--run", run, *sets(*items)), *needles)
+        assert not run.exists()  # no run directory, no trial on the machine
+
+
+def test_collect_checks_the_cost_before_the_first_trial(cli, write, tmp_path, monkeypatch):
+    """A run whose class changed since init (or made before the check) is refused by collect."""
+    run = tmp_path / "R"
+    ok(cli("init", write("fake.toml", PYTHON_SYSTEM.format(cls="Pendulum")), "--run", run))
+    monkeypatch.setattr(fakesys.Pendulum, "pole_length", 0.5, raising=False)
+    one_line_error(cli("collect", run, "--random"), "cost.length = 1 m but the system's pole")
+    one_line_error(cli("run", run), "cost.length = 1 m but the system's pole")
+    assert RunDir.open(run).ledger.trials == [] and not list(run.glob("trials/*.mcap"))
+    monkeypatch.undo()
+    ok(cli("collect", run, "--random"))
+
+
+def test_the_packaged_and_example_configs_fit_their_systems():
+    for path in (REPO / "configs" / "cartpole.toml", REPO / "configs" / "pendulum.toml", EXAMPLE):
+        config = load_config(path)
+        system = build_system(config, source=str(path))
+        assert np.isclose(config.cost.length, system.pole_length, rtol=1e-9)
