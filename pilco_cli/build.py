@@ -149,10 +149,10 @@ _LENGTH_RTOL = 1e-6
 
 
 def check_compatible(config: Config, system: System, source: str) -> None:
-    """Check that the config's cost and policy fit the system, before any trial runs.
+    """Check that the config's cost fits the system, before any trial runs.
 
     Called by :func:`pilco_cli.systems.build_system`, so ``pilco init``, ``collect``, ``run``
-    and every other stage refuse a config whose cost or policy cannot work on the system,
+    and every other stage refuse a config whose cost cannot work on the system,
     instead of ``pilco optimize`` finding out after a trial has already run on the machine.
 
     Steps
@@ -161,8 +161,9 @@ def check_compatible(config: Config, system: System, source: str) -> None:
        ``cartpole_tip`` a non-angle state named ``x``.
     2. A tip form on a system that states its ``pole_length`` (m): ``cost.length`` must
        equal it, or the cost would aim at a point that is not the tip.
-    3. Build the initial policy (:func:`initial_policy`; its input is the system's augmented
-       state).
+
+    (The policy's sizes, ``policy.init_log_lengthscales`` against the augmented state, are
+    checked by :func:`pilco_cli.systems.check_config_against_system`.)
 
     Raises
     ------
@@ -178,17 +179,18 @@ def check_compatible(config: Config, system: System, source: str) -> None:
     # 2) the tip's length
     pole = getattr(system, "pole_length", None)
     if cc.form != "state" and pole is not None:
+        ok = isinstance(pole, int | float) and not isinstance(pole, bool) and np.isfinite(pole)
+        if not ok or pole <= 0:
+            raise UserError(
+                f"{source}: the system's pole_length must be a positive number of metres (or "
+                f"None), got {pole!r}"
+            )
         if not np.isclose(cc.length, pole, rtol=_LENGTH_RTOL, atol=0.0):
             raise UserError(
                 f"{source}: cost.length = {cc.length:g} m but the system's pole is {pole:g} m "
                 f"long (pivot to tip, its pole_length): cost.form = '{cc.form}' would measure "
                 f"the distance of a point that is not the tip; set cost.length = {pole:g}"
             )
-    # 3) the policy
-    try:
-        initial_policy(config, system, np.random.default_rng(0))
-    except ValueError as e:
-        raise UserError(f"{source}: the policy does not fit the system: {e}") from None
 
 
 def initial_policy(
