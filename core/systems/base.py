@@ -10,7 +10,27 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["System"]
+__all__ = ["ParamError", "System"]
+
+
+class ParamError(ValueError):
+    """A system class's rejection of one of its parameters (``system.params.NAME``).
+
+    A plug-in system's constructor raises it for a bad keyword from the config's
+    ``[system.params]`` table; pilco reports it as ``system.params.NAME = VALUE: REASON``.
+
+    Parameters
+    ----------
+    name : str
+        The parameter (keyword argument) at fault.
+    reason : str
+        What is wrong and what is allowed, e.g. ``"must be a positive number of kg"``.
+    """
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f"{name}: {reason}")
+        self.name = name
+        self.reason = reason
 
 
 @runtime_checkable
@@ -26,9 +46,16 @@ class System(Protocol):
     control_names : tuple of str
         Names of the F control dimensions.
     angle_indices : tuple of int
-        Indices of state dimensions that are angles (augmented with sin/cos by PILCO).
+        Indices of state dimensions that are angles (augmented with sin/cos by PILCO). Any
+        integral type will do (``int``, ``numpy.int64``, ...); pilco keeps them as a tuple of
+        int.
     u_max : ndarray of shape (F,)
         Symmetric control bounds: every applied control lies in ``[-u_max, u_max]``.
+
+    A system may also state ``pole_length`` (float, m; optional, not part of the protocol's
+    required members): the pivot-to-tip length of its one angle's pole. The tip cost forms
+    of the CLI (``cost.form = "cartpole_tip"`` / ``"pendulum_tip"``) then need
+    ``cost.length`` equal to it, which ``pilco init`` checks.
     """
 
     dt: float

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.integrate import solve_ivp
 
 from core.systems.base import System
@@ -11,7 +12,8 @@ from pilco_cli.config import load_config
 from pilco_cli.rundir import RunDir
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
-from tests.cli.conftest import REPO
+from tests.cli import fakesys
+from tests.cli.conftest import PYTHON_SYSTEM, REPO, user_error
 
 EXAMPLE = REPO / "examples" / "heavy_pendulum.toml"
 TINY = (
@@ -89,3 +91,97 @@ def test_plugin_through_init_collect_fit_and_run(cli, tmp_path):
     np.testing.assert_array_equal(
         read_trial(loop / "trials" / "trial-000.mcap").states, trial.states
     )
+
+
+def test_angle_indices_of_any_integral_type(cli, write, tmp_path):
+    config = write("np.toml", PYTHON_SYSTEM.format(cls="NumpyAngles"))
+    system = build_system(load_config(config))
+    assert system.angle_indices == (1,) and type(system.angle_indices[0]) is int
+    run = tmp_path / "R"
+    ok(cli("init", config, "--run", run))
+    ok(cli("collect", run, "--random"))
+    ok(cli("fit", run))  # writes angle_indices into model.json
+    bad = write("float.toml", PYTHON_SYSTEM.format(cls="FloatAngles"))
+    err = user_error(cli("init", bad, "--run", tmp_path / "F"), "breaks the system protocol")
+    assert "integer state indices" in err and "1.0 of type float" in err
+
+
+def test_system_params_reach_the_class(tmp_path):
+    default = build_system(load_config(EXAMPLE))
+    assert (default.mass, default.length, default.friction) == (1.5, 1.2, 0.1)
+    heavy = build_system(load_config(EXAMPLE, ["system.params.mass=3", "system.params.u_max=4.0"]))
+    assert (heavy.mass, float(heavy.u_max[0]), heavy.length) == (3.0, 4.0, 1.2)
+    u = np.array([2.0])
+    a, b = (s.reset(np.random.default_rng(0)) for s in (default, heavy))
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(default.step(u), heavy.step(u))  # the heavier one swings less
+
+
+def one_line_error(result, *needles):
+    err = user_error(result, *needles)
+    assert err.count("\n") == 1, err
+    return err
+
+
+def test_bad_system_params_are_one_line_errors_naming_the_key(cli, tmp_path):
+    run = tmp_path / "R"
+    for items, needles in [
+        (["system.params.mass=-1"], ["system.params.mass = -1: must be a positive number (kg)"]),
+        (["system.params.length=0"], ["system.params.length = 0: must be a positive"]),
+        (['system.params.mass="heavy"'], ["system.params.mass = 'heavy'"]),
+        (["system.params.mas=2"], ["system.params.mas: HeavyPendulum takes no parameter 'mas'"]),
+        (["system.params.dt=0.2"], ["--set system.params.dt=0.2", "set it there"]),
+    ]:
+        one_line_error(cli("init", EXAMPLE, "--run", run, *sets(*items)), *needles)
+        assert not run.exists()
+    mujoco = REPO / "configs" / "pendulum.toml"
+    one_line_error(
+        cli("init", mujoco, "--run", run, *sets("system.params.mass=2")),
+        "system.params only applies to kind = 'python'",
+    )
+
+
+@pytest.mark.parametrize(
+    "config, items, needles",
+    [
+        (
+            REPO / "configs" / "pendulum.toml",
+            ["cost.form=cartpole_tip"],
+            ["the cost does not fit the system", "state named 'x'"],
+        ),
+        (
+            REPO / "configs" / "cartpole.toml",
+            ["cost.length=0.6"],
+            ["cost.length = 0.6 m but the system's pole is 0.5 m long", "set cost.length = 0.5"],
+        ),
+        (
+            EXAMPLE,
+            ["system.params.length=1.0"],
+            ["cost.length = 1.2 m but the system's pole is 1 m long", "set cost.length = 1"],
+        ),
+    ],
+)
+def test_cost_and_system_are_checked_at_init_and_run(cli, tmp_path, config, items, needles):
+    for command in ("init", "run"):
+        run = tmp_path / command
+        one_line_error(cli(command, config, "--run", run, *sets(*items)), *needles)
+        assert not run.exists()  # no run directory, no trial on the machine
+
+
+def test_collect_checks_the_cost_before_the_first_trial(cli, write, tmp_path, monkeypatch):
+    """A run whose class changed since init (or made before the check) is refused by collect."""
+    run = tmp_path / "R"
+    ok(cli("init", write("fake.toml", PYTHON_SYSTEM.format(cls="Pendulum")), "--run", run))
+    monkeypatch.setattr(fakesys.Pendulum, "pole_length", 0.5, raising=False)
+    one_line_error(cli("collect", run, "--random"), "cost.length = 1 m but the system's pole")
+    one_line_error(cli("run", run), "cost.length = 1 m but the system's pole")
+    assert RunDir.open(run).ledger.trials == [] and not list(run.glob("trials/*.mcap"))
+    monkeypatch.undo()
+    ok(cli("collect", run, "--random"))
+
+
+def test_the_packaged_and_example_configs_fit_their_systems():
+    for path in (REPO / "configs" / "cartpole.toml", REPO / "configs" / "pendulum.toml", EXAMPLE):
+        config = load_config(path)
+        system = build_system(config, source=str(path))
+        assert np.isclose(config.cost.length, system.pole_length, rtol=1e-9)
