@@ -15,7 +15,7 @@ from core.chain import Joint, append
 from core.dataset import InputMap
 from core.moments import Block
 from core.optimize import Evaluation, OptimizeResult, minimize_policy
-from core.policy import RBFPolicy
+from core.policy import RBFPolicy, VarianceJitter
 from core.propagate import Prediction, predict_trajectory
 from core.trig import TrigBlock
 
@@ -90,6 +90,9 @@ class PolicyProblem:
         Prediction horizon in steps.
     exploration : float
         Weight b of b · std[c].
+    variance_jitter : float
+        Constant added to the diagonal of the pre-squash policy output covariance
+        (:class:`core.policy.VarianceJitter`; the MATLAB reference's 1e-6); 0 adds nothing.
     """
 
     u_max: np.ndarray
@@ -100,9 +103,16 @@ class PolicyProblem:
     Sigma0: np.ndarray
     H: int
     exploration: float = 0.0
+    variance_jitter: float = 0.0
 
     def predict(self, policy: Block, *, grad: bool = False) -> Prediction:
-        """The predicted trajectory, J and (when asked) dJ/dθ under ``policy``."""
+        """The predicted trajectory, J and (when asked) dJ/dθ under ``policy``.
+
+        With a positive ``variance_jitter`` the policy is wrapped in
+        :class:`core.policy.VarianceJitter` first.
+        """
+        if self.variance_jitter:
+            policy = VarianceJitter(policy, self.variance_jitter)
         return predict_trajectory(
             policy,
             self.u_max,

@@ -11,7 +11,9 @@ following the block contract of :mod:`core.moments` with parameters:
   :func:`core.kernels.se_moments` without model variance; its parameter derivatives chain
   through ``beta``.
 
-The sine squashing to the control bounds is a separate block (:mod:`core.squash`). Both
+The sine squashing to the control bounds is a separate block (:mod:`core.squash`).
+:class:`VarianceJitter` wraps either policy to add a constant to the diagonal of its output
+covariance, as the MATLAB reference's gp2/gp2d do (``policy.variance_jitter``). Both
 policies are immutable; ``with_params(p)`` returns a new one. ``evaluate`` is the
 deterministic policy (real-system rollouts, Monte-Carlo tests).
 """
@@ -26,7 +28,7 @@ from scipy.linalg import cho_factor, cho_solve
 from core.kernels import se_kernel, se_moments
 from core.moments import Derivatives, Moments, symmetrize
 
-__all__ = ["LinearPolicy", "RBFPolicy", "init_rbf_policy"]
+__all__ = ["LinearPolicy", "RBFPolicy", "VarianceJitter", "init_rbf_policy"]
 
 
 def _frozen(a, shape: tuple[int, ...] | None, name: str) -> np.ndarray:
@@ -450,6 +452,75 @@ class RBFPolicy:
                 dCdp=g[F + F * F :].reshape(D, F, P),
             ),
         )
+
+
+@dataclass(frozen=True, eq=False)
+class VarianceJitter:
+    """A pre-squash policy whose output covariance gets ``jitter`` added to its diagonal.
+
+    ``S' = S + jitter I`` at every Gaussian input; ``M``, ``C`` and every derivative are the
+    wrapped policy's (the jitter is a constant). The MATLAB reference adds 1e-6 this way in
+    gp2/gp2d, before the sine squashing (docs/parity.md); ``jitter = 0`` is the bare policy.
+    The deterministic policy (:meth:`evaluate`) is unchanged.
+
+    Parameters
+    ----------
+    policy : LinearPolicy or RBFPolicy
+        The wrapped pre-squash policy (any block with ``params``, ``with_params``,
+        ``evaluate``).
+    jitter : float
+        Non-negative, finite constant added to each output variance.
+
+    Raises
+    ------
+    ValueError
+        ``jitter`` negative or not finite.
+    """
+
+    policy: LinearPolicy | RBFPolicy
+    jitter: float
+
+    def __post_init__(self) -> None:
+        jitter = float(self.jitter)
+        if not (np.isfinite(jitter) and jitter >= 0.0):
+            raise ValueError(f"variance jitter must be finite and >= 0, got {self.jitter}")
+        object.__setattr__(self, "jitter", jitter)
+
+    @property
+    def n_params(self) -> int:
+        """Length of the wrapped policy's parameter vector."""
+        return self.policy.n_params
+
+    @property
+    def params(self) -> np.ndarray:
+        """The wrapped policy's parameter vector."""
+        return self.policy.params
+
+    def with_params(self, p: np.ndarray) -> VarianceJitter:
+        """The wrapped policy with parameters ``p``, with the same jitter."""
+        return VarianceJitter(self.policy.with_params(p), self.jitter)
+
+    def evaluate(self, x: np.ndarray) -> np.ndarray:
+        """The wrapped policy's deterministic output."""
+        return self.policy.evaluate(x)
+
+    def __call__(self, m: np.ndarray, s: np.ndarray, *, grad: bool = False) -> Moments:
+        """The wrapped policy's moments at ``x ~ N(m, s)`` with ``S + jitter I``.
+
+        Parameters
+        ----------
+        m : ndarray of shape (D,)
+        s : ndarray of shape (D, D)
+        grad : bool
+            Also return the wrapped policy's derivatives (unchanged).
+
+        Returns
+        -------
+        Moments
+        """
+        mom = self.policy(m, s, grad=grad)
+        S = mom.S + self.jitter * np.eye(mom.S.shape[0])
+        return Moments(M=mom.M, S=S, C=mom.C, d=mom.d)
 
 
 def init_rbf_policy(

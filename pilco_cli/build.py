@@ -194,7 +194,8 @@ def policy_problem(
     Parameters
     ----------
     config : Config
-        ``model.propagation``, ``[cost]``, ``system.steps`` (H), ``system.init_mean/std``.
+        ``model.propagation``, ``[cost]``, ``system.steps`` (H), ``system.init_mean/std``,
+        ``policy.variance_jitter``.
     system : System
     gp : core.gp.GP
         Trained on inputs ``[augmented state, u]`` with one output per state, in state order.
@@ -228,4 +229,5 @@ def policy_problem(
         Sigma0=Sigma0,
         H=config.system.steps,
         exploration=config.cost.exploration,
+        variance_jitter=config.policy.variance_jitter,
     )

@@ -316,6 +316,13 @@ class PolicyConfig(_Section):
         "them free)",
     )
 
+    variance_jitter: NonNegFloat = Field(
+        0.0,
+        description="constant added to the diagonal of the policy's output covariance before "
+        "the squashing, in the predictions J is computed from (squared control units before "
+        "squashing); the MATLAB reference adds 1e-6 (docs/parity.md), 0 adds nothing",
+    )
+
     @field_validator("lengthscale_range")
     @classmethod
     def _empty_or_two_increasing(cls, v):

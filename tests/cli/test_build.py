@@ -10,7 +10,7 @@ import pytest
 from core.dataset import augment
 from core.gp import GP, GPBlock
 from core.learn import augmented_gaussian
-from core.policy import LinearPolicy, RBFPolicy, init_rbf_policy
+from core.policy import LinearPolicy, RBFPolicy, VarianceJitter, init_rbf_policy
 from pilco_cli.build import build_cost, initial_policy, input_map, policy_problem
 from pilco_cli.config import load_config, validate_config
 from pilco_cli.errors import UserError
@@ -147,6 +147,20 @@ def test_policy_problem():
     policy = initial_policy(config, system, np.random.default_rng(1))
     pred = problem.predict(policy)
     assert pred.mu.shape == (41, 4) and np.isfinite(pred.J)
+
+
+def test_policy_variance_jitter_reaches_the_problem():
+    """policy.variance_jitter (default 0) is the problem's; with it J is the jittered policy's."""
+    config, system = setup(CARTPOLE)
+    gp = small_gp(np.random.default_rng(0), 6, 4)
+    assert config.policy.variance_jitter == 0.0
+    assert policy_problem(config, system, gp).variance_jitter == 0.0
+    config_j, _ = setup(CARTPOLE, "policy.variance_jitter=1e-6")
+    problem = policy_problem(config_j, system, gp)
+    assert problem.variance_jitter == 1e-6
+    policy = initial_policy(config, system, np.random.default_rng(1))
+    wrapped = policy_problem(config, system, gp).predict(VarianceJitter(policy, 1e-6))
+    assert problem.predict(policy).J == wrapped.J
 
 
 def test_policy_problem_needs_every_state_predicted():
