@@ -319,8 +319,9 @@ class PolicyConfig(_Section):
     variance_jitter: NonNegFloat = Field(
         0.0,
         description="constant added to the diagonal of the policy's output covariance before "
-        "the squashing, in the predictions J is computed from (squared control units before "
-        "squashing); the MATLAB reference adds 1e-6 (docs/parity.md), 0 adds nothing",
+        "the squashing, in the predictions J is computed from (dimensionless, a variance of "
+        "the pre-squash output); the MATLAB reference adds 1e-6 (docs/parity.md), 0 adds "
+        "nothing",
     )
 
     @field_validator("lengthscale_range")
