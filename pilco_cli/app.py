@@ -6,7 +6,8 @@ traceback. Ctrl-C ends a command with exit code 130 and one message (the interru
 left incomplete, to be redone). Any other exception is a bug and keeps its traceback.
 
 Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
-works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout`` and ``run``
+works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout``, ``run``
+and ``repair``
 (``rollout --dry-run`` and ``export`` change nothing there and take no lock; nor do ``view``
 and ``report``, which only write their own files, recording.rrd / recording.rbl and report/,
 atomically).
@@ -377,10 +378,44 @@ def run_(
 
 @app.command()
 def status(run: RunArg) -> None:
-    """Show the run's ledger: stages, trials and key figures."""
+    """Show the run's ledger: stages, trials and key figures; its progress and health.
+
+    Checks every artifact the ledger lists; with damage it names each with its fix and exits
+    with code 2.
+    """
     from pilco_cli.stages.status import status as show_status
 
-    show_status(run)
+    problems = show_status(run)
+    if problems:
+        raise UserError(
+            f"{run}: {len(problems)} damaged artifact(s) (listed above with their fixes); "
+            f"`pilco repair {run}` re-creates what pilco can"
+        )
+
+
+@app.command()
+def repair(
+    run: RunArg,
+    ledger: Annotated[
+        bool,
+        typer.Option(
+            "--ledger",
+            help="First restore a damaged or missing run.json from run.json.last-good (the "
+            "damaged file is kept as run.json.damaged).",
+        ),
+    ] = False,
+) -> None:
+    """Re-create the run's damaged or lost artifacts, bit-identically, from the seed.
+
+    Random and policy trials of a simulated system are run again from their generators (the
+    same bytes); a damaged model, policy, prediction or rollout redoes its stage. Imported
+    trials and trials of a real machine cannot be re-created: restore them from a copy.
+    """
+    from pilco_cli.lock import run_lock
+    from pilco_cli.stages.repair import repair as repair_run
+
+    with run_lock(run):
+        repair_run(run, ledger=ledger)
 
 
 @app.command()

@@ -4,12 +4,18 @@ Layout of a run directory ``RUN``::
 
     RUN/config.toml           validated config snapshot (pilco init)
     RUN/run.json              the ledger (this module's :class:`Ledger`)
+    RUN/run.json.last-good    a copy of the ledger as last saved (:meth:`RunDir.save_ledger`)
     RUN/trials/trial-KKK.mcap one MCAP file per trial (pilco_cli.trials)
     RUN/iter-III/             artifacts of learning iteration III (model, policy, ...)
 
 Every file is written atomically (:func:`atomic_open`): to a temporary name in the same
 directory, flushed and fsynced, then renamed into place, so an interrupted stage never leaves a
 half-written artifact; completion is recorded in run.json only after the rename.
+
+Hashes: every trial record keeps the SHA-256 of its file (``TrialRecord.sha256``) and every
+stage record the SHA-256 of each artifact it wrote (``StageRecord.files``, relative path →
+hash), so damage to a file is detected (:mod:`pilco_cli.health`). Runs made before the hashes
+were recorded have none; their files are checked for presence and readability only.
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ __all__ = [
     "atomic_savez",
     "atomic_write_bytes",
     "atomic_write_text",
+    "file_sha256",
+    "ledger_problem",
     "now",
     "package_versions",
 ]
@@ -106,6 +114,15 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def atomic_savez(path: str | Path, **arrays: np.ndarray) -> None:
     """``numpy.savez`` to ``path`` atomically (see :func:`atomic_open`)."""
     buf = io.BytesIO()
@@ -143,6 +160,9 @@ class StageRecord(_Record):
     started: str | None = None
     finished: str | None = None
     figures: dict[str, Any] = Field(default_factory=dict)
+    #: SHA-256 of each artifact the stage wrote, by path relative to the run directory
+    #: (empty in runs made before it was recorded).
+    files: dict[str, str] = Field(default_factory=dict)
 
 
 class TrialRecord(_Record):
@@ -155,6 +175,8 @@ class TrialRecord(_Record):
     steps: int
     recorded: str
     figures: dict[str, Any] = Field(default_factory=dict)
+    #: SHA-256 of the trial file (None in runs made before it was recorded).
+    sha256: str | None = None
 
 
 class IterationRecord(_Record):
@@ -188,6 +210,31 @@ class Ledger(_Record):
     iterations: dict[int, IterationRecord] = Field(default_factory=dict)
 
 
+def ledger_problem(error: ValidationError, limit: int = 3) -> str:
+    """What is wrong with a run.json, from pydantic's validation error.
+
+    Invalid JSON gives pydantic's message with the line and column (``Invalid JSON: expected
+    value at line 3 column 5``); a field error gives the field's path, what is wrong and the
+    value found (``trials.0.steps: Input should be a valid integer (got 'abc')``). At most
+    ``limit`` problems are named, then how many more there are.
+    """
+    out = []
+    errors = error.errors(include_url=False)
+    for err in errors[:limit]:
+        loc = ".".join(str(p) for p in err.get("loc", ()))
+        text = err.get("msg", "invalid")
+        if (
+            err.get("type") != "json_invalid"
+            and "input" in err
+            and not isinstance(err["input"], dict | list)
+        ):
+            text += f" (got {err['input']!r:.60})"
+        out.append(f"{loc}: {text}" if loc else text)
+    if len(errors) > limit:
+        out.append(f"and {len(errors) - limit} more")
+    return "; ".join(out)
+
+
 # ----------------------------------------------------------------------------- the directory
 
 
@@ -206,9 +253,13 @@ class RunDir:
     """
 
     LEDGER = "run.json"
+    #: The copy of the ledger as last saved, beside it (:meth:`save_ledger`).
+    LAST_GOOD = "run.json.last-good"
+    #: Where :func:`pilco_cli.stages.repair.restore_ledger` keeps a damaged run.json.
+    DAMAGED = "run.json.damaged"
     CONFIG = "config.toml"
     #: What :meth:`clear` removes: pilco's own files and directories in a run directory.
-    ARTIFACTS = ("run.json", "config.toml", "trials", "report")
+    ARTIFACTS = ("run.json", LAST_GOOD, DAMAGED, "config.toml", "trials", "report")
     ARTIFACT_GLOBS = ("iter-[0-9][0-9][0-9]*", "*.rrd", "*.rbl", ".*.tmp")
 
     def __init__(self, path: str | Path) -> None:
@@ -219,6 +270,10 @@ class RunDir:
     @property
     def ledger_path(self) -> Path:
         return self.path / self.LEDGER
+
+    @property
+    def last_good_path(self) -> Path:
+        return self.path / self.LAST_GOOD
 
     @property
     def config_path(self) -> Path:
@@ -267,6 +322,8 @@ class RunDir:
         """
         run = cls(path)
         if not run.ledger_path.is_file():
+            if run.last_good_path.is_file():
+                raise UserError(f"{run.ledger_path} is missing; {run._last_good_offer()}")
             what = "does not exist" if not run.path.exists() else "has no run.json"
             raise UserError(
                 f"{run.path} is not a run directory ({what}); create one with "
@@ -276,19 +333,65 @@ class RunDir:
         return run
 
     def load_ledger(self) -> Ledger:
-        """Read and validate run.json (raises :class:`UserError` naming the file if corrupt)."""
+        """Read and validate run.json.
+
+        Raises
+        ------
+        UserError
+            If it is unreadable or invalid: the parse error (line and column, or the field and
+            what is wrong with it, :func:`ledger_problem`) and the fixes, the last-good copy's
+            restore first (:meth:`_last_good_offer`).
+        """
         try:
-            return Ledger.model_validate_json(self.ledger_path.read_bytes())
-        except (OSError, ValidationError) as e:
+            data = self.ledger_path.read_bytes()
+        except OSError as e:
             raise UserError(
-                f"{self.ledger_path}: unreadable run ledger ({str(e).splitlines()[0]}); "
-                "restore it from a copy or start a new run with `pilco init --force`"
+                f"{self.ledger_path}: the run ledger cannot be read ({e.strerror or e})"
+            ) from None
+        try:
+            return Ledger.model_validate_json(data)
+        except ValidationError as e:
+            raise UserError(
+                f"{self.ledger_path}: damaged run ledger: {ledger_problem(e)}; "
+                + self._last_good_offer()
             ) from None
 
+    def _last_good_offer(self) -> str:
+        """The fixes of a damaged or missing run.json, the non-destructive one first."""
+        last_resort = (
+            f"as a last resort `pilco init CONFIG --run {self.path} --force` starts the run "
+            "afresh, which DELETES all its trials and results"
+        )
+        good = self.last_good_path
+        try:
+            Ledger.model_validate_json(good.read_bytes())
+        except (OSError, ValidationError):
+            where = "no usable" if good.exists() else "no"
+            return (
+                f"there is {where} last-good copy ({good.name}) to restore: fix the file by "
+                f"hand at the place named, or restore it from a backup; {last_resort}"
+            )
+        saved = datetime.fromtimestamp(good.stat().st_mtime, UTC).isoformat(timespec="seconds")
+        return (
+            f"the last-good copy {good.name} (saved {saved.replace('T', ' ')[:19]} UTC) "
+            f"restores it: `pilco repair {self.path} --ledger` (the damaged file is kept as "
+            f"{self.DAMAGED}); {last_resort}"
+        )
+
     def save_ledger(self) -> None:
-        """Write ``self.ledger`` to run.json atomically."""
+        """Write ``self.ledger`` to run.json atomically, then the same to run.json.last-good.
+
+        The last-good copy lets a run.json damaged later (a bad hand edit, a disk fault) be
+        restored (``pilco repair RUN --ledger``); it is written only after run.json was saved,
+        from the content just validated and written.
+        """
         text = json.dumps(self.ledger.model_dump(mode="json"), indent=2, allow_nan=False)
         atomic_write_text(self.ledger_path, text + "\n")
+        atomic_write_text(self.last_good_path, text + "\n")
+
+    def record_files(self, *paths: Path) -> dict[str, str]:
+        """``{relative path: sha256}`` of files just written, for :attr:`StageRecord.files`."""
+        return {self.relative(p): file_sha256(p) for p in paths}
 
     def load_config(self) -> Config:
         """The run's validated config snapshot, checked against the hash in the ledger.

@@ -321,7 +321,7 @@ def read_trial(path: str | Path) -> Trial:
     """
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"trial file {path} not found")
+        raise UserError(f"trial file {path} not found; {_remedy(path)}")
     # 1) records; a damaged file can make the MCAP parser fail in many ways (McapError,
     # struct.error, zstd errors, ...), all of which mean the same thing here
     try:
@@ -375,15 +375,23 @@ def read_trial(path: str | Path) -> Trial:
         if np.any(np.diff(t) <= 0):
             raise _BadTrial("time stamps are not increasing")
     except (_BadTrial, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(
-            f"{path} is not a valid pilco trial: {e}. Re-record or re-import it."
-        ) from None
+        raise UserError(f"{path} is not a valid pilco trial: {e}; {_remedy(path)}") from None
     return Trial(states=states, controls=controls, t=t, info=info)
+
+
+def _remedy(path: Path) -> str:
+    """How to get a lost or damaged trial back: ``pilco repair`` for a run's trial file."""
+    if path.parent.name == "trials":
+        return (
+            f"`pilco repair {path.parent.parent}` re-creates it if it is a random or policy "
+            "trial of a simulated system, else restore it from a copy (`pilco status` says "
+            "which)"
+        )
+    return "restore it from a copy or record it again"
 
 
 def _damaged(path: Path, reason: str) -> str:
     return (
-        f"{path} cannot be read as an MCAP trial: it is truncated or corrupt ({reason}). "
-        "It was probably cut short by a crash or an incomplete copy; delete it and record "
-        "it again, or restore it from a copy."
+        f"{path} cannot be read as an MCAP trial: it is truncated or corrupt ({reason}); it "
+        f"was probably cut short by a crash or an incomplete copy; {_remedy(path)}"
     )

@@ -8,16 +8,28 @@ import numpy as np
 import typer
 
 from core.rollout import random_controller, run_trial
+from core.systems.base import System
 from pilco_cli.errors import UserError
-from pilco_cli.rundir import RunDir, TrialRecord, now
+from pilco_cli.rundir import RunDir, TrialRecord, file_sha256, now
 from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, write_trial
 
-__all__ = ["collect"]
+__all__ = ["RANDOM_STAGE", "collect", "random_trial"]
 
 #: Stage name of random trials, for :meth:`RunDir.rng`.
 RANDOM_STAGE = "collect-random"
+
+
+def random_trial(rd: RunDir, system: System, steps: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The states (T+1, D) and controls (T, F) of random trial ``k`` (``collect`` step 3).
+
+    A function of the run seed, the system and ``k`` alone, so ``pilco repair`` re-creates a
+    lost random trial bit-identically.
+    """
+    u_max = np.asarray(system.u_max, dtype=np.float64)
+    controller = random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max)
+    return run_trial(system, controller, steps, rd.rng(RANDOM_STAGE, k, 0))
 
 
 def collect(
@@ -36,7 +48,8 @@ def collect(
        ``loop.initial_random_trials`` random trials.
     3. Per trial k: controls uniform in [-u_max, u_max], drawn once per step and held for dt,
        from ``rng("collect-random", k, 1)``; the system's reset from
-       ``rng("collect-random", k, 0)``; write trials/trial-KKK.mcap, then record it.
+       ``rng("collect-random", k, 0)`` (:func:`random_trial`); write trials/trial-KKK.mcap,
+       then record it with its SHA-256.
 
     With ``policy`` (III): ``trials`` (default 1) trials of the policy of iteration III, by
     :func:`pilco_cli.stages.rollout.collect_with_policy` (generator
@@ -84,12 +97,16 @@ def collect(
     with rd.stage("collect"):
         for _ in range(K):
             k = rd.next_trial_index()
-            controller = random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max)
-            states, controls = run_trial(system, controller, T, rd.rng(RANDOM_STAGE, k, 0))
+            states, controls = random_trial(rd, system, T, k)
             path = rd.trial_path(k)
             write_trial(path, states, controls, info)
             record = TrialRecord(
-                index=k, file=rd.relative(path), source="random", steps=T, recorded=now()
+                index=k,
+                file=rd.relative(path),
+                source="random",
+                steps=T,
+                recorded=now(),
+                sha256=file_sha256(path),
             )
             rd.add_trial(record)
             done.append(record)

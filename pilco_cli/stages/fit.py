@@ -155,7 +155,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
        ``force``); otherwise say why it refits.
     5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled.
     6. Inside the ``fit`` stage of run.json: train each output with ``rng("fit", III)``, build
-       the GP, write model.npz then model.json, record the figures.
+       the GP, write model.npz then model.json, record their hashes and the figures.
     7. Print the summary table.
 
     Returns
@@ -349,6 +349,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
                 },
             },
         )
+        stage_rec.files = rd.record_files(path, path.with_suffix(".json"))
         stage_rec.figures = {
             "nll": per(nll),
             "snr": per(snr),

@@ -36,7 +36,7 @@ import typer
 
 from pilco_cli.csvtrials import DT_RTOL, BadTrialFile, TrialSpec, check_trial, read_csv_trial
 from pilco_cli.errors import UserError
-from pilco_cli.rundir import RunDir, TrialRecord, now
+from pilco_cli.rundir import RunDir, TrialRecord, file_sha256, now
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, read_trial, write_trial
 
@@ -227,6 +227,7 @@ def import_trials(
                     steps=trial.controls.shape[0],
                     recorded=now(),
                     figures={"imported_from": trial.path.name, "sha256": trial.sha256},
+                    sha256=file_sha256(path),
                 )
             )
         # 5) one ledger save

@@ -286,7 +286,8 @@ def optimize(
     5. Build the problem (:func:`pilco_cli.build.policy_problem`).
     6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with a
        progress bar and the streamed trace (Ctrl-C: discard the trace, exit 130); predict
-       under the optimised policy; write policy, prediction, then the trace; record figures.
+       under the optimised policy; write policy, prediction, then the trace; record their
+       hashes and the figures.
 
     Returns
     -------
@@ -453,6 +454,14 @@ def optimize(
         except BaseException:
             trace.discard()
             raise
+        d = rd.iter_dir(it)
+        rec.files = rd.record_files(
+            path,
+            path.with_suffix(".json"),
+            d / PREDICTION_FILE,
+            (d / PREDICTION_FILE).with_suffix(".json"),
+            d / TRACE_FILE,
+        )
         rec.figures = {
             "J0": result.J0,
             "J": result.J,

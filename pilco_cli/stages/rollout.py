@@ -62,7 +62,7 @@ from pilco_cli.artifacts import load_policy, load_prediction, load_rollout, save
 from pilco_cli.build import build_cost
 from pilco_cli.config import Config, SuccessConfig
 from pilco_cli.errors import UserError
-from pilco_cli.rundir import Ledger, RunDir, TrialRecord, now
+from pilco_cli.rundir import Ledger, RunDir, TrialRecord, file_sha256, now
 from pilco_cli.stages.fit import default_iteration
 from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
 from pilco_cli.systems import build_system, scenario_name
@@ -456,7 +456,8 @@ def rollout(
     5. ``confirm``: print the prediction table and ask; on "no" return without running.
     6. Run the trial with ``rng("rollout", III)``; judge it (:func:`judge_trial`).
     7. Inside the ``rollout`` stage of run.json: write the trial (a new index, or the index
-       of the rollout being redone), then rollout.npz; record the trial and the figures.
+       of the rollout being redone), then rollout.npz; record the trial, the hashes and the
+       figures.
 
     Returns
     -------
@@ -548,6 +549,7 @@ def rollout(
     J = float(pred["J"])
     with rd.stage(STAGE, it) as rec:
         write_trial(trial_path, states, controls, _trial_info(config, system, rd, it))
+        record.sha256 = file_sha256(trial_path)
         save_rollout(
             rd.iter_dir(it) / ROLLOUT_FILE,
             {
@@ -576,6 +578,9 @@ def rollout(
             },
         )
         seconds = time.perf_counter() - t0
+        rec.files = rd.record_files(
+            rd.iter_dir(it) / ROLLOUT_FILE, (rd.iter_dir(it) / ROLLOUT_FILE).with_suffix(".json")
+        )
         rec.figures = {
             "trial": k,
             "cost_sum": outcome.cost_sum,
@@ -645,6 +650,7 @@ def collect_with_policy(rd: RunDir, config: Config, iteration: int, K: int) -> l
                 steps=T,
                 recorded=now(),
                 figures=_figures(outcome, interaction),
+                sha256=file_sha256(path),
             )
             rd.add_trial(record)
             out.append(record)

@@ -37,6 +37,7 @@ import typer
 from rich.console import Console
 
 from pilco_cli.errors import UserError
+from pilco_cli.health import refuse_damage
 from pilco_cli.lock import run_lock
 from pilco_cli.rundir import Ledger, RunDir, predicted_J
 from pilco_cli.stages.collect import collect
@@ -236,7 +237,8 @@ def run(
     Steps
     -----
     1. Resolve the run: an existing run directory, or ``init`` from a config file.
-    2. Take the run's lock for the rest.
+    2. Take the run's lock for the rest; refuse a run with damaged artifacts, naming them
+       (:func:`pilco_cli.health.refuse_damage`; ``pilco repair`` re-creates them).
     3. If the run has already stopped (solved, or N iterations done): show its table, say so.
     4. Record the missing random trials.
     5. For III = 1..N until the last K trials succeeded: fit, optimize, rollout; print the
@@ -259,6 +261,7 @@ def run(
     with run_lock(path):
         rd = RunDir.open(path)
         config = rd.load_config()
+        refuse_damage(rd, config)  # a damaged artifact is repaired first (`pilco repair`)
         N = config.loop.iterations if iterations is None else iterations
         K = config.loop.success.consecutive
         dt = config.system.dt

@@ -1,4 +1,12 @@
-"""``pilco status``: the run's ledger as readable tables."""
+"""``pilco status``: the run's ledger as readable tables, its progress and its health.
+
+After the tables: where the run stands (:func:`progress`: solved, finished or in progress,
+and the next command) and the health check of every artifact the ledger lists
+(:func:`pilco_cli.health.check_run`): one line per damaged artifact with what is wrong and
+the command that fixes it, then ``health: healthy`` or ``health: N problem(s)``. With damage
+the command ends with one ``error:`` line and exit code 2 (:data:`EXIT_DAMAGED`), so a script
+can test a run with ``pilco status RUN``; a damaged run.json is reported the same way.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +14,21 @@ import json
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
+from pilco_cli.config import Config
+from pilco_cli.errors import EXIT_USER_ERROR, UserError
+from pilco_cli.health import Problem, check_run
 from pilco_cli.rundir import RunDir, StageRecord
+from pilco_cli.stages.fit import default_iteration
+from pilco_cli.stages.optimize import done
+from pilco_cli.stages.run import success_streak
 
-__all__ = ["status"]
+__all__ = ["EXIT_DAMAGED", "progress", "status"]
+
+#: Exit code of ``pilco status`` when it finds damage (that of every user error).
+EXIT_DAMAGED = EXIT_USER_ERROR
 
 _PIPE_WIDTH = 160
 _STATE_STYLE = {"done": "green", "running": "yellow", "pending": "dim"}
@@ -31,8 +49,52 @@ def _figure(value: object) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
-def status(run_path: Path, console: Console | None = None) -> None:
-    """Print the run's summary, stages, trials and iterations.
+def progress(rd: RunDir, config: Config) -> str:
+    """Where the run stands and the next command: solved, finished or in progress.
+
+    * solved: the last ``loop.success.consecutive`` trials succeeded (as ``pilco run`` stops);
+    * finished: the rollouts of iterations 1..``loop.iterations`` are done, not solved;
+    * in progress: otherwise, naming the next stage to run (or the interrupted one).
+    """
+    ledger, path = rd.ledger, rd.path
+    K, N = config.loop.success.consecutive, config.loop.iterations
+    look = f"`pilco report {path}` and `pilco view {path}` show it"
+    if success_streak(ledger) >= K:
+        return (
+            f"solved: the last {K} trial(s) succeeded; {look}, `pilco export {path} --out "
+            "policy.json` exports the policy"
+        )
+    n_random = sum(t.source == "random" for t in ledger.trials)
+    if n_random >= config.loop.initial_random_trials and all(
+        done(ledger, "rollout", i) for i in range(1, N + 1)
+    ):
+        return (
+            f"finished: {N} iteration(s) done (loop.iterations) without {K} successful trial(s) "
+            f"in a row; `pilco run {path} --iterations {N + 1}` learns further; {look}"
+        )
+    if n_random < config.loop.initial_random_trials:
+        nxt = f"{config.loop.initial_random_trials - n_random} random trial(s)"
+    else:
+        it = default_iteration(ledger)
+        stage = next(s for s in ("fit", "optimize", "rollout") if not done(ledger, s, it))
+        rec = ledger.iterations.get(it)
+        state = rec.stages[stage].state if rec is not None and stage in rec.stages else ""
+        nxt = f"the {stage} of iteration {it}" + (
+            " (marked running: at work now, or interrupted)" if state == "running" else ""
+        )
+    return f"in progress: next {nxt}; `pilco run {path}` continues"
+
+
+def _problems(rd: RunDir) -> tuple[Config | None, list[Problem]]:
+    try:
+        config = rd.load_config()
+    except UserError:
+        return None, check_run(rd)  # names the config's problem
+    return config, check_run(rd, config)
+
+
+def status(run_path: Path, console: Console | None = None) -> list[Problem]:
+    """Print the run's summary, stages, trials, iterations, progress and health.
 
     Steps
     -----
@@ -40,6 +102,17 @@ def status(run_path: Path, console: Console | None = None) -> None:
     2. One table of the run-level stages and the per-iteration stages.
     3. One table of the trials, with any key figures recorded for them.
     4. One table of the iterations' key figures, if any.
+    5. The progress (:func:`progress`) and the health check, one line per problem.
+
+    Returns
+    -------
+    list of Problem
+        The damaged artifacts (empty: healthy).
+
+    Raises
+    ------
+    UserError
+        A damaged run.json, or not a run directory.
     """
     if console is None:
         console = Console()
@@ -102,3 +175,14 @@ def status(run_path: Path, console: Console | None = None) -> None:
         for i, it in sorted(ledger.iterations.items()):
             table.add_row(str(i), *(_figure(it.figures.get(k, "")) for k in keys))
         console.print(table)
+    # 5) progress and health
+    config, problems = _problems(rd)
+    if config is not None:
+        console.print(f"[bold]state[/]  {escape(progress(rd, config))}", soft_wrap=True)
+    for p in problems:
+        console.print(f"[red]damaged[/] {escape(p.line())}", soft_wrap=True)
+    console.print(
+        f"[bold]health[/] {f'{len(problems)} problem(s)' if problems else 'healthy'}",
+        soft_wrap=True,
+    )
+    return problems

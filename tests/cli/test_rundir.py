@@ -78,8 +78,30 @@ def test_not_a_run_and_corrupt_ledger(tmp_path):
     with pytest.raises(UserError, match="has no run.json"):
         RunDir.open(tmp_path)
     rd = make_run(tmp_path)
+    good = rd.ledger_path.read_text()
+    assert rd.last_good_path.read_text() == good  # the copy of the ledger as last saved
     rd.ledger_path.write_text('{"format_version": 1, "seed": "x"')
-    with pytest.raises(UserError, match="run.json: unreadable run ledger"):
+    with pytest.raises(UserError, match="run.json: damaged run ledger: Invalid JSON") as e:
+        RunDir.open(rd.path)
+    msg = str(e.value)
+    assert "at line 1 column 33" in msg  # pydantic's position of the error
+    assert f"`pilco repair {rd.path} --ledger`" in msg and "run.json.last-good (saved " in msg
+    # the destructive fix comes last and says that it deletes the trials
+    assert msg.index("--ledger") < msg.index("--force") and "DELETES all its trials" in msg
+    # a field error names the field and the value
+    rd.ledger_path.write_text(good.replace('"seed": ', '"seed": "abc", "x": ', 1))
+    with pytest.raises(UserError, match="seed: Input should be a valid integer.*'abc'"):
+        RunDir.open(rd.path)
+    # no usable last-good copy: no restore offered, the hand fix first, init --force last
+    rd.last_good_path.write_text("{")
+    with pytest.raises(UserError, match="no usable last-good copy.*fix the file by hand.*DELETES"):
+        RunDir.open(rd.path)
+    rd.last_good_path.unlink()
+    rd.ledger_path.unlink()
+    with pytest.raises(UserError, match="has no run.json"):
+        RunDir.open(rd.path)
+    rd.last_good_path.write_text(good)  # run.json deleted, its copy left: offered
+    with pytest.raises(UserError, match="run.json is missing; the last-good copy"):
         RunDir.open(rd.path)
 
 
@@ -119,5 +141,13 @@ def test_clear_removes_only_pilco_artifacts(tmp_path):
     rd.iter_dir(3).mkdir()
     atomic_write_text(rd.config_path, "x")
     (rd.path / "notes.txt").write_text("mine")
-    assert sorted(rd.clear()) == ["config.toml", "iter-003", "run.json", "trials"]
+    (rd.path / RunDir.DAMAGED).write_text("{")
+    assert sorted(rd.clear()) == [
+        "config.toml",
+        "iter-003",
+        "run.json",
+        "run.json.damaged",
+        "run.json.last-good",
+        "trials",
+    ]
     assert [p.name for p in rd.path.iterdir()] == ["notes.txt"]

@@ -40,7 +40,7 @@ def test_status_errors(cli, tmp_path):
     run = tmp_path / "R"
     cli("init", CARTPOLE, "--run", run)
     (run / "run.json").write_text("{not json")
-    user_error(cli("status", run), "run.json: unreadable run ledger")
+    user_error(cli("status", run), "run.json: damaged run ledger: Invalid JSON")
 
 
 def test_version_and_help(cli):
