@@ -142,14 +142,27 @@ def _summary_table(gp: GP, inputs: list[str], outputs: list[str], nll: np.ndarra
     return table
 
 
-def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) -> FitResult:
+def fit(
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    force: bool = False,
+    trials: list[int] | None = None,
+    data_sha256: str | None = None,
+) -> FitResult:
     """Train the GP dynamics model of one iteration and write ``iter-III/model.npz`` + ``.json``.
+
+    ``trials`` (indices) replaces :func:`training_trials` as the training set: ``pilco
+    repair`` refits a damaged model on the trials it was trained on (the stage figures'
+    ``trials``), although trials recorded since then would now belong to it; with
+    ``data_sha256`` (the recorded training-set hash) a different training set is refused
+    before anything is trained or written.
 
     Steps
     -----
     1. Open the run, its config and its system (names, angle indices, target indices).
     2. Choose the iteration (default :func:`default_iteration`; a later one is refused).
-    3. Read the training trials (:func:`training_trials`) and build X, Y
+    3. Read the training trials (:func:`training_trials`, or ``trials``) and build X, Y
        (:func:`core.dataset.training_data`) and their hash.
     4. Skip if the fit is done, its model is intact and the hash is unchanged (unless
        ``force``); otherwise say why it refits.
@@ -204,7 +217,10 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         )
     path = rd.iter_dir(it) / MODEL_FILE
     # 3) training set
-    records = training_trials(ledger, it)
+    if trials is None:
+        records = training_trials(ledger, it)
+    else:
+        records = [t for t in ledger.trials if t.index in set(trials)]
     if not records:
         raise UserError(
             f"{rd.path} has no trials to train the model on: run `pilco collect {rd.path} "
@@ -229,6 +245,14 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             "more (`pilco collect --random --trials K`) or a longer system.horizon"
         )
     data_hash = training_set_hash(X, Y)
+    if data_sha256 is not None and data_hash != data_sha256:
+        raise UserError(
+            f"{path}: cannot remake the model as it was: its training set had sha256 "
+            f"{data_sha256[:12]}…, the trials it is given have {data_hash[:12]}… (run.json of "
+            "a run made before the training trials were recorded, with trials added since); "
+            f"nothing was changed: `pilco fit {rd.path} --iteration {it} --force` refits it "
+            "on the current trials (a different model)"
+        )
     # 4) idempotence
     rel = rd.relative(path)
     if _done(ledger, STAGE, it):
@@ -357,6 +381,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             "seconds": round(total, 3),
             "data_sha256": data_hash,
             "warm_start": init["kind"] == "warm",
+            "trials": [r.index for r in records],
         }
         ledger.iterations[it].figures.update({"train_nll": float(nll.sum()), "train_n": n})
     # 7) summary

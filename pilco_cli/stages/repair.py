@@ -161,6 +161,19 @@ def recreate_trial(rd: RunDir, config, system, record: TrialRecord) -> None:
         rd.save_ledger()
 
 
+def _refit(rd: RunDir, it: int) -> None:
+    """Redo the fit of ``it`` on the trials it was trained on (the same training set)."""
+    figs = rd.ledger.iterations[it].stages["fit"].figures
+    fit(
+        rd.path,
+        iteration=it,
+        force=True,
+        trials=figs.get("trials"),
+        data_sha256=figs.get("data_sha256"),
+    )
+    typer.echo(f"redid the fit of iteration {it}")
+
+
 def _fresh(rd: RunDir) -> RunDir:
     return RunDir.open(rd.path)
 
@@ -210,7 +223,9 @@ def repair(run_path: Path, *, ledger: bool = False) -> list[Problem]:
     for it in sorted({p.iteration for p in fixable if p.iteration is not None}):
         mine = [p for p in fixable if p.iteration == it]
         stages = {p.stage for p in mine if p.stage is not None}
-        for stage, fn in (("fit", fit), ("optimize", optimize), ("rollout", rollout)):
+        if "fit" in stages:
+            _refit(rd, it)
+        for stage, fn in (("optimize", optimize), ("rollout", rollout)):
             if stage in stages:
                 fn(rd.path, iteration=it, force=True)
                 typer.echo(f"redid the {stage} of iteration {it}")
