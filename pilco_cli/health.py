@@ -8,8 +8,9 @@ What is checked (:func:`check_run`)
   recorded) it must read as a trial (:func:`pilco_cli.trials.read_trial`). The trial of a
   rollout that is being redone (its stage not ``done``) is skipped: that stage rewrites it.
 * Every artifact of a ``done`` stage (:data:`STAGE_FILES`): present and, where the stage
-  record has its SHA-256 (``StageRecord.files``), of that hash; without one it must load
-  (the ``.npz`` with its kind's loader, a ``.json`` as JSON, ``optimize.jsonl`` line by line).
+  record has its SHA-256 (``StageRecord.files``), of that hash; without one it must read
+  (every array of a ``.npz``, a ``.json`` as JSON, ``optimize.jsonl`` line by line; whether
+  the pair belongs together is checked by the stage that loads it).
 
 run.json itself is checked by opening the run (:meth:`RunDir.open`): a damaged ledger is a
 :class:`~pilco_cli.errors.UserError` naming the parse error and the last-good copy.
@@ -26,7 +27,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from pilco_cli.artifacts import load_policy, load_prediction, load_rollout, read_model
+import numpy as np
+
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import RunDir, TrialRecord, file_sha256
@@ -45,13 +47,6 @@ STAGE_FILES: dict[str, tuple[str, ...]] = {
         "optimize.jsonl",
     ),
     "rollout": ("rollout.npz", "rollout.json"),
-}
-
-_LOADERS = {
-    "model.npz": read_model,
-    "policy.npz": load_policy,
-    "prediction.npz": load_prediction,
-    "rollout.npz": load_rollout,
 }
 
 
@@ -116,13 +111,20 @@ def _file_problem(path: Path, sha: str | None, read) -> str | None:
                 f"{sha[:12]}… recorded when it was written)"
             )
         return None
+    # a damaged file can make a reader fail in many ways (zip, zstd, MCAP, JSON errors)
     try:
         read(path)
     except UserError as e:
         return f"unreadable ({e})"
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except Exception as e:  # noqa: BLE001 - see above
         return f"unreadable ({type(e).__name__}: {e})"
     return None
+
+
+def _read_npz(path: Path) -> None:
+    with np.load(path, allow_pickle=False) as z:
+        for name in z.files:
+            z[name]
 
 
 def _read_jsonl(path: Path) -> None:
@@ -235,10 +237,7 @@ def check_run(rd: RunDir, config: Config | None = None) -> list[Problem]:
             for name in names:
                 path = rd.iter_dir(i) / name
                 rel = rd.relative(path)
-                if name.endswith(".npz"):
-                    read = _LOADERS[name]
-                else:
-                    read = _read_jsonl if name.endswith(".jsonl") else _read_json
+                read = {".npz": _read_npz, ".jsonl": _read_jsonl}.get(path.suffix, _read_json)
                 what = _file_problem(path, rec.files.get(rel), read)
                 if what is not None:
                     fix, ok = _stage_fix(rd, stage, i, simulated)
