@@ -406,7 +406,8 @@ class RunDir:
             raise UserError(
                 f"{self.config_path} was changed after `pilco init` (its hash no longer "
                 f"matches {self.ledger_path}); restore it, or edit the source config and run "
-                f"`pilco init CONFIG --run {self.path} --force`"
+                f"`pilco init CONFIG --run {self.path} --force` (which deletes the run's trials "
+                "and results)"
             )
         return config
 

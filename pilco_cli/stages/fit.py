@@ -198,7 +198,8 @@ def fit(
             raise UserError(
                 f"{rd.config_path}: model.{key} = {getattr(mc, key)} must be greater than 1 "
                 "(it is a ratio bounding the GP's hyperparameters); fix the source config and "
-                f"run `pilco init CONFIG --run {rd.path} --force`"
+                f"run `pilco init CONFIG --run {rd.path} --force` (which deletes the run's "
+                "trials and results)"
             )
     # 2) iteration
     ledger = rd.ledger

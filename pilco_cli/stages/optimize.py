@@ -230,7 +230,8 @@ def _check_settings(rd: RunDir, config: Config) -> tuple[float, float] | None:
             f"{rd.config_path}: policy.lengthscale_range = {lr} needs optimizer.method = "
             f"'L-BFGS-B' (CG takes no bounds), not {config.optimizer.method!r}; set "
             "policy.lengthscale_range = [] or change the method in the source config and run "
-            f"`pilco init CONFIG --run {rd.path} --force`"
+            f"`pilco init CONFIG --run {rd.path} --force` (which deletes the run's trials and "
+            "results)"
         )
     return (float(lr[0]), float(lr[1]))
 
