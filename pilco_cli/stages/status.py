@@ -68,9 +68,10 @@ def progress(rd: RunDir, config: Config) -> str:
     if n_random >= config.loop.initial_random_trials and all(
         done(ledger, "rollout", i) for i in range(1, N + 1)
     ):
+        n = max(i for i in ledger.iterations if done(ledger, "rollout", i)) if N else 0
         return (
-            f"finished: {N} iteration(s) done (loop.iterations) without {K} successful trial(s) "
-            f"in a row; `pilco run {path} --iterations {N + 1}` learns further; {look}"
+            f"finished: {n} iteration(s) done (loop.iterations = {N}) without {K} successful "
+            f"trial(s) in a row; `pilco run {path} --iterations {n + 1}` learns further; {look}"
         )
     if n_random < config.loop.initial_random_trials:
         nxt = f"{config.loop.initial_random_trials - n_random} random trial(s)"

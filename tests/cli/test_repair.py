@@ -156,7 +156,7 @@ def test_status_says_where_the_run_stands(cli, finished, tmp_path):
     # finished: loop.iterations done, not solved
     done = copy(finished, tmp_path)
     out = ok(cli("status", done))
-    assert "state  finished: 2 iteration(s) done (loop.iterations) without 3 successful" in out
+    assert "state  finished: 2 iteration(s) done (loop.iterations = 2) without 3 successful" in out
     assert f"`pilco run {done} --iterations 3` learns further" in out
     assert f"`pilco report {done}` and `pilco view {done}` show it" in out
     # solved: the last loop.success.consecutive trials succeeded (pilco run's rule)
