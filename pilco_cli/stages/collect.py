@@ -9,13 +9,14 @@ import typer
 
 from core.rollout import random_controller, run_trial
 from core.systems.base import System
+from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import RunDir, TrialRecord, file_sha256, now
 from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, write_trial
 
-__all__ = ["RANDOM_STAGE", "collect", "random_trial"]
+__all__ = ["RANDOM_STAGE", "collect", "random_trial", "random_trial_info"]
 
 #: Stage name of random trials, for :meth:`RunDir.rng`.
 RANDOM_STAGE = "collect-random"
@@ -30,6 +31,19 @@ def random_trial(rd: RunDir, system: System, steps: int, k: int) -> tuple[np.nda
     u_max = np.asarray(system.u_max, dtype=np.float64)
     controller = random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max)
     return run_trial(system, controller, steps, rd.rng(RANDOM_STAGE, k, 0))
+
+
+def random_trial_info(rd: RunDir, config: Config, system: System) -> TrialInfo:
+    """The metadata of the run's random trials."""
+    return TrialInfo(
+        scenario=scenario_name(config),
+        dt=system.dt,
+        seed=rd.ledger.seed,
+        source="random",
+        state_names=tuple(system.state_names),
+        control_names=tuple(system.control_names),
+        u_max=tuple(float(u) for u in np.asarray(system.u_max, dtype=np.float64)),
+    )
 
 
 def collect(
@@ -83,16 +97,8 @@ def collect(
         )
         return []
     # 3) trials
-    T, u_max = config.system.steps, np.asarray(system.u_max, dtype=np.float64)
-    info = TrialInfo(
-        scenario=scenario_name(config),
-        dt=system.dt,
-        seed=rd.ledger.seed,
-        source="random",
-        state_names=tuple(system.state_names),
-        control_names=tuple(system.control_names),
-        u_max=tuple(float(u) for u in u_max),
-    )
+    T = config.system.steps
+    info = random_trial_info(rd, config, system)
     done = []
     with rd.stage("collect"):
         for _ in range(K):

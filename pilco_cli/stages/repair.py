@@ -40,10 +40,12 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from core.systems.base import System
+from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.health import Problem, check_run, rollout_trial_iteration
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord, atomic_write_bytes, file_sha256
-from pilco_cli.stages.collect import random_trial
+from pilco_cli.stages.collect import random_trial, random_trial_info
 from pilco_cli.stages.fit import fit
 from pilco_cli.stages.optimize import optimize
 from pilco_cli.stages.rollout import (
@@ -54,7 +56,7 @@ from pilco_cli.stages.rollout import (
     _trial_info,
     rollout,
 )
-from pilco_cli.systems import build_system, scenario_name
+from pilco_cli.systems import build_system
 from pilco_cli.trials import TrialInfo, write_trial
 
 __all__ = ["recreate_trial", "repair", "restore_ledger"]
@@ -63,10 +65,12 @@ __all__ = ["recreate_trial", "repair", "restore_ledger"]
 def restore_ledger(run_path: Path) -> None:
     """Restore run.json from run.json.last-good, keeping a damaged run.json as run.json.damaged.
 
+    An intact run.json is left alone (and said so).
+
     Raises
     ------
     UserError
-        If run.json is intact (nothing to restore) or there is no usable last-good copy.
+        If run.json is damaged or missing and there is no usable last-good copy.
     """
     rd = RunDir(run_path)
     if rd.ledger_path.is_file():
@@ -95,22 +99,13 @@ def restore_ledger(run_path: Path) -> None:
 
 
 def _trial_arrays(
-    rd: RunDir, config, system, record: TrialRecord
+    rd: RunDir, config: Config, system: System, record: TrialRecord
 ) -> tuple[np.ndarray, np.ndarray, TrialInfo]:
     """The states, controls and info of a random or policy trial, from its generators."""
     T = record.steps
     if record.source == "random":
         states, controls = random_trial(rd, system, T, record.index)
-        info = TrialInfo(
-            scenario=scenario_name(config),
-            dt=system.dt,
-            seed=rd.ledger.seed,
-            source="random",
-            state_names=tuple(system.state_names),
-            control_names=tuple(system.control_names),
-            u_max=tuple(float(u) for u in np.asarray(system.u_max, dtype=np.float64)),
-        )
-        return states, controls, info
+        return states, controls, random_trial_info(rd, config, system)
     it = record.iteration
     policy, doc = _load_iteration_policy(rd, system, it)
     u_max = np.asarray(doc["u_max"], dtype=np.float64)
@@ -122,7 +117,7 @@ def _trial_arrays(
     return states, controls, _trial_info(config, system, rd, it)
 
 
-def recreate_trial(rd: RunDir, config, system, record: TrialRecord) -> None:
+def recreate_trial(rd: RunDir, config: Config, system: System, record: TrialRecord) -> None:
     """Re-create one random or policy trial file bit-identically (module docstring).
 
     Steps
