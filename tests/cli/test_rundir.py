@@ -198,7 +198,7 @@ def test_the_ledger_rejects_bad_types_and_ranges_naming_the_field(tmp_path, edit
     rd.ledger_path.write_text(json.dumps(doc))
     with pytest.raises(UserError) as e:
         RunDir.open(rd.path)
-    assert field in str(e.value) and "unreadable run ledger" in str(e.value), str(e.value)
+    assert field in str(e.value) and "damaged run ledger" in str(e.value), str(e.value)
 
 
 def test_the_ledger_keeps_unknown_figures_and_reads_back_what_it_wrote(tmp_path):
