@@ -12,6 +12,15 @@ run directory as ``pilco init`` does (nothing to do if it already holds this con
 3. stop after iteration N (``--iterations``, default ``loop.iterations``) or as soon as the
    last K = ``loop.success.consecutive`` trials succeeded.
 
+A solved run (its last K trials succeeded) stops there: ``pilco run RUN`` says so and how to
+continue. An explicit ``--iterations N`` beyond its last iteration continues it: the run keeps
+learning to iteration N without the success stop (it says so). The call records what it was
+asked in run.json (the run-level stage ``run``: ``running`` while a call works, with
+``iterations`` = N and ``continue_to``, the iteration a continuation past a solve goes to), so
+that a call killed at any point and started again with the same N makes the same decision: a
+killed continuation goes on to N, and a call killed just after the trial that solved the run
+stops there, as the uninterrupted calls do. A call with another N decides afresh.
+
 Each completed iteration prints one line of a table (:data:`COLUMNS`) from run.json: the
 trials recorded so far, the interaction time so far, the GP's training NLL (summed over the
 outputs), the predicted J of the optimised policy, the actual cost of its trial, success, and
@@ -38,14 +47,27 @@ from rich.console import Console
 
 from pilco_cli.errors import UserError
 from pilco_cli.lock import run_lock
-from pilco_cli.rundir import Ledger, RunDir, predicted_J
+from pilco_cli.rundir import Ledger, RunDir, now, predicted_J
 from pilco_cli.stages.collect import collect
 from pilco_cli.stages.fit import fit
 from pilco_cli.stages.init import init_run
 from pilco_cli.stages.optimize import done, optimize
 from pilco_cli.stages.rollout import interaction_seconds, rollout
 
-__all__ = ["COLUMNS", "IterationRow", "RunSummary", "iteration_row", "run", "success_streak"]
+__all__ = [
+    "COLUMNS",
+    "RUN_STAGE",
+    "IterationRow",
+    "RunSummary",
+    "iteration_row",
+    "last_iteration",
+    "run",
+    "solved_at",
+    "success_streak",
+]
+
+#: The run-level stage of run.json that records what the current (or last) call was asked.
+RUN_STAGE = "run"
 
 #: Columns of the per-iteration table: (header, width).
 COLUMNS = (
@@ -118,11 +140,14 @@ class RunSummary:
     reason : str
         Why it stopped: ``"solved"``, ``"iterations"`` (N reached) or ``"finished"`` (it
         had stopped before this call).
+    continued : bool
+        Whether this call continued a solved run past its solve (``--iterations``).
     """
 
     path: Path
     rows: list[IterationRow]
     reason: str
+    continued: bool = False
 
 
 def header() -> str:
@@ -138,6 +163,23 @@ def success_streak(ledger: Ledger) -> int:
             break
         n += 1
     return n
+
+
+def solved_at(ledger: Ledger, K: int) -> int | None:
+    """The iteration whose trial made the current success streak reach ``K`` trials.
+
+    None if the streak is shorter than ``K`` or that trial is not a learning iteration's
+    (a random or imported trial).
+    """
+    n = success_streak(ledger)
+    if n < K:
+        return None
+    return ledger.trials[len(ledger.trials) - n + K - 1].iteration
+
+
+def last_iteration(ledger: Ledger) -> int:
+    """The last iteration whose rollout is done (0: none)."""
+    return max((i for i in ledger.iterations if done(ledger, "rollout", i)), default=0)
 
 
 def iteration_row(ledger: Ledger, iteration: int, dt: float) -> IterationRow | None:
@@ -208,18 +250,38 @@ def _quiet(verbose: bool) -> Iterator[io.StringIO | None]:
         raise
 
 
-def _finished(ledger: Ledger, N: int, K: int, n_random: int) -> str | None:
+def _stops_solved(ledger: Ledger, K: int, continue_to: int) -> bool:
+    """Whether the success stop ends the run now: the last ``K`` trials succeeded and the run
+    is not inside a continuation (its last iteration is at least ``continue_to``)."""
+    return success_streak(ledger) >= K and last_iteration(ledger) >= continue_to
+
+
+def _finished(ledger: Ledger, N: int, K: int, n_random: int, continue_to: int = 0) -> str | None:
     """Why the run needs no more work (``"solved"``, ``"iterations"``), or None.
 
-    ``n_random`` is ``loop.initial_random_trials`` (what a run with N = 0 does).
+    ``n_random`` is ``loop.initial_random_trials`` (what a run with N = 0 does);
+    ``continue_to`` the iteration a continuation past a solve goes to (0: none).
     """
-    if success_streak(ledger) >= K:
+    if _stops_solved(ledger, K, continue_to):
         return "solved"
     if sum(t.source == "random" for t in ledger.trials) < n_random:
         return None
     if all(done(ledger, "rollout", i) for i in range(1, N + 1)):
         return "iterations"
     return None
+
+
+def _record_call(path: Path, N: int, continue_to: int, state: str) -> None:
+    """Record the call in run.json's run-level stage :data:`RUN_STAGE` (a fresh read)."""
+    rd = RunDir.open(path)
+    rec = rd.stage_record(RUN_STAGE)
+    if state == "running":
+        rec.started, rec.finished = now(), None
+    else:
+        rec.finished = now()
+    rec.state = state
+    rec.figures = {"iterations": N, "continue_to": continue_to}
+    rd.save_ledger()
 
 
 def run(
@@ -237,10 +299,14 @@ def run(
     -----
     1. Resolve the run: an existing run directory, or ``init`` from a config file.
     2. Take the run's lock for the rest.
-    3. If the run has already stopped (solved, or N iterations done): show its table, say so.
-    4. Record the missing random trials.
-    5. For III = 1..N until the last K trials succeeded: fit, optimize, rollout; print the
-       iteration's line.
+    3. Decide what this call does: resume the decision of a killed call with the same N
+       (run.json's ``run`` stage left ``running``), or continue a solved run past its solve
+       when ``--iterations`` asks for more iterations than it has.
+    4. If the run has already stopped (solved, or N iterations done): show its table, say so
+       (for a solved run: how to continue).
+    5. Record the call as running; record the missing random trials.
+    6. For III = 1..N until the last K trials succeeded (no success stop inside a
+       continuation): fit, optimize, rollout; print the iteration's line. Record the call done.
 
     Returns
     -------
@@ -269,23 +335,52 @@ def run(
             rows = [iteration_row(ledger, i, dt) for i in range(1, n + 1)]
             return [r for r in rows if r is not None]
 
-        # 3) already stopped
-        reason = _finished(rd.ledger, N, K, config.loop.initial_random_trials)
+        # 3) resume a killed call's decision, or continue a solved run
+        ledger = rd.ledger
+        last = last_iteration(ledger)
+        prev = ledger.stages.get(RUN_STAGE)
+        resuming = (
+            prev is not None and prev.state == "running" and prev.figures.get("iterations") == N
+        )
+        continue_to = int(prev.figures.get("continue_to", 0)) if resuming else 0
+        solved = solved_at(ledger, K)
+        solved_text = (
+            f"at iteration {solved}" if solved is not None else f"(its last {K} trial(s) succeeded)"
+        )
+        continued = resuming and last < continue_to
+        if (
+            not resuming
+            and iterations is not None
+            and N > last
+            and _stops_solved(ledger, K, continue_to)
+        ):
+            continue_to, continued = N, True
+        # 4) already stopped
+        reason = _finished(ledger, N, K, config.loop.initial_random_trials, continue_to)
         if reason is not None:
-            ledger = rd.ledger
-            rows = rows_until(
-                max((i for i in ledger.iterations if done(ledger, "rollout", i)), default=0)
-            )
+            rows = rows_until(last)
             if rows:
                 out(header())
                 for row in rows:
                     out(row.line())
-            why = (
-                f"the last {K} trial(s) succeeded"
-                if reason == "solved"
-                else f"all {N} iteration(s) are done (--iterations to go further)"
-            )
-            out(f"{path}: the run has already finished: {why}; nothing to do")
+            if reason == "solved":
+                why = (
+                    f"it was solved {solved_text}: the last {K} trial(s) succeeded; nothing to "
+                    f"do; `pilco run {path} --iterations {last + 1}` (or more) continues learning"
+                )
+                if prev is not None and prev.state == "running" and not resuming:
+                    n_prev = prev.figures.get("iterations")
+                    why += (
+                        f"; the interrupted call that was continuing it goes on with "
+                        f"`pilco run {path} --iterations {n_prev}`"
+                        if int(prev.figures.get("continue_to", 0)) > last
+                        else ""
+                    )
+            else:
+                why = f"all {N} iteration(s) are done (--iterations to go further); nothing to do"
+            out(f"{path}: the run has already finished: {why}")
+            if resuming:
+                _record_call(path, N, continue_to, "done")
             return RunSummary(path, rows, "finished")
 
         def stage(label: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
@@ -293,21 +388,31 @@ def run(
             with status, _quiet(verbose):
                 return fn(*args, **kwargs)
 
-        # 4) random trials
+        # 5) the call, the random trials
+        _record_call(path, N, continue_to, "running")
+        if continued:
+            out(
+                f"{path}: the run was solved {solved_text}; continuing to iteration {N} as "
+                f"asked (--iterations {N}), without the success stop"
+            )
         stage("collecting the random trials ...", collect, path, random=True)
         ledger = RunDir.open(path).ledger
         n_random = sum(t.source == "random" for t in ledger.trials)
+        goal = (
+            f"learning to iteration {N}"
+            if continued
+            else f"learning for at most {N} iteration(s), until {K} trial(s) in a row succeed"
+        )
         out(
             f"{path}: {n_random} random trial(s), {interaction_seconds(ledger, dt):.1f} s of "
-            f"interaction; learning for at most {N} iteration(s), until {K} trial(s) in a row "
-            "succeed"
+            f"interaction; {goal}"
         )
-        # 5) iterations
+        # 6) iterations
         out(header())
         rows: list[IterationRow] = []
         reason = "iterations"
         for it in range(1, N + 1):
-            if success_streak(RunDir.open(path).ledger) >= K:
+            if _stops_solved(RunDir.open(path).ledger, K, continue_to):
                 reason = "solved"
                 break
             stage(f"iteration {it}: fitting the model ...", fit, path, iteration=it)
@@ -317,16 +422,23 @@ def run(
             rows.append(row)
             out(row.line())
         else:
-            if success_streak(RunDir.open(path).ledger) >= K:
+            if not continued and _stops_solved(RunDir.open(path).ledger, K, continue_to):
                 reason = "solved"
+        _record_call(path, N, continue_to, "done")
         ledger = RunDir.open(path).ledger
         total = interaction_seconds(ledger, dt)
+        streak = success_streak(ledger)
         if reason == "solved":
             what = f"solved: the last {K} trial(s) succeeded"
+        elif continued:
+            what = (
+                f"continued to iteration {N} as asked (solved {solved_text}); the last "
+                f"{streak} trial(s) in a row succeeded"
+            )
         else:
             what = f"stopped after {N} iteration(s) without {K} successful trial(s) in a row"
         out(
             f"{path}: {what}; {len(ledger.trials)} trials, {total:.1f} s of interaction, "
             f"{time.perf_counter() - t0:.1f} s wall time in this call"
         )
-        return RunSummary(path, rows, reason)
+        return RunSummary(path, rows, reason, continued)

@@ -166,7 +166,72 @@ def test_run_stops_when_the_last_trials_succeed(cli, tmp_path):
     assert "solved: the last 1 trial(s) succeeded; 2 trials" in out
     ledger = RunDir.open(run).ledger
     assert sorted(ledger.iterations) == [1] and ledger.trials[-1].figures["success"] is True
-    assert "already finished: the last 1 trial(s) succeeded" in ok(cli("run", run, "-n", 5))
+    # solved: without --iterations (or with one not beyond its last iteration) it stops there
+    for args in ((), ("-n", 1)):
+        out = ok(cli("run", run, *args))
+        assert (
+            f"{run}: the run has already finished: it was solved at iteration 1: the last 1 "
+            f"trial(s) succeeded; nothing to do; `pilco run {run} --iterations 2` (or more) "
+            "continues learning"
+        ) in out
+    assert sorted(RunDir.open(run).ledger.iterations) == [1]
+
+
+def test_an_explicit_larger_iterations_continues_a_solved_run(cli, tmp_path):
+    run = tmp_path / "R"
+    sets = tiny("loop.success.threshold=1.01", "loop.success.consecutive=1")
+    ok(cli("run", PENDULUM, "--run", run, *sets, "--iterations", 5))  # solved at iteration 1
+    out = ok(cli("run", run, "--iterations", 3))
+    assert (
+        f"{run}: the run was solved at iteration 1; continuing to iteration 3 as asked "
+        "(--iterations 3), without the success stop"
+    ) in out
+    assert "s of interaction; learning to iteration 3\n" in out
+    lines = out.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.split()[:1] == ["iteration"])
+    assert [line.split()[:2] for line in lines[head + 1 : head + 4]] == [
+        ["1", "2"],
+        ["2", "3"],
+        ["3", "4"],
+    ]
+    assert (
+        f"{run}: continued to iteration 3 as asked (solved at iteration 1); the last 3 trial(s) "
+        "in a row succeeded; 4 trials"
+    ) in out
+    ledger = RunDir.open(run).ledger
+    assert sorted(ledger.iterations) == [1, 2, 3]
+    assert [(t.source, t.iteration) for t in ledger.trials][1:] == [
+        ("policy", 1),
+        ("policy", 2),
+        ("policy", 3),
+    ]
+    rec = ledger.stages["run"]
+    assert rec.state == "done" and rec.figures == {"iterations": 3, "continue_to": 3}
+    # done (and still solved): the same command again has nothing to do
+    for args in (("-n", 3), ()):
+        out = ok(cli("run", run, *args))
+        assert "already finished: it was solved at iteration 1" in out
+        assert f"`pilco run {run} --iterations 4` (or more) continues learning" in out
+    assert sorted(RunDir.open(run).ledger.iterations) == [1, 2, 3]
+
+
+def test_a_call_killed_after_its_solving_trial_stops_there_when_started_again(cli, tmp_path):
+    """Started again with the same --iterations, a call that solved the run and was killed
+    before it returned does what it would have done: stop, not continue past the solve."""
+    run = tmp_path / "R"
+    sets = tiny("loop.success.threshold=1.01", "loop.success.consecutive=1")
+    ok(cli("run", PENDULUM, "--run", run, *sets, "--iterations", 5))
+    rd = RunDir.open(run)
+    assert rd.ledger.stages["run"].figures == {"iterations": 5, "continue_to": 0}
+    rd.ledger.stages["run"].state = "running"  # what a kill after the last rollout leaves
+    rd.save_ledger()
+    out = ok(cli("run", run, "--iterations", 5))
+    assert "the run has already finished: it was solved at iteration 1" in out
+    ledger = RunDir.open(run).ledger
+    assert sorted(ledger.iterations) == [1] and ledger.stages["run"].state == "done"
+    # now a new call: the same --iterations continues
+    assert "continuing to iteration 5 as asked" in ok(cli("run", run, "--iterations", 5))
+    assert sorted(RunDir.open(run).ledger.iterations) == [1, 2, 3, 4, 5]
 
 
 def test_run_user_errors(cli, tmp_path):
@@ -249,6 +314,32 @@ def stage_state(ledger, it, stage):
     return rec.stages[stage].state if rec is not None and stage in rec.stages else None
 
 
+def assert_same_run(run, ref, iterations):
+    """``run`` and ``ref`` hold the same trials, iteration artifacts and stage figures."""
+    a, b = check_intact(run), check_intact(ref)
+    assert [(t.index, t.file, t.source, t.iteration, t.figures) for t in a.trials] == [
+        (t.index, t.file, t.source, t.iteration, t.figures) for t in b.trials
+    ]
+    for rec in a.trials:
+        ta, tb = read_trial(run / rec.file), read_trial(ref / rec.file)
+        assert np.array_equal(ta.states, tb.states) and np.array_equal(ta.controls, tb.controls)
+    assert sorted(a.iterations) == sorted(b.iterations) == list(iterations)
+    for it in iterations:
+        for name in ("model.npz", "policy.npz", "prediction.npz", "rollout.npz"):
+            x, y = npz(run / f"iter-00{it}" / name), npz(ref / f"iter-00{it}" / name)
+            assert x.keys() == y.keys()
+            for k in x:
+                if x[k].dtype.kind == "f":
+                    assert np.max(np.abs(x[k] - y[k]), initial=0.0) <= 1e-12, (it, name, k)
+                else:
+                    assert np.array_equal(x[k], y[k])
+        for stage in ("fit", "optimize", "rollout"):
+            assert stage_state(a, it, stage) == "done"
+            fa = {k: v for k, v in a.iterations[it].stages[stage].figures.items() if k != "seconds"}
+            fb = {k: v for k, v in b.iterations[it].stages[stage].figures.items() if k != "seconds"}
+            assert fa == fb, (it, stage)
+
+
 def test_kill_and_resume_gives_the_uninterrupted_result(cli, tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "K"
     ok(cli("run", PENDULUM, "--run", ref, *tiny()))
@@ -298,27 +389,7 @@ def test_kill_and_resume_gives_the_uninterrupted_result(cli, tmp_path):
     )
     assert "stopped after 2 iteration(s)" in r.stdout
     # the same artifacts as the uninterrupted run
-    a, b = check_intact(run), check_intact(ref)
-    assert [(t.index, t.file, t.source, t.iteration, t.figures) for t in a.trials] == [
-        (t.index, t.file, t.source, t.iteration, t.figures) for t in b.trials
-    ]
-    for rec in a.trials:
-        ta, tb = read_trial(run / rec.file), read_trial(ref / rec.file)
-        assert np.array_equal(ta.states, tb.states) and np.array_equal(ta.controls, tb.controls)
-    for it in (1, 2):
-        for name in ("model.npz", "policy.npz", "prediction.npz", "rollout.npz"):
-            x, y = npz(run / f"iter-00{it}" / name), npz(ref / f"iter-00{it}" / name)
-            assert x.keys() == y.keys()
-            for k in x:
-                if x[k].dtype.kind == "f":
-                    assert np.max(np.abs(x[k] - y[k]), initial=0.0) <= 1e-12, (it, name, k)
-                else:
-                    assert np.array_equal(x[k], y[k])
-        for stage in ("fit", "optimize", "rollout"):
-            assert stage_state(a, it, stage) == "done"
-            fa = {k: v for k, v in a.iterations[it].stages[stage].figures.items() if k != "seconds"}
-            fb = {k: v for k, v in b.iterations[it].stages[stage].figures.items() if k != "seconds"}
-            assert fa == fb, (it, stage)
+    assert_same_run(run, ref, (1, 2))
     assert not list(run.rglob("*.tmp")) and not list(run.rglob("*.partial"))
 
 
@@ -334,3 +405,28 @@ def test_ctrl_c_inside_optimisation_in_a_real_process(cli, tmp_path):
     assert RunDir.open(run).ledger.iterations[1].stages["optimize"].state == "pending"
     assert sorted(p.name for p in (run / "iter-001").iterdir()) == ["model.json", "model.npz"]
     assert (run / LOCK_FILE).read_text() == ""  # released on the way out
+
+
+def test_a_killed_continuation_of_a_solved_run_resumes_to_the_same_result(cli, tmp_path):
+    ref, run = tmp_path / "ref", tmp_path / "K"
+    sets = tiny("loop.success.threshold=1.01", "loop.success.consecutive=1")
+    for r in (ref, run):
+        ok(cli("run", PENDULUM, "--run", r, *sets, "--iterations", 5))  # solved at iteration 1
+    ok(cli("run", ref, "--iterations", 3))
+    # killed inside the optimisation of iteration 2 (the continuation's first evaluation)
+    killed_at(tmp_path, ["run", run, "--iterations", 3], "eval", 1)
+    ledger = check_intact(run)
+    assert stage_state(ledger, 2, "optimize") == "running"
+    assert ledger.stages["run"].state == "running"
+    assert ledger.stages["run"].figures == {"iterations": 3, "continue_to": 3}
+    # without --iterations it does not go on by itself, and says how
+    out = ok(cli("run", run))
+    assert "already finished: it was solved at iteration 1" in out
+    assert (
+        f"the interrupted call that was continuing it goes on with `pilco run {run} --iterations 3`"
+    ) in out
+    # started again as asked: it goes on to iteration 3, as the uninterrupted call did
+    out = ok(cli("run", run, "--iterations", 3))
+    assert "continued to iteration 3 as asked (solved at iteration 1)" in out
+    assert_same_run(run, ref, (1, 2, 3))
+    assert RunDir.open(run).ledger.stages["run"].state == "done"
