@@ -6,9 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from rich.console import Console
 
 from core.rollout import random_controller, run_trial
 from pilco_cli.errors import UserError
+from pilco_cli.progress import StageLog
 from pilco_cli.rundir import RunDir, TrialRecord, now
 from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
@@ -26,6 +28,7 @@ def collect(
     random: bool = False,
     policy: int | None = None,
     trials: int | None = None,
+    progress: Console | None = None,
 ) -> list[TrialRecord]:
     """Record trials with random controls (``random``) or a learned policy (``policy``).
 
@@ -41,6 +44,9 @@ def collect(
     With ``policy`` (III): ``trials`` (default 1) trials of the policy of iteration III, by
     :func:`pilco_cli.stages.rollout.collect_with_policy` (generator
     ``rng("collect-policy", III, k)``; each trial judged like a rollout).
+
+    Off a terminal, ``progress`` (default: stderr) gets a timestamped line when the trials
+    start and when they are recorded (:class:`pilco_cli.progress.StageLog`).
 
     Returns
     -------
@@ -58,7 +64,8 @@ def collect(
                 f"{rd.path} has no policy of iteration {policy}: collecting with a policy is "
                 "not available until a policy exists (learn one with `pilco optimize`)"
             )
-        return collect_with_policy(rd, config, policy, trials if trials is not None else 1)
+        K = trials if trials is not None else 1
+        return collect_with_policy(rd, config, policy, K, progress=progress)
     system = build_system(config, source=str(rd.config_path))
     # 2) how many
     have = sum(t.source == "random" for t in rd.ledger.trials)
@@ -81,6 +88,8 @@ def collect(
         u_max=tuple(float(u) for u in u_max),
     )
     done = []
+    log = StageLog(progress, "collect")
+    log.start(f"{K} random trial(s), H = {T} steps each")
     with rd.stage("collect"):
         for _ in range(K):
             k = rd.next_trial_index()
@@ -94,4 +103,5 @@ def collect(
             rd.add_trial(record)
             done.append(record)
             typer.echo(f"trial {k}: {record.file} ({T} steps of {system.dt:g} s, random controls)")
+    log.end(f"{len(done)} trial(s): {', '.join(r.file for r in done)}")
     return done

@@ -45,6 +45,7 @@ from core.gp import fit as gp_fit
 from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
 from pilco_cli.config import ModelConfig
 from pilco_cli.errors import UserError
+from pilco_cli.progress import StageLog
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
@@ -142,7 +143,13 @@ def _summary_table(gp: GP, inputs: list[str], outputs: list[str], nll: np.ndarra
     return table
 
 
-def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) -> FitResult:
+def fit(
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    force: bool = False,
+    progress: Console | None = None,
+) -> FitResult:
     """Train the GP dynamics model of one iteration and write ``iter-III/model.npz`` + ``.json``.
 
     Steps
@@ -155,7 +162,9 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
        ``force``); otherwise say why it refits.
     5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled.
     6. Inside the ``fit`` stage of run.json: train each output with ``rng("fit", III)``, build
-       the GP, write model.npz then model.json, record the figures.
+       the GP, write model.npz then model.json, record the figures. Off a terminal,
+       ``progress`` (:class:`pilco_cli.progress.StageLog`; default stderr) gets a start line
+       (n, D, E) and an end line (seconds, NLL).
     7. Print the summary table.
 
     Returns
@@ -283,6 +292,10 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         f"at most {mc.max_iter} iterations each"
     )
     # 6) train, write, record
+    log = StageLog(progress, f"iteration {it} fit")
+    log.start(
+        f"n = {n} training points from {len(records)} trial(s), D = {D} inputs, E = {E} outputs"
+    )
     with rd.stage(STAGE, it) as stage_rec:
         rng = rd.rng(STAGE, it)
         H, infos = np.empty((E, D + 2)), []
@@ -358,6 +371,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             "warm_start": init["kind"] == "warm",
         }
         ledger.iterations[it].figures.update({"train_nll": float(nll.sum()), "train_n": n})
+    log.end(f"NLL {nll.sum():.4g} (summed over the outputs)")
     # 7) summary
     console.print(_summary_table(gp, inputs, outputs, nll))
     typer.echo(f"iteration {it}: wrote {rel} and {rd.relative(path.with_suffix('.json'))}")

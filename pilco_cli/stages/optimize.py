@@ -68,6 +68,7 @@ from pilco_cli.artifacts import (
 from pilco_cli.build import POLICY_INIT_STAGE, initial_policy, input_map, policy_problem
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
+from pilco_cli.progress import StageLog
 from pilco_cli.rundir import Ledger, RunDir
 from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
@@ -94,8 +95,6 @@ TRACE_FILE = "optimize.jsonl"
 PARTIAL_TRACE_FILE = "optimize.jsonl.partial"
 #: Exit status after Ctrl-C (128 + SIGINT), as shells report it.
 EXIT_INTERRUPTED = 130
-
-_PIPE_WIDTH = 160
 
 
 @dataclass(frozen=True)
@@ -134,11 +133,6 @@ def max_evals(config: Config) -> int:
     """The evaluation budget: ``optimizer.max_evals``, or 30 per line search when unset."""
     oc = config.optimizer
     return oc.max_evals if oc.max_evals is not None else 30 * oc.max_iter
-
-
-def _console() -> Console:
-    console = Console()
-    return console if console.is_terminal else Console(width=_PIPE_WIDTH)
 
 
 def _start_policy(
@@ -273,7 +267,11 @@ class _Trace:
 
 
 def optimize(
-    run_path: Path, *, iteration: int | None = None, force: bool = False
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    force: bool = False,
+    progress: Console | None = None,
 ) -> OptimizeOutcome:
     """Optimise the policy of one iteration and write its policy, prediction and trace.
 
@@ -284,8 +282,10 @@ def optimize(
     3. Load the model; choose the start policy (warm or initial); the ``inputs`` record.
     4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
     5. Build the problem (:func:`pilco_cli.build.policy_problem`).
-    6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with a
-       progress bar and the streamed trace (Ctrl-C: discard the trace, exit 130); predict
+    6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with the
+       streamed trace and, when ``progress`` (default: stderr) is a terminal, a live bar of
+       J, evaluations and elapsed time, else a timestamped start and end line
+       (:class:`pilco_cli.progress.StageLog`); Ctrl-C: discard the trace, exit 130. Predict
        under the optimised policy; write policy, prediction, then the trace; record figures.
 
     Returns
@@ -300,7 +300,6 @@ def optimize(
     typer.Exit
         With code 130 after Ctrl-C.
     """
-    console = _console()
     # 1) run, config, system
     rd = RunDir.open(run_path)
     config = rd.load_config()
@@ -367,6 +366,14 @@ def optimize(
         f"evaluations{restart_text}"
     )
     # 6) optimise, predict, write, record
+    log = StageLog(progress, f"iteration {it} optimize")
+    console = log.console
+    basis = f", n_basis = {policy0.n_basis}" if isinstance(policy0, RBFPolicy) else ""
+    log.start(
+        f"{config.policy.kind} policy{basis} ({policy0.n_params} parameters), H = {problem.H} "
+        f"steps, model of n = {gp.n} training points and E = {gp.E} outputs, at most {budget} "
+        f"evaluations, {n_restarts} restart(s)"
+    )
     with rd.stage(STAGE, it) as rec:
         trace = _Trace(rd.iter_dir(it))
         t0 = time.perf_counter()
@@ -467,6 +474,7 @@ def optimize(
         ledger.iterations[it].figures.update(
             {"J0": result.J0, "J": result.J, "predicted_J": pred.J}
         )
+    log.end(f"J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations")
     typer.echo(
         f"iteration {it}: J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations "
         f"({seconds:.1f} s; {result.message}); wrote {rel}, "

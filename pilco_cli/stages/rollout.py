@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 import typer
+from rich.console import Console
 
 from core.cost import QuadraticCost, SaturatingCost
 from core.dataset import augment
@@ -62,6 +63,7 @@ from pilco_cli.artifacts import load_policy, load_prediction, load_rollout, save
 from pilco_cli.build import build_cost
 from pilco_cli.config import Config, SuccessConfig
 from pilco_cli.errors import UserError
+from pilco_cli.progress import StageLog
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord, now
 from pilco_cli.stages.fit import default_iteration
 from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
@@ -430,6 +432,7 @@ def rollout(
     force: bool = False,
     confirm: bool = False,
     dry_run: bool = False,
+    progress: Console | None = None,
 ) -> RolloutOutcome | None:
     """Run the policy of one iteration for one trial; record and judge it.
 
@@ -445,6 +448,9 @@ def rollout(
     dry_run : bool
         Print the prediction and the controls at the mean states, and stop without building
         the system or writing anything.
+    progress : rich.console.Console, optional
+        Where the progress goes (default: stderr); off a terminal it gets a timestamped line
+        when the trial starts and when the stage ends (:class:`pilco_cli.progress.StageLog`).
 
     Steps
     -----
@@ -525,6 +531,8 @@ def rollout(
     position = next((p for p, t in enumerate(ledger.trials) if t.index == old_index), None)
     k = ledger.trials[position].index if position is not None else rd.next_trial_index()
     # 6) run and judge
+    log = StageLog(progress, f"iteration {it} rollout")
+    log.start(f"trial {k}, H = {T} steps of {system.dt:g} s, the policy of iteration {it}")
     t0 = time.perf_counter()
     u_max = np.asarray(policy_doc["u_max"], dtype=np.float64)
     states, controls = _policy_trial(system, policy, u_max, T, rd.rng(STAGE, it))
@@ -592,6 +600,7 @@ def rollout(
             ledger.trials[position] = record
         else:
             ledger.trials.append(record)
+    log.end(f"cost sum {outcome.cost_sum:.4g}, {'success' if outcome.success else 'no success'}")
     crit = config.loop.success
     typer.echo(
         f"iteration {it}: trial {k} ({record.file}, policy of iteration {it}): cost sum "
@@ -603,8 +612,12 @@ def rollout(
     return RolloutOutcome(it, record, False)
 
 
-def collect_with_policy(rd: RunDir, config: Config, iteration: int, K: int) -> list[TrialRecord]:
+def collect_with_policy(
+    rd: RunDir, config: Config, iteration: int, K: int, progress: Console | None = None
+) -> list[TrialRecord]:
     """``pilco collect RUN --policy III --trials K``: K more trials of a learned policy.
+
+    Off a terminal ``progress`` (default: stderr) gets a timestamped start and end line.
 
     Steps
     -----
@@ -625,6 +638,8 @@ def collect_with_policy(rd: RunDir, config: Config, iteration: int, K: int) -> l
     info = _trial_info(config, system, rd, iteration)
     # 2) trials
     out = []
+    log = StageLog(progress, "collect")
+    log.start(f"{K} trial(s) of the policy of iteration {iteration}, H = {T} steps each")
     with rd.stage("collect"):
         for _ in range(K):
             k = rd.next_trial_index()
@@ -653,4 +668,5 @@ def collect_with_policy(rd: RunDir, config: Config, iteration: int, K: int) -> l
                 f"{iteration}): cost sum {outcome.cost_sum:.4g}, "
                 f"{'success' if outcome.success else 'no success'}"
             )
+    log.end(f"{len(out)} trial(s): {', '.join(r.file for r in out)}")
     return out

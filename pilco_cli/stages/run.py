@@ -27,6 +27,12 @@ outputs), the predicted J of the optimised policy, the actual cost of its trial,
 the wall time of the iteration's three stages (their recorded ``seconds``). The stages' own
 output is hidden unless ``--verbose`` (it is shown when a stage fails).
 
+Progress goes to stderr (:mod:`pilco_cli.progress`), so stdout holds the table alone: on a
+terminal a spinner names the stage at work and, while the policy is optimised, a live bar
+shows J, the evaluations and the elapsed time; elsewhere (a log file) each stage writes a
+timestamped line when it starts (with its sizes: trials, n, D, E, n_basis, H) and when it
+ends (seconds, result).
+
 Because every stage is a function of the seed, the config and the files before it, a run that
 was killed at any point and resumed ends with the same artifacts as an uninterrupted one.
 """
@@ -47,6 +53,7 @@ from rich.console import Console
 
 from pilco_cli.errors import UserError
 from pilco_cli.lock import run_lock
+from pilco_cli.progress import progress_console
 from pilco_cli.rundir import Ledger, RunDir, now, predicted_J
 from pilco_cli.stages.collect import collect
 from pilco_cli.stages.fit import fit
@@ -292,8 +299,12 @@ def run(
     seed: int | None = None,
     overrides: list[str] | tuple[str, ...] = (),
     verbose: bool = False,
+    console: Console | None = None,
 ) -> RunSummary:
     """Initialise if needed, collect the random trials, then iterate fit → optimize → rollout.
+
+    ``console`` is where progress goes (default: stderr; see the module docstring): live
+    displays on a terminal, timestamped stage lines elsewhere; the table goes to stdout.
 
     Steps
     -----
@@ -318,7 +329,7 @@ def run(
         From any stage (its output is shown), or a bad target.
     """
     out: Callable[[str], Any] = typer.echo
-    console = Console(file=sys.stdout)
+    console = progress_console(console)
     # 1) the run
     path = _resolve(Path(target), run_dir, seed, overrides)
     # 2) the lock
@@ -395,7 +406,7 @@ def run(
                 f"{path}: the run was solved {solved_text}; continuing to iteration {N} as "
                 f"asked (--iterations {N}), without the success stop"
             )
-        stage("collecting the random trials ...", collect, path, random=True)
+        stage("collecting the random trials ...", collect, path, random=True, progress=console)
         ledger = RunDir.open(path).ledger
         n_random = sum(t.source == "random" for t in ledger.trials)
         goal = (
@@ -415,9 +426,12 @@ def run(
             if _stops_solved(RunDir.open(path).ledger, K, continue_to):
                 reason = "solved"
                 break
-            stage(f"iteration {it}: fitting the model ...", fit, path, iteration=it)
-            stage(f"iteration {it}: optimising the policy ...", optimize, path, iteration=it)
-            stage(f"iteration {it}: running the policy ...", rollout, path, iteration=it)
+            for label, fn in (
+                ("fitting the model", fit),
+                ("optimising the policy", optimize),
+                ("running the policy", rollout),
+            ):
+                stage(f"iteration {it}: {label} ...", fn, path, iteration=it, progress=console)
             row = iteration_row(RunDir.open(path).ledger, it, dt)
             rows.append(row)
             out(row.line())

@@ -8,6 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pilco_cli.app import app
+from pilco_cli.progress import LINE
 
 REPO = Path(__file__).resolve().parents[2]
 CARTPOLE = REPO / "configs" / "cartpole.toml"
@@ -99,9 +100,15 @@ def tiny_run(tmp_path_factory) -> Path:
 
 
 def user_error(result, *needles: str) -> str:
-    """Assert ``result`` is a user error (exit 2, one ``error:`` message, no traceback)."""
+    """Assert ``result`` is a user error (exit 2, one ``error:`` message, no traceback).
+
+    Progress lines (:data:`pilco_cli.progress.LINE`, on stderr off a terminal) of the stages
+    that ran before the error are left out of the message returned.
+    """
     assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    err = result.stderr
+    err = "".join(
+        line for line in result.stderr.splitlines(keepends=True) if not LINE.match(line.rstrip())
+    )
     assert err.startswith("error: "), err
     assert "Traceback" not in result.output
     for needle in needles:
