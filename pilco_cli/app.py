@@ -397,17 +397,32 @@ def view(
     ] = None,
     web: Annotated[
         bool,
-        typer.Option("--web", help="Serve the web viewer on 127.0.0.1 (until Ctrl-C)."),
+        typer.Option(
+            "--web", help="Serve the web viewer on 127.0.0.1 and print its address (until Ctrl-C)."
+        ),
     ] = False,
+    port: Annotated[
+        int,
+        typer.Option(
+            "--port", min=1, max=65535, help="With --web: the port of the recording's gRPC server."
+        ),
+    ] = 9876,
+    web_port: Annotated[
+        int,
+        typer.Option(
+            "--web-port", min=1, max=65535, help="With --web: the port of the web viewer's page."
+        ),
+    ] = 9090,
 ) -> None:
     """Open the run's rerun recording (RUN/recording.rrd) in the rerun viewer.
 
     Builds the recording first if it is missing or older than the run's files. Without a
     display (no $DISPLAY / $WAYLAND_DISPLAY) and without --web it prints how to open it.
+    A port in use is an error; the viewer's analytics are off (PILCO_RERUN_ANALYTICS=1 opts in).
     """
     from pilco_cli.stages.view import view as open_view
 
-    open_view(run, iteration=iteration, web=web)
+    open_view(run, iteration=iteration, web=web, port=port, web_port=web_port)
 
 
 @app.command()

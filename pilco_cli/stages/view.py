@@ -11,7 +11,13 @@
 3. Opens it:
 
    * ``--web``: serves the web viewer and the gRPC server it reads from, both bound to
-     127.0.0.1 only (``rerun --web-viewer --bind 127.0.0.1``), until Ctrl-C;
+     127.0.0.1 only (``rerun --web-viewer --bind 127.0.0.1 --port P --web-viewer-port W``,
+     ``--port`` / ``--web-port``, default 9876 and 9090), in the foreground until Ctrl-C or
+     SIGTERM (:func:`serve_web`). A port already in use is an error (checked before the
+     server starts, and a server that ends with an error is one too); the address to open
+     (:func:`web_url`) is printed once both ports are listening. SIGINT, SIGTERM and SIGHUP
+     stop the server before pilco ends (on Linux the server also gets SIGTERM if pilco itself
+     is killed), so it never outlives pilco holding the ports;
    * with a display (``$DISPLAY`` or ``$WAYLAND_DISPLAY`` set, or macOS / Windows): starts
      the native viewer (``rerun --bind 127.0.0.1 RUN/recording.rrd RUN/recording.rbl``) in
      its own session and returns;
@@ -20,16 +26,24 @@
 
 The viewer is the ``rerun`` executable of the installed rerun-sdk (``RERUN_CLI_PATH``
 overrides it, as for rerun itself).
+
+Analytics: rerun's viewer sends anonymous usage data unless told not to. What pilco starts runs
+with ``CI=1`` and without ``FORCE_RERUN_ANALYTICS`` (rerun-sdk's viewer turns its analytics
+off on CI unless that variable forces them on, and then writes no analytics files either);
+``PILCO_RERUN_ANALYTICS=1`` opts in: the viewer then gets pilco's environment unchanged, and
+rerun's own setting (``rerun analytics enable`` / ``disable``) decides (:func:`viewer_env`).
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import signal
+import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,10 +60,33 @@ from pilco_cli.recording import (
     save_blueprint,
 )
 
-__all__ = ["BLUEPRINT_FILE", "ViewOutcome", "has_display", "rerun_executable", "view"]
+__all__ = [
+    "ANALYTICS_OPT_IN",
+    "BLUEPRINT_FILE",
+    "GRPC_PORT",
+    "HOST",
+    "WEB_PORT",
+    "ViewOutcome",
+    "has_display",
+    "rerun_executable",
+    "serve_web",
+    "view",
+    "viewer_env",
+    "web_url",
+]
 
 #: The blueprint file ``pilco view`` writes beside the recording.
 BLUEPRINT_FILE = "recording.rbl"
+#: The only address the viewer's servers listen on.
+HOST = "127.0.0.1"
+#: Default ports of ``pilco view --web``: the gRPC server (``--port``), the web viewer
+#: (``--web-port``); rerun's own defaults.
+GRPC_PORT = 9876
+WEB_PORT = 9090
+#: Set to 1 to let rerun's analytics decide for themselves in the viewer pilco starts.
+ANALYTICS_OPT_IN = "PILCO_RERUN_ANALYTICS"
+#: How long ``--web`` waits for both ports to listen before printing the address anyway, s.
+READY_TIMEOUT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -111,9 +148,30 @@ def rerun_executable() -> str:
     return found
 
 
+def viewer_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of a viewer pilco starts: rerun's analytics off unless opted in.
+
+    ``environ`` (default ``os.environ``) with ``CI=1`` and without ``FORCE_RERUN_ANALYTICS``;
+    unchanged when ``PILCO_RERUN_ANALYTICS=1`` (:data:`ANALYTICS_OPT_IN`). ``RUST_LOG``
+    defaults to ``warn``, so that rerun's own start-up lines do not hide pilco's.
+    """
+    env = dict(os.environ if environ is None else environ)
+    env.setdefault("RUST_LOG", "warn")
+    if env.get(ANALYTICS_OPT_IN) == "1":
+        return env
+    env["CI"] = "1"
+    env.pop("FORCE_RERUN_ANALYTICS", None)
+    return env
+
+
+def web_url(web_port: int, grpc_port: int) -> str:
+    """The address to open: the web viewer, reading the recording from the gRPC server."""
+    return f"http://{HOST}:{web_port}/?url=rerun%2Bhttp%3A%2F%2F{HOST}%3A{grpc_port}%2Fproxy"
+
+
 def _popen(argv: Sequence[str], **kwargs) -> subprocess.Popen:
     try:
-        return subprocess.Popen(list(argv), **kwargs)
+        return subprocess.Popen(list(argv), env=viewer_env(), **kwargs)
     except OSError as e:
         raise UserError(
             f"cannot start the rerun viewer {argv[0]} ({e}); reinstall it with "
@@ -132,18 +190,155 @@ def _spawn(argv: Sequence[str]) -> None:
     )
 
 
-def _serve(argv: Sequence[str]) -> int:
-    """Run the web viewer's server in the foreground until it ends or Ctrl-C."""
-    proc = _popen(argv)
+def _port_in_use(port: int) -> bool:
+    """Whether ``port`` on :data:`HOST` cannot be bound (a listening socket holds it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        if os.name != "nt":  # as rerun's listeners do: a port in TIME_WAIT is free
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((HOST, port))
+        except OSError:
+            return True
+    return False
+
+
+def _listening(port: int) -> bool:
     try:
-        return proc.wait()
-    except KeyboardInterrupt:
+        with socket.create_connection((HOST, port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def _die_with_parent() -> Callable[[], None] | None:
+    """On Linux, a ``preexec_fn`` that has the child get SIGTERM when pilco dies (even by
+    SIGKILL): ``prctl(PR_SET_PDEATHSIG)``. None elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    parent = os.getpid()
+
+    def preexec() -> None:
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+        if os.getppid() != parent:  # pilco died before the prctl
+            os._exit(1)
+
+    return preexec
+
+
+class _Stop(Exception):
+    """A stop signal (SIGTERM, SIGHUP) received while serving."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _end(proc: subprocess.Popen) -> None:
+    """Stop the server: SIGTERM, then SIGKILL after 10 s; reap it."""
+    if proc.poll() is None:
         proc.terminate()
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait()
+
+
+def _busy(port: int, option: str) -> UserError:
+    return UserError(
+        f"port {port} on {HOST} is already in use, so the web viewer cannot listen on it "
+        f"(another `pilco view --web` or rerun viewer may be running); stop that program, or "
+        f"choose a free port with `{option} PORT`"
+    )
+
+
+def serve_web(argv: Sequence[str], grpc_port: int, web_port: int) -> int:
+    """Run the web viewer's servers in the foreground until they end, Ctrl-C or a signal.
+
+    Steps
+    -----
+    1. Refuse ports already in use (naming the option that changes each).
+    2. Stop signals (SIGTERM, SIGHUP) raise in this process while the server runs; start it
+       (:func:`viewer_env`; on Linux it dies with pilco).
+    3. Wait until both ports listen (a server that ends first is an error), print the address.
+    4. Wait for the server; an error exit is an error. Ctrl-C, SIGTERM, SIGHUP: stop it
+       (SIGTERM, then SIGKILL after 10 s), restore the handlers.
+
+    Returns
+    -------
+    int
+        0 after Ctrl-C or a clean end; 128 + the signal number after SIGTERM / SIGHUP.
+
+    Raises
+    ------
+    UserError
+        A port in use, a server that cannot start or ends with an error.
+    """
+    # 1) the ports
+    for port, option in ((grpc_port, "--port"), (web_port, "--web-port")):
+        if _port_in_use(port):
+            raise _busy(port, option)
+    # 2) handlers, then the server
+    stops = (signal.SIGTERM, signal.SIGHUP)
+
+    def stop(signum: int, frame: object) -> None:
+        raise _Stop(signum)
+
+    try:
+        old = {s: signal.signal(s, stop) for s in stops}
+    except ValueError:  # not the main thread: no handlers
+        old = {}
+    proc: subprocess.Popen | None = None
+    try:
+        proc = _popen(argv, preexec_fn=_die_with_parent())
+        # 3) ready: both ports listen
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while not (_listening(grpc_port) and _listening(web_port)):
+            if proc.poll() is not None:
+                break
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        if proc.poll() is None:
+            typer.echo(
+                f"the web viewer is ready: open {web_url(web_port, grpc_port)} in a browser "
+                f"(listening on {HOST} only; from another machine forward both ports, e.g. "
+                f"`ssh -L {web_port}:{HOST}:{web_port} -L {grpc_port}:{HOST}:{grpc_port} "
+                "HOST`); Ctrl-C stops it"
+            )
+        # 4) until it ends
+        rc = proc.wait()
+        if rc != 0:
+            taken = [p for p in (grpc_port, web_port) if _port_in_use(p)]
+            why = f"; port {taken[0]} is in use" if taken else ""
+            raise UserError(
+                f"the rerun web viewer ended with exit code {rc} (its message is above){why}; "
+                "free the ports or choose others with --port / --web-port, and check that "
+                "`rerun --version` works (reinstall with `pip install --force-reinstall "
+                "rerun-sdk`)"
+            )
         return 0
+    except KeyboardInterrupt:
+        typer.echo("stopped the web viewer (Ctrl-C)", err=True)
+        return 0
+    except _Stop as e:
+        typer.echo(f"stopped the web viewer ({signal.Signals(e.signum).name})", err=True)
+        return 128 + e.signum
+    finally:
+        # no second signal may cut the clean-up short; then the handlers as they were
+        if old:
+            old[signal.SIGINT] = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            for s in stops:
+                signal.signal(s, signal.SIG_IGN)
+        try:
+            if proc is not None:
+                _end(proc)
+        finally:
+            for s, handler in old.items():
+                signal.signal(s, handler)
 
 
 def _shown(path: Path) -> str:
@@ -152,7 +347,14 @@ def _shown(path: Path) -> str:
     return f'"{text}"' if any(c.isspace() for c in text) else text
 
 
-def view(run_path: Path, *, iteration: int | None = None, web: bool = False) -> ViewOutcome:
+def view(
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    web: bool = False,
+    port: int = GRPC_PORT,
+    web_port: int = WEB_PORT,
+) -> ViewOutcome:
     """Open the run's recording in the rerun viewer (module docstring).
 
     Parameters
@@ -163,6 +365,8 @@ def view(run_path: Path, *, iteration: int | None = None, web: bool = False) -> 
         The iteration whose tab is active (default: the latest with a rollout).
     web : bool
         Serve the web viewer on 127.0.0.1 instead of starting the native viewer.
+    port, web_port : int
+        With ``web``: the ports of the gRPC server and of the web viewer.
 
     Returns
     -------
@@ -172,14 +376,16 @@ def view(run_path: Path, *, iteration: int | None = None, web: bool = False) -> 
     ------
     UserError
         Not a run directory, no trials, an unusable artifact, an iteration without a rollout
-        trial, or no rerun executable.
+        trial, no rerun executable, or (``web``) a port in use or a server that failed.
+    typer.Exit
+        With 128 + the signal number when a SIGTERM or SIGHUP stopped the web viewer.
 
     Steps
     -----
     1. Read the run's content; build the recording if it is missing or stale.
     2. Write the blueprint file with the chosen iteration's tab active.
-    3. Serve the web viewer (``--web``), start the native viewer (a display), or print how
-       to open the recording (no display).
+    3. Serve the web viewer (``--web``, :func:`serve_web`), start the native viewer (a
+       display), or print how to open the recording (no display).
     """
     # 1) content and recording
     content = load_run_content(run_path)
@@ -203,10 +409,15 @@ def view(run_path: Path, *, iteration: int | None = None, web: bool = False) -> 
     shown = f"iteration {iteration}" if iteration is not None else "the latest iteration"
     # 3) open
     if web:
-        argv = [rerun_executable(), "--web-viewer", "--bind", "127.0.0.1"]
+        argv = [rerun_executable(), "--web-viewer", "--bind", HOST]
+        argv += ["--port", str(port), "--web-viewer-port", str(web_port)]
         argv += [str(recording), str(blueprint)]
-        typer.echo(f"serving the web viewer on 127.0.0.1 ({shown}); Ctrl-C stops it")
-        _serve(argv)
+        typer.echo(
+            f"serving the web viewer on {HOST} ports {web_port} (web) and {port} (gRPC), {shown}"
+        )
+        code = serve_web(argv, port, web_port)
+        if code:
+            raise typer.Exit(code)
         return ViewOutcome(recording, blueprint, built, "web", argv)
     if has_display():
         argv = [rerun_executable(), "--bind", "127.0.0.1", str(recording), str(blueprint)]

@@ -1,11 +1,22 @@
-"""``pilco view``: the recording built when stale, then a viewer or instructions (never a real
-viewer or server in the tests: the no-display path is real, the starts are mocked)."""
+"""``pilco view``: the recording built when stale, then a viewer or instructions.
+
+No native viewer is started in the tests (the no-display path is real, the start is mocked).
+The web viewer is: ``pilco view RUN --web`` runs in a subprocess on free ports, with rerun's
+analytics switched off by pilco alone (the test's environment has no ``CI``) and the XDG
+directories in tmp, and is stopped with SIGTERM or SIGKILL; the rerun server must go with it.
+"""
 
 from __future__ import annotations
 
 import os
+import selectors
 import shutil
+import signal
+import socket
+import subprocess
 import sys
+import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -13,7 +24,14 @@ from rerun.chunk import RrdReader
 
 import pilco_cli.stages.view as view_stage
 from pilco_cli.recording import APP_ID, RECORDING_FILE
-from pilco_cli.stages.view import BLUEPRINT_FILE, has_display, rerun_executable
+from pilco_cli.stages.view import (
+    ANALYTICS_OPT_IN,
+    BLUEPRINT_FILE,
+    has_display,
+    rerun_executable,
+    viewer_env,
+    web_url,
+)
 from tests.cli.conftest import user_error
 
 
@@ -35,7 +53,7 @@ def no_display(monkeypatch):
         raise AssertionError(f"a viewer was started: {argv}")
 
     monkeypatch.setattr(view_stage, "_spawn", refuse)
-    monkeypatch.setattr(view_stage, "_serve", refuse)
+    monkeypatch.setattr(view_stage, "serve_web", refuse)
 
 
 @pytest.fixture
@@ -44,7 +62,12 @@ def started(monkeypatch):
     calls = []
     monkeypatch.setenv("DISPLAY", ":0")
     monkeypatch.setattr(view_stage, "_spawn", lambda argv: calls.append(("spawn", list(argv))))
-    monkeypatch.setattr(view_stage, "_serve", lambda argv: calls.append(("serve", list(argv))))
+
+    def serve(argv, port, web_port):
+        calls.append(("serve", list(argv)))
+        return 0
+
+    monkeypatch.setattr(view_stage, "serve_web", serve)
     return calls
 
 
@@ -110,8 +133,12 @@ def test_web_serves_on_localhost_only(cli, run, started):
     ((kind, argv),) = started
     assert kind == "serve"
     assert argv[:4] == [rerun_executable(), "--web-viewer", "--bind", "127.0.0.1"]
-    assert argv[4:] == [str(run / RECORDING_FILE), str(run / BLUEPRINT_FILE)]
+    assert argv[4:8] == ["--port", "9876", "--web-viewer-port", "9090"]
+    assert argv[8:] == [str(run / RECORDING_FILE), str(run / BLUEPRINT_FILE)]
     assert "127.0.0.1" in result.output
+    result = cli("view", run, "--web", "--port", 5001, "--web-port", 5002)
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert started[1][1][4:8] == ["--port", "5001", "--web-viewer-port", "5002"]
 
 
 def test_errors(cli, run, tmp_path, no_display):
@@ -133,3 +160,141 @@ def test_has_display_and_the_executable(monkeypatch, tmp_path):
     assert Path(rerun_executable()).is_file()
     monkeypatch.setenv("RERUN_CLI_PATH", str(tmp_path / "my-rerun"))
     assert rerun_executable() == str(tmp_path / "my-rerun")
+
+
+# ----------------------------------------------------------------------------- the web viewer
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie no one reaped yet counts as ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] == "Z"
+
+
+def web_viewer(run, tmp_path):
+    """Start ``pilco view RUN --web`` on two free ports in a subprocess; wait until it prints
+    the address. Returns the process, the rerun child's pid, the ports and the XDG dirs."""
+    grpc, web = free_port(), free_port()
+    xdg = tmp_path / "xdg"
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "FORCE_RERUN_ANALYTICS")}
+    env.update(
+        XDG_CONFIG_HOME=str(xdg / "config"),
+        XDG_DATA_HOME=str(xdg / "data"),
+        OPENBLAS_NUM_THREADS="1",
+    )
+    args = ["view", str(run), "--web", "--port", str(grpc), "--web-port", str(web)]
+    p = subprocess.Popen(
+        [sys.executable, "-m", "pilco_cli.app", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ready = f"the web viewer is ready: open {web_url(web, grpc)} in a browser"
+    assert web_url(web, grpc) == (
+        f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    )
+    out, deadline = "", time.monotonic() + 90
+    with selectors.DefaultSelector() as sel:
+        sel.register(p.stdout, selectors.EVENT_READ)
+        while ready not in out:
+            assert p.poll() is None, (out, p.stderr.read())
+            assert time.monotonic() < deadline, out
+            if sel.select(timeout=0.5):
+                out += p.stdout.readline()
+    (child,) = map(int, Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split())
+    return p, child, grpc, web, xdg
+
+
+def test_web_prints_the_address_and_a_sigterm_stops_the_server(run, tmp_path):
+    p, child, grpc, web, xdg = web_viewer(run, tmp_path)
+    try:
+        cmd = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+        assert b"--web-viewer" in cmd and cmd[cmd.index(b"--bind") + 1] == b"127.0.0.1"
+        # the address works: the web viewer's page is served
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as page:
+            assert page.status == 200
+        # rerun's analytics are off in the server pilco started
+        environ = Path(f"/proc/{child}/environ").read_bytes().split(b"\0")
+        assert b"CI=1" in environ
+        assert not any(e.startswith(b"FORCE_RERUN_ANALYTICS=") for e in environ)
+        assert not port_free(grpc) and not port_free(web)
+    finally:
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=30)
+    assert p.returncode == 128 + signal.SIGTERM, err
+    assert "stopped the web viewer (SIGTERM)" in err and "Traceback" not in err
+    assert gone(child)
+    assert port_free(grpc) and port_free(web)
+    assert not list(xdg.rglob("*analytics*"))  # rerun wrote no analytics config or data
+
+
+def test_the_server_does_not_outlive_a_killed_pilco(run, tmp_path):
+    p, child, grpc, web, _ = web_viewer(run, tmp_path)
+    p.kill()  # SIGKILL: pilco cannot forward it; the kernel tells the server (PDEATHSIG)
+    p.communicate(timeout=30)
+    deadline = time.monotonic() + 20
+    while not (gone(child) and port_free(grpc) and port_free(web)):
+        assert time.monotonic() < deadline, "the rerun server outlived pilco"
+        time.sleep(0.1)
+
+
+def test_a_busy_port_is_an_error_before_anything_starts(cli, run, monkeypatch):
+    def refuse(argv, **kwargs):
+        raise AssertionError(f"a server was started: {argv}")
+
+    monkeypatch.setattr(view_stage, "_popen", refuse)
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        busy, free = held.getsockname()[1], free_port()
+        user_error(
+            cli("view", run, "--web", "--port", busy, "--web-port", free),
+            f"port {busy} on 127.0.0.1 is already in use",
+            "`--port PORT`",
+        )
+        user_error(
+            cli("view", run, "--web", "--port", free, "--web-port", busy),
+            f"port {busy} on 127.0.0.1 is already in use",
+            "`--web-port PORT`",
+        )
+
+
+def test_a_server_that_fails_is_an_error(cli, run, tmp_path, monkeypatch):
+    fake = tmp_path / "rerun"
+    fake.write_text("#!/bin/sh\necho 'Error: Address already in use (os error 98)' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("RERUN_CLI_PATH", str(fake))
+    result = cli("view", run, "--web", "--port", free_port(), "--web-port", free_port())
+    user_error(result, "the rerun web viewer ended with exit code 1", "--port / --web-port")
+    assert "ready" not in result.stdout
+
+
+def test_the_viewer_environment_turns_rerun_analytics_off_unless_opted_in():
+    base = {"PATH": "/bin", "FORCE_RERUN_ANALYTICS": "1"}
+    env = viewer_env(base)
+    assert env["CI"] == "1" and "FORCE_RERUN_ANALYTICS" not in env and env["PATH"] == "/bin"
+    assert viewer_env({**base, "CI": "true"})["CI"] == "1"
+    opted = {**base, ANALYTICS_OPT_IN: "1"}
+    assert viewer_env(opted) == {**opted, "RUST_LOG": "warn"}  # rerun's own setting decides
+    assert viewer_env({"RUST_LOG": "info"})["RUST_LOG"] == "info"
+    assert base == {"PATH": "/bin", "FORCE_RERUN_ANALYTICS": "1"}  # not changed in place
