@@ -339,7 +339,8 @@ def run_(
             "--iterations",
             "-n",
             min=0,
-            help="Learning iterations at most (default: loop.iterations).",
+            help="Learning iterations at most (default: loop.iterations); beyond the last "
+            "iteration of a solved run, it continues the run to iteration N.",
         ),
     ] = None,
     seed: Annotated[

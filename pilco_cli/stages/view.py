@@ -311,11 +311,18 @@ def serve_web(argv: Sequence[str], grpc_port: int, web_port: int) -> int:
             )
         # 4) until it ends
         rc = proc.wait()
+        if rc == -signal.SIGINT:  # Ctrl-C reached the server first
+            raise KeyboardInterrupt
         if rc != 0:
             taken = [p for p in (grpc_port, web_port) if _port_in_use(p)]
             why = f"; port {taken[0]} is in use" if taken else ""
+            ended = (
+                f"was ended by {signal.Signals(-rc).name}"
+                if rc < 0
+                else f"ended with exit code {rc}"
+            )
             raise UserError(
-                f"the rerun web viewer ended with exit code {rc} (its message is above){why}; "
+                f"the rerun web viewer {ended} (its message is above){why}; "
                 "free the ports or choose others with --port / --web-port, and check that "
                 "`rerun --version` works (reinstall with `pip install --force-reinstall "
                 "rerun-sdk`)"

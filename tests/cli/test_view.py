@@ -225,7 +225,12 @@ def web_viewer(run, tmp_path):
     return p, child, grpc, web, xdg
 
 
-def test_web_prints_the_address_and_a_sigterm_stops_the_server(run, tmp_path):
+@pytest.mark.parametrize(
+    ("sig", "code", "name"),
+    [(signal.SIGTERM, 128 + signal.SIGTERM, "SIGTERM"), (signal.SIGINT, 0, "Ctrl-C")],
+)
+def test_web_prints_the_address_and_a_signal_stops_the_server(run, tmp_path, sig, code, name):
+    """The signal goes to pilco alone (not its process group): pilco stops the server."""
     p, child, grpc, web, xdg = web_viewer(run, tmp_path)
     try:
         cmd = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
@@ -239,10 +244,10 @@ def test_web_prints_the_address_and_a_sigterm_stops_the_server(run, tmp_path):
         assert not any(e.startswith(b"FORCE_RERUN_ANALYTICS=") for e in environ)
         assert not port_free(grpc) and not port_free(web)
     finally:
-        p.send_signal(signal.SIGTERM)
+        p.send_signal(sig)
         _, err = p.communicate(timeout=30)
-    assert p.returncode == 128 + signal.SIGTERM, err
-    assert "stopped the web viewer (SIGTERM)" in err and "Traceback" not in err
+    assert p.returncode == code, err
+    assert f"stopped the web viewer ({name})" in err and "Traceback" not in err
     assert gone(child)
     assert port_free(grpc) and port_free(web)
     assert not list(xdg.rglob("*analytics*"))  # rerun wrote no analytics config or data
