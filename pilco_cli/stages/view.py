@@ -282,7 +282,7 @@ def serve_web(argv: Sequence[str], grpc_port: int, web_port: int) -> int:
         if _port_in_use(port):
             raise _busy(port, option)
     # 2) handlers, then the server
-    stops = (signal.SIGTERM, signal.SIGHUP)
+    stops = tuple(s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
 
     def stop(signum: int, frame: object) -> None:
         raise _Stop(signum)
