@@ -49,7 +49,9 @@ count = [0]
 def pause():
     count[0] += 1
     if count[0] == n:
-        marker.write_text(str(os.getpid()))
+        tmp = marker.with_name(marker.name + ".tmp")  # renamed: never seen empty
+        tmp.write_text(str(os.getpid()))
+        os.replace(tmp, marker)
         time.sleep(120)
 
 
