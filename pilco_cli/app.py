@@ -340,7 +340,7 @@ def run_(
             "-n",
             min=0,
             help="Learning iterations at most (default: loop.iterations); beyond the last "
-            "iteration of a solved run, it continues the run to iteration N.",
+            "iteration of a solved run, it continues the run to that iteration.",
         ),
     ] = None,
     seed: Annotated[
@@ -405,13 +405,21 @@ def view(
     port: Annotated[
         int,
         typer.Option(
-            "--port", min=1, max=65535, help="With --web: the port of the recording's gRPC server."
+            "--port",
+            metavar="PORT",
+            min=1,
+            max=65535,
+            help="With --web: the port of the recording's gRPC server.",
         ),
     ] = 9876,
     web_port: Annotated[
         int,
         typer.Option(
-            "--web-port", min=1, max=65535, help="With --web: the port of the web viewer's page."
+            "--web-port",
+            metavar="PORT",
+            min=1,
+            max=65535,
+            help="With --web: the port of the web viewer's page.",
         ),
     ] = 9090,
 ) -> None:
