@@ -6,11 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from rich.console import Console
 
 from core.rollout import random_controller, run_trial
 from core.systems.base import System
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
+from pilco_cli.progress import StageLog
 from pilco_cli.rundir import RunDir, TrialRecord, file_sha256, now
 from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
@@ -52,6 +54,7 @@ def collect(
     random: bool = False,
     policy: int | None = None,
     trials: int | None = None,
+    progress: Console | None = None,
 ) -> list[TrialRecord]:
     """Record trials with random controls (``random``) or a learned policy (``policy``).
 
@@ -68,6 +71,9 @@ def collect(
     With ``policy`` (III): ``trials`` (default 1) trials of the policy of iteration III, by
     :func:`pilco_cli.stages.rollout.collect_with_policy` (generator
     ``rng("collect-policy", III, k)``; each trial judged like a rollout).
+
+    Off a terminal, ``progress`` (default: stderr) gets a timestamped line when the trials
+    start and when they are recorded (:class:`pilco_cli.progress.StageLog`).
 
     Returns
     -------
@@ -90,7 +96,8 @@ def collect(
                 f"{rd.path} has no policy of iteration {policy}: collecting with a policy is "
                 "not available until a policy exists (learn one with `pilco optimize`)"
             )
-        return collect_with_policy(rd, config, policy, trials if trials is not None else 1)
+        K = trials if trials is not None else 1
+        return collect_with_policy(rd, config, policy, K, progress=progress)
     system = build_system(config, source=str(rd.config_path))
     # 2) how many
     have = sum(t.source == "random" for t in rd.ledger.trials)
@@ -105,6 +112,8 @@ def collect(
     T = config.system.steps
     info = random_trial_info(rd, config, system)
     done = []
+    log = StageLog(progress, "collect")
+    log.start(f"{K} random trial(s), H = {T} steps each")
     with rd.stage("collect"):
         for _ in range(K):
             k = rd.next_trial_index()
@@ -122,4 +131,5 @@ def collect(
             rd.add_trial(record)
             done.append(record)
             typer.echo(f"trial {k}: {record.file} ({T} steps of {system.dt:g} s, random controls)")
+    log.end(f"{len(done)} trial(s): {', '.join(r.file for r in done)}")
     return done
