@@ -166,4 +166,5 @@ def test_status_says_where_the_run_stands(cli, finished, tmp_path):
     rd.save_ledger()
     out = ok(cli("status", done))
     assert "state  solved: the last 3 trial(s) succeeded" in out
-    assert "already finished: the last 3 trial(s) succeeded" in ok(cli("run", done))
+    out = ok(cli("run", done))
+    assert "already finished: it was solved" in out and "the last 3 trial(s) succeeded" in out
