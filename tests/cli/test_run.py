@@ -179,14 +179,15 @@ def test_the_start_line_counts_each_source_of_trials_apart(tmp_path):
                 recorded=now(),
             )
         )
-    line = _start_line(tmp_path, ledger, 0.1, 5, 3)
+    goal = "learning for at most 5 iteration(s), until 3 trial(s) in a row succeed"
+    line = _start_line(tmp_path, ledger, 0.1, goal)
     assert line == (
         f"{tmp_path}: 2 random trial(s) (3.0 s), 1 policy trial(s) (3.0 s), 1 imported trial(s) "
         "(4.0 s), 10.0 s of interaction in all; learning for at most 5 iteration(s), until 3 "
         "trial(s) in a row succeed"
     )
     del ledger.trials[2:]
-    assert _start_line(tmp_path, ledger, 0.1, 5, 3).startswith(
+    assert _start_line(tmp_path, ledger, 0.1, goal).startswith(
         f"{tmp_path}: 2 random trial(s), 3.0 s of interaction; learning"
     )
 
@@ -219,7 +220,7 @@ def test_an_explicit_larger_iterations_continues_a_solved_run(cli, tmp_path):
         f"{run}: the run was solved at iteration 1; continuing to iteration 3 as asked "
         "(--iterations 3), without the success stop"
     ) in out
-    assert "s of interaction; learning to iteration 3\n" in out
+    assert "s of interaction in all; learning to iteration 3\n" in out
     lines = out.splitlines()
     head = next(i for i, line in enumerate(lines) if line.split()[:1] == ["iteration"])
     assert [line.split()[:2] for line in lines[head + 1 : head + 4]] == [

@@ -204,7 +204,7 @@ def test_several_damaged_artifacts_are_repaired_in_order(reference, tmp_path):
     [
         (lambda text: text[: len(text) // 2], "Invalid JSON: EOF while parsing"),
         (lambda text: "", "Invalid JSON"),
-        (lambda text: text.replace('"steps": 10', '"steps": "ten"', 1), "trials.0.steps: "),
+        (lambda text: text.replace('"steps": 10', '"steps": "ten"', 1), "trials[0].steps = "),
     ],
     ids=["truncated", "empty", "bad-field"],
 )
