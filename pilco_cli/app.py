@@ -2,8 +2,13 @@
 
 Errors a user can cause raise :class:`~pilco_cli.errors.UserError`; the command group catches
 it around every command and prints ``error: <message>`` on stderr with exit code 2, without a
-traceback. Ctrl-C ends a command with exit code 130 and one message (the interrupted stage is
-left incomplete, to be redone). Any other exception is a bug and keeps its traceback.
+traceback. So does an :class:`OSError` of the environment (a full disk, a file-size limit, a
+read-only or immutable file or directory: :data:`pilco_cli.errors.ENVIRONMENT_ERRNOS`), as
+:func:`pilco_cli.errors.os_error_message` (the path, the errno's meaning, the fix); the stage
+it stopped is left pending (or ``running`` if even that could not be saved, which the next
+command treats as interrupted) and no partial file is kept. Ctrl-C ends a command with exit
+code 130 and one message (the interrupted stage is left incomplete, to be redone). Any other
+exception is a bug and keeps its traceback.
 
 Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
 works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout`` and ``run``
@@ -22,7 +27,7 @@ import typer
 from typer.core import TyperGroup
 
 from pilco_cli import __version__
-from pilco_cli.errors import EXIT_USER_ERROR, UserError
+from pilco_cli.errors import EXIT_USER_ERROR, UserError, environment_error, os_error_message
 
 #: Exit status after Ctrl-C (128 + SIGINT).
 EXIT_INTERRUPTED = 130
@@ -31,13 +36,18 @@ __all__ = ["app", "main"]
 
 
 class _Group(TyperGroup):
-    """The command group: turns a :class:`UserError` into one message and exit code 2."""
+    """The command group: a :class:`UserError` or environment OSError → one message, exit 2."""
 
     def invoke(self, ctx: Any) -> Any:
         try:
             return super().invoke(ctx)
         except UserError as e:
             typer.echo(f"error: {e}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except OSError as e:
+            if environment_error(e) is None:
+                raise  # a bug: keep the traceback
+            typer.echo(f"error: {os_error_message(e)}", err=True)
             ctx.exit(EXIT_USER_ERROR)
         except KeyboardInterrupt:
             typer.echo(

@@ -32,7 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pilco_cli.config import Config, config_hash, load_config
-from pilco_cli.errors import UserError
+from pilco_cli.errors import UserError, name_path
 
 __all__ = [
     "IterationRecord",
@@ -71,15 +71,23 @@ def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
 
     Steps
     -----
-    1. Create a hidden temporary file in the same directory (same file system).
+    1. Create a hidden temporary file in the same directory (same file system), named with
+       this process's pid (:func:`pilco_cli.lock.partial_owner`).
     2. Yield it for writing; on success flush and fsync it.
     3. Rename it over ``path`` and fsync the directory; on any exception remove it instead.
+       An environment :class:`OSError` (a full disk, ...) names ``path`` when it propagates
+       (:func:`pilco_cli.errors.name_path`), not the temporary name.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # 1) temporary file beside the target (mode 0o666 less the umask, like open())
     tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    except OSError as e:
+        if e.filename == str(tmp):
+            e.filename = str(path)
+        raise
     try:
         # 2) write, flush, fsync
         with os.fdopen(fd, "wb") as f:
@@ -88,9 +96,12 @@ def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
             os.fsync(f.fileno())
         # 3) rename into place
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename == str(tmp):
+            e.filename = None
+        name_path(e, path)
         raise
     _fsync_dir(path.parent)
 
@@ -333,20 +344,29 @@ class RunDir:
     def stage(self, name: str, iteration: int | None = None) -> Iterator[StageRecord]:
         """Mark a stage running for the ``with`` body, then done (pending again on error).
 
-        The ledger is saved at each transition; a process killed inside the body leaves the
-        stage ``running``, which every stage treats as not done.
+        The ledger is saved at each transition. A process killed inside the body leaves the
+        stage ``running``, which every stage treats as not done (``pilco status`` shows it
+        as ``interrupted`` once no process holds the run's lock). So does an error whose
+        ``pending`` cannot be saved (a full disk): the body's error is raised, not the
+        ledger's.
         """
         rec = self.stage_record(name, iteration)
+        before = rec.model_copy()
         rec.state, rec.started, rec.finished = "running", now(), None
-        self.save_ledger()
+        try:
+            self.save_ledger()
+        except BaseException:
+            rec.state, rec.started, rec.finished = before.state, before.started, before.finished
+            raise
         try:
             yield rec
-        except BaseException:
-            rec.state = "pending"
+            rec.state, rec.finished = "done", now()
             self.save_ledger()
+        except BaseException:
+            rec.state, rec.finished = "pending", None
+            with suppress(OSError):  # e.g. the disk is still full: run.json keeps `running`
+                self.save_ledger()
             raise
-        rec.state, rec.finished = "done", now()
-        self.save_ledger()
 
     # trials
     def next_trial_index(self) -> int:

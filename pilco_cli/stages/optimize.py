@@ -27,7 +27,9 @@ Outputs (each written atomically; run.json records the stage as done only after 
   immediate cost at t = 0..H of the optimised policy under the model, and J;
 * ``iter-III/optimize.jsonl``: one JSON object per evaluation of J and dJ/dθ,
   ``{"eval": k, "start": r, "J": ..., "grad_norm": ..., "seconds": ...}``, streamed to
-  ``optimize.jsonl.partial`` and renamed when the stage completes.
+  ``optimize.jsonl.PID.partial`` (PID: the optimising process's, so the run lock never removes
+  a live trace, see :mod:`pilco_cli.lock`; :func:`partial_trace` finds it) and renamed when
+  the stage completes.
 
 Determinism, idempotence, interruption
 --------------------------------------
@@ -67,7 +69,7 @@ from pilco_cli.artifacts import (
 )
 from pilco_cli.build import POLICY_INIT_STAGE, initial_policy, input_map, policy_problem
 from pilco_cli.config import Config
-from pilco_cli.errors import UserError
+from pilco_cli.errors import UserError, name_path
 from pilco_cli.rundir import Ledger, RunDir
 from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
@@ -83,6 +85,7 @@ __all__ = [
     "done",
     "max_evals",
     "optimize",
+    "partial_trace",
 ]
 
 #: Stage name in run.json.
@@ -90,8 +93,9 @@ STAGE = "optimize"
 POLICY_FILE = "policy.npz"
 PREDICTION_FILE = "prediction.npz"
 TRACE_FILE = "optimize.jsonl"
-#: The trace while the optimisation runs (removed on Ctrl-C, by the run lock after a kill).
-PARTIAL_TRACE_FILE = "optimize.jsonl.partial"
+#: The trace while the optimisation runs, ``.format(pid=...)`` (removed on Ctrl-C, by the run
+#: lock after a kill once its process is gone).
+PARTIAL_TRACE_FILE = "optimize.jsonl.{pid}.partial"
 #: Exit status after Ctrl-C (128 + SIGINT), as shells report it.
 EXIT_INTERRUPTED = 130
 
@@ -235,14 +239,25 @@ def _check_settings(rd: RunDir, config: Config) -> tuple[float, float] | None:
     return (float(lr[0]), float(lr[1]))
 
 
+def partial_trace(directory: Path) -> Path | None:
+    """The newest partial trace in an iteration directory (any writer's), or None."""
+    found = sorted(directory.glob(PARTIAL_TRACE_FILE.format(pid="*")), key=os.path.getmtime)
+    return found[-1] if found else None
+
+
 class _Trace:
     """The per-evaluation trace, streamed to the partial file and renamed at the end."""
 
     def __init__(self, directory: Path) -> None:
-        self.partial = directory / PARTIAL_TRACE_FILE
+        self.partial = directory / PARTIAL_TRACE_FILE.format(pid=os.getpid())
         self.final = directory / TRACE_FILE
         directory.mkdir(parents=True, exist_ok=True)
-        self._f: IO[str] | None = open(self.partial, "w", encoding="utf-8")
+        try:
+            self._f: IO[str] | None = open(self.partial, "w", encoding="utf-8")
+        except OSError as e:
+            if e.filename == str(self.partial):
+                e.filename = str(self.final)
+            raise
         self.start = 0  # which optimisation of the stage: 0 the start policy, r a restart
 
     def write(self, ev: Evaluation) -> None:
@@ -253,20 +268,29 @@ class _Trace:
             "grad_norm": ev.grad_norm,
             "seconds": ev.seconds,
         }
-        self._f.write(json.dumps(line, allow_nan=False) + "\n")
-        self._f.flush()
+        try:
+            self._f.write(json.dumps(line, allow_nan=False) + "\n")
+            self._f.flush()
+        except OSError as e:  # a full disk, a file-size limit: name the file
+            name_path(e, self.final)
+            raise
 
     def commit(self) -> None:
         """fsync the trace and rename it into place."""
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._f.close()
-        self._f = None
-        os.replace(self.partial, self.final)
+        try:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+            self._f = None
+            os.replace(self.partial, self.final)
+        except OSError as e:
+            name_path(e, self.final)
+            raise
 
     def discard(self) -> None:
         if self._f is not None:
-            self._f.close()
+            with suppress(OSError):  # closing flushes, which fails again on a full disk
+                self._f.close()
             self._f = None
         with suppress(FileNotFoundError):
             os.unlink(self.partial)

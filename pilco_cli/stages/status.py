@@ -8,16 +8,19 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from pilco_cli.lock import lock_holder
 from pilco_cli.rundir import RunDir, StageRecord
 
 __all__ = ["status"]
 
 _PIPE_WIDTH = 160
-_STATE_STYLE = {"done": "green", "running": "yellow", "pending": "dim"}
+_STATE_STYLE = {"done": "green", "running": "yellow", "pending": "dim", "interrupted": "red"}
 
 
-def _state(rec: StageRecord) -> str:
-    return f"[{_STATE_STYLE[rec.state]}]{rec.state}[/]"
+def _state(rec: StageRecord, busy: bool = True) -> str:
+    """The stage's state; ``running`` while no process holds the run's lock is interrupted."""
+    state = "interrupted" if rec.state == "running" and not busy else rec.state
+    return f"[{_STATE_STYLE[state]}]{state}[/]"
 
 
 def _time(stamp: str | None) -> str:
@@ -67,8 +70,9 @@ def status(run_path: Path, console: Console | None = None) -> None:
         for i, it in sorted(ledger.iterations.items())
         for name, rec in it.stages.items()
     ]
+    busy = lock_holder(rd.path) is not None
     for it, name, rec in rows:
-        table.add_row(name, it, _state(rec), _time(rec.started), _time(rec.finished))
+        table.add_row(name, it, _state(rec, busy), _time(rec.started), _time(rec.finished))
     console.print(table)
     # 3) trials
     if not ledger.trials:

@@ -6,11 +6,12 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from pilco_cli.errors import UserError
-from pilco_cli.lock import LOCK_FILE, RunLock, pid_alive
+from pilco_cli.lock import LOCK_FILE, RunLock, lock_holder, partial_owner, pid_alive
 from tests.cli.conftest import CARTPOLE, user_error
 
 FAST = ("system.horizon=1.0", "model.restarts=0", "model.max_iter=20", "policy.n_basis=5")
@@ -67,12 +68,15 @@ def test_stale_lock_is_taken_over(tmp_path):
 
 
 def test_partial_files_are_removed_when_locking(tmp_path):
+    """Partial files of dead writers (and unmarked ones of an older pilco) are debris."""
+    dead = dead_pid()
     (tmp_path / "trials").mkdir()
     (tmp_path / "iter-001").mkdir()
     partial = [
-        tmp_path / ".run.json.123.abcd.tmp",
-        tmp_path / "trials" / ".trial-001.mcap.123.abcd.tmp",
-        tmp_path / "iter-001" / ".policy.npz.123.abcd.tmp",
+        tmp_path / f".run.json.{dead}.abcd.tmp",
+        tmp_path / "trials" / f".trial-001.mcap.{dead}.abcd.tmp",
+        tmp_path / "iter-001" / f".policy.npz.{os.getpid()}.abcd.tmp",  # an earlier us
+        tmp_path / "iter-001" / f"optimize.jsonl.{dead}.partial",
         tmp_path / "iter-001" / "optimize.jsonl.partial",
     ]
     kept = [tmp_path / "notes.txt", tmp_path / "iter-001" / "policy.npz"]
@@ -81,6 +85,33 @@ def test_partial_files_are_removed_when_locking(tmp_path):
     with RunLock(tmp_path) as lock:
         assert sorted(lock.removed) == sorted(p.relative_to(tmp_path).as_posix() for p in partial)
     assert not any(p.exists() for p in partial) and all(p.exists() for p in kept)
+
+
+def test_partial_files_of_a_live_process_are_kept(tmp_path):
+    """A live writer's files stay, even when the lock is free (view and report take none)."""
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / "iter-001").mkdir()
+        live = [
+            tmp_path / f".recording.rrd.{p.pid}.abcd.tmp",
+            tmp_path / "iter-001" / f"optimize.jsonl.{p.pid}.partial",
+        ]
+        for f in live:
+            f.write_text("x")
+        with RunLock(tmp_path) as lock:
+            assert lock.removed == []
+        assert all(f.exists() for f in live)
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_partial_owner():
+    assert partial_owner(".run.json.4242.0a1b2c3d.tmp") == 4242
+    assert partial_owner(".trial-000.mcap.17.ff.tmp") == 17
+    assert partial_owner("optimize.jsonl.4242.partial") == 4242
+    assert partial_owner("optimize.jsonl.partial") is None
+    assert partial_owner(".x.tmp") is None
 
 
 def holder(run):
@@ -104,7 +135,7 @@ def test_every_mutating_command_refuses_a_locked_run(cli, tmp_path):
             ("rollout", run),
             ("run", run),
         ):
-            user_error(cli(*args), f"{run} is in use by process {p.pid}", "lock file")
+            user_error(cli(*args), f"{run} is in use by process {p.pid}", "pid note")
         assert cli("status", run).exit_code == 0  # reading needs no lock
         assert not (run / "trials").exists()
     finally:
@@ -147,3 +178,59 @@ def test_no_lock_file_outside_run_directories(cli, tmp_path):
     user_error(cli("collect", plain, "--random"), "is not a run directory")
     assert list(plain.iterdir()) == []
     assert cli("init", CARTPOLE, "--run", plain).exit_code == 0
+
+
+#: A process that takes the lock of sys.argv[1], starts writing a trial (a temporary file of
+#: atomic_open) and the optimiser's streaming trace, prints their paths and waits to be killed.
+WRITER = """
+import sys, time
+from pathlib import Path
+from pilco_cli.lock import RunLock
+from pilco_cli.rundir import atomic_open
+from pilco_cli.stages.optimize import _Trace
+run = Path(sys.argv[1])
+RunLock(run).acquire()
+trace = _Trace(run / "iter-001")
+with atomic_open(run / "trials" / "trial-000.mcap") as f:
+    f.write(b"half a trial")
+    f.flush()
+    tmp = [p for p in (run / "trials").iterdir() if p.name.endswith(".tmp")]
+    print(trace.partial, tmp[0], sep="\\n", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_deleting_or_replacing_the_lock_file_lets_no_second_writer_in(cli, tmp_path):
+    """The issue's scenario: `rm RUN/.lock` (then a new file in its place) under a live holder.
+
+    Each time a second RunLock and a `pilco collect` are refused naming the holder's pid, and
+    the holder's partial files (its trace and its half-written trial) survive.
+    """
+    run = make_run(cli, tmp_path)
+    p = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(run)], stdout=subprocess.PIPE, text=True, env=env()
+    )
+    try:
+        partial = [Path(p.stdout.readline().strip()) for _ in range(2)]
+        assert all(f.is_file() for f in partial), partial
+        for damage in ("delete", "replace"):
+            lock_file = run / LOCK_FILE
+            if damage == "delete":
+                lock_file.unlink()
+            else:
+                lock_file.unlink(missing_ok=True)
+                lock_file.write_text("not a pid\n")
+            with pytest.raises(UserError, match=f"in use by process {p.pid}"):
+                RunLock(run).acquire()
+            user_error(cli("collect", run, "--random"), f"{run} is in use by process {p.pid}")
+            assert all(f.is_file() for f in partial), (damage, partial)
+            assert not (run / "trials" / "trial-000.mcap").exists()
+            assert pid_alive(p.pid) and p.poll() is None
+            assert lock_holder(run) == p.pid
+    finally:
+        p.kill()
+        p.wait()
+    assert lock_holder(run) is None
+    # the holder is gone: its partial files are debris now, removed by the next command
+    with RunLock(run) as lock:
+        assert sorted(lock.removed) == sorted(f.relative_to(run).as_posix() for f in partial)

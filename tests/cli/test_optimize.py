@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -123,7 +124,7 @@ def test_optimize_lowers_J_and_writes_artifacts_that_load_back(cli, tmp_path):
     assert tr[0]["J"] == pytest.approx(J0, rel=1e-12)
     assert min(t["J"] for t in tr) == pdoc["J"]
     assert all(t["grad_norm"] >= 0 and t["seconds"] > 0 for t in tr)
-    assert not (run / "iter-001" / "optimize.jsonl.partial").exists()
+    assert not list((run / "iter-001").glob("*.partial"))
     # the ledger
     ledger = RunDir.open(run).ledger
     rec = ledger.iterations[1].stages["optimize"]
@@ -242,7 +243,8 @@ def test_ctrl_c_leaves_the_stage_pending_and_nothing_written(cli, tmp_path, monk
             seen.append(ev.index)
             if ev.index == 3:
                 # the trace streams to the partial file while optimising
-                partial = run / "iter-001" / "optimize.jsonl.partial"
+                partial = run / "iter-001" / f"optimize.jsonl.{os.getpid()}.partial"
+                assert optimize_stage.partial_trace(run / "iter-001") == partial
                 assert len(partial.read_text().splitlines()) == 4
                 raise KeyboardInterrupt
 

@@ -264,7 +264,7 @@ def test_kill_and_resume_gives_the_uninterrupted_result(cli, tmp_path):
     ledger = check_intact(run)
     assert stage_state(ledger, 1, "fit") == "done"
     assert stage_state(ledger, 1, "optimize") == "running"
-    partial = run / "iter-001" / "optimize.jsonl.partial"
+    partial = run / "iter-001" / f"optimize.jsonl.{pid}.partial"  # the killed writer's
     assert len(partial.read_text().splitlines()) == 2
     assert not (run / "iter-001" / "policy.npz").exists()
     assert (run / LOCK_FILE).read_text().strip() == str(pid)
