@@ -877,6 +877,41 @@ def blueprint(
 # ----------------------------------------------------------------------------- building
 
 
+#: Seconds to wait for rerun's file writer to finish the recording.
+_FLUSH_TIMEOUT_S = 3600.0
+
+
+def _create(tmp: Path, target: Path) -> None:
+    """Create the empty temporary file, so that a directory not writable raises an OSError.
+
+    rerun's own error (a RuntimeError) names no errno; the OSError names ``target``
+    (:func:`pilco_cli.errors.os_error_message`).
+    """
+    try:
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    except OSError as e:
+        if e.filename == str(tmp):
+            e.filename = str(target)
+        raise
+
+
+def _raise_write_error(tmp: Path, target: Path) -> None:
+    """After rerun's file writer failed: raise the OSError a write to ``tmp`` gets now.
+
+    rerun reports only that its writer stopped; the file system's reason (a full disk, a
+    file-size limit) is found by appending one byte to the file it wrote. Returns if that
+    succeeds (the caller re-raises rerun's error).
+    """
+    try:
+        with open(tmp, "ab") as f:
+            f.write(b"\0")
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        e.filename = str(target)
+        raise e from None
+
+
 def build_recording(
     run_path: str | Path,
     path: str | Path | None = None,
@@ -920,9 +955,12 @@ def build_recording(
     scene = mujoco_scene(content.config)
     # 2) stream to a temporary file
     tmp = target.parent / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    _create(tmp, target)
     rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4(), send_properties=True)
     try:
-        rec.save(tmp, default_blueprint=blueprint(content, scene=scene))
+        # the blueprint after save(): inside save() a failed write hangs rerun for good
+        rec.save(tmp)
+        rec.send_blueprint(blueprint(content, scene=scene), make_active=False, make_default=True)
         rec.send_recording_name(content.path.resolve().name)
         # 3) properties and data
         rec.send_property(
@@ -945,7 +983,11 @@ def build_recording(
         _log_learning(rec, content)
         _log_model(rec, content)
         # 4) close, fsync, rename
-        rec.flush()
+        try:
+            rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)  # (without a timeout, a failed write hangs)
+        except RuntimeError:
+            _raise_write_error(tmp, target)
+            raise
         rec.disconnect()
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())

@@ -1,0 +1,1 @@
+"""Fault injection: what the machine and the user do to a run directory."""

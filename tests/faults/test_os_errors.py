@@ -1,0 +1,299 @@
+"""Faults of the machine while pilco writes: a file-size limit (EFBIG), a directory not writable
+(EACCES), a full disk (ENOSPC).
+
+Each fault is provoked in a ``pilco`` subprocess (:data:`CHILD`): EFBIG with
+``RLIMIT_FSIZE`` (SIGXFSZ ignored, so the write fails instead of killing the process) at sizes
+that make different files fail first; EACCES with a directory of mode 0o555, the child
+running without the capabilities that let root write anyway (``CAP_DAC_OVERRIDE``, ...:
+dropped from its bounding set before exec, see :func:`_unprivileged`) when the tests run as
+root; ENOSPC on a tiny tmpfs where this process may mount one. Each time: exit code 2, no
+traceback, exactly one ``error:`` line naming the path, the errno and the fix, no stage left
+``running`` in run.json (unless run.json itself could not be saved: then the error names
+run.json and ``pilco status`` shows the stage as ``interrupted``), no partial file; then,
+with the fault removed, ``pilco run`` finishes with the trials (bytes) and arrays of an
+uninterrupted run made once per module.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pilco_cli.app import app
+from pilco_cli.rundir import RunDir
+from tests.cli.conftest import PENDULUM
+from tests.cli.test_run import npz, tiny
+
+REPO = Path(__file__).resolve().parents[2]
+
+#: ``python -c CHILD ARGS...`` runs ``pilco ARGS...`` with the file-size limit FAULT_FSIZE.
+CHILD = r"""
+import faulthandler, os, resource, signal, sys
+faulthandler.dump_traceback_later(90, exit=True)  # a hang shows where
+n = os.environ.get("FAULT_FSIZE")
+if n:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the process is killed
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(n), int(n)))
+from pilco_cli.app import main
+sys.argv = ["pilco", *sys.argv[1:]]
+main()
+"""
+
+_PR_CAPBSET_DROP = 24
+#: CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH, CAP_FOWNER: what lets root ignore file modes.
+_DAC_CAPS = (1, 2, 3)
+
+
+def _unprivileged() -> None:
+    """preexec_fn: drop root's power over file modes, so that mode 0o555 means read-only."""
+    if os.geteuid() != 0:
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    for cap in _DAC_CAPS:
+        if libc.prctl(_PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
+
+
+def pilco(*args, fsize: int | None = None, unprivileged: bool = False):
+    """Run ``pilco ARGS`` in a subprocess, with a file-size limit or without DAC power."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    env.pop("FAULT_FSIZE", None)
+    if fsize is not None:
+        env["FAULT_FSIZE"] = str(fsize)
+    return subprocess.run(
+        [sys.executable, "-c", CHILD, *map(str, args)],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=_unprivileged if unprivileged else None,
+    )
+
+
+def cli(*args):
+    """Run ``pilco ARGS`` in this process (no fault); assert it succeeds."""
+    r = CliRunner().invoke(app, [str(a) for a in args])
+    assert r.exit_code == 0, (r.output, r.exception)
+    return r
+
+
+def run_args(run):
+    return ["run", PENDULUM, "--run", run, *tiny()]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted tiny pendulum run."""
+    ref = tmp_path_factory.mktemp("ref") / "R"
+    cli(*run_args(ref))
+    return ref
+
+
+def running_stages(run):
+    """``(iteration, stage)`` of every stage run.json records as running."""
+    if not (run / RunDir.LEDGER).is_file():
+        return []
+    ledger = json.loads((run / RunDir.LEDGER).read_text())
+    out = [(None, k) for k, v in ledger["stages"].items() if v["state"] == "running"]
+    for i, it in ledger["iterations"].items():
+        out += [(int(i), k) for k, v in it["stages"].items() if v["state"] == "running"]
+    return out
+
+
+def partial_files(run):
+    return sorted(p for p in run.rglob("*") if p.name.endswith((".tmp", ".partial")))
+
+
+def assert_fault(r, run, code: str, names: Path) -> str:
+    """One clean error: exit 2, no traceback, one ``error:`` line naming ``names`` and ``code``.
+
+    Also: no partial file, and no stage left running unless run.json could not be saved.
+    """
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr and "Traceback" not in r.stdout, r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, r.stderr
+    line = errors[0]
+    assert f"error: {names}" in line and f"({code})" in line, line
+    assert os.strerror(getattr(errno, code)) in line and "run the command again" in line, line
+    assert partial_files(run) == []
+    running = running_stages(run)
+    if running:  # the ledger itself could not be saved: status calls the stage interrupted
+        assert f"error: {run / RunDir.LEDGER}" in line, (running, line)
+        status = cli("status", run).stdout
+        assert "interrupted" in status and "running" not in status, status
+    return line
+
+
+def assert_same_as(run, ref):
+    """The trials' bytes and every iteration's arrays equal those of ``ref``."""
+    a, b = RunDir.open(run).ledger, RunDir.open(ref).ledger
+    assert [t.file for t in a.trials] == [t.file for t in b.trials]
+    for t in b.trials:
+        assert (run / t.file).read_bytes() == (ref / t.file).read_bytes(), t.file
+    for it in b.iterations:
+        for name in ("model.npz", "policy.npz", "prediction.npz", "rollout.npz"):
+            x, y = npz(run / f"iter-{it:03d}" / name), npz(ref / f"iter-{it:03d}" / name)
+            assert x.keys() == y.keys()
+            assert all(np.array_equal(x[k], y[k]) for k in x), (it, name)
+    assert running_stages(run) == [] and partial_files(run) == []
+
+
+# --------------------------------------------------------------------------- EFBIG
+
+
+def _prep_none(run):
+    pass
+
+
+def _prep_init(run):
+    cli("init", PENDULUM, "--run", run, *tiny())
+
+
+def _prep_random(run):
+    cli(*run_args(run), "--iterations", 0)
+
+
+def _prep_fitted(run):
+    _prep_random(run)
+    cli("fit", run)
+
+
+def _prep_iteration(run):
+    cli(*run_args(run), "--iterations", 1)
+
+
+#: (what fails, preparation, file-size limit or a function of the run giving it, the path
+#: the error must name, relative to the run directory, and whether to try again unchanged).
+EFBIG_CASES = {
+    "init: config.toml": (_prep_none, 1000, "config.toml", False),
+    "collect: the trial file (MCAP writer)": (_prep_init, 3000, "trials/trial-000.mcap", True),
+    "optimize: the streaming trace": (_prep_fitted, 2000, "iter-001/optimize.jsonl", False),
+    "run.json grows past the limit": (
+        _prep_iteration,
+        lambda run: (run / RunDir.LEDGER).stat().st_size + 150,
+        "run.json",
+        True,
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(EFBIG_CASES))
+def test_file_size_limit_during_run(case, tmp_path, reference):
+    prep, limit, names, again = EFBIG_CASES[case]
+    run = tmp_path / "R"
+    prep(run)
+    n = limit(run) if callable(limit) else limit
+    r = pilco(*run_args(run), fsize=n)
+    assert_fault(r, run, "EFBIG", run / names)
+    if again:  # the limit still there: the same error again, nothing lost
+        assert_fault(pilco(*run_args(run), fsize=n), run, "EFBIG", run / names)
+    cli(*run_args(run))  # the limit lifted: the run finishes as if never stopped
+    assert_same_as(run, reference)
+
+
+def test_file_size_limit_writing_the_recording(tmp_path, reference):
+    """rerun's file writer fails (it names no errno): the error names the recording."""
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+    r = pilco("view", run, fsize=20_000)
+    assert_fault(r, run, "EFBIG", run / "recording.rrd")
+    assert not (run / "recording.rrd").exists()
+    cli("view", run)
+    assert (run / "recording.rrd").stat().st_size > 20_000
+
+
+# --------------------------------------------------------------------------- EACCES
+
+
+def _readonly_dir(run, rel):
+    d = run / rel
+    d.mkdir(exist_ok=True)
+    d.chmod(0o555)
+    return d
+
+
+#: (the directory made read-only, preparation, the path the error must name, again?).
+EACCES_CASES = {
+    "the run directory": (".", _prep_random, "run.json", False),
+    "trials/": ("trials", _prep_init, "trials/trial-000.mcap", False),
+    "iter-001/": ("iter-001", _prep_random, "iter-001/model.npz", True),
+}
+
+
+@pytest.mark.parametrize("case", list(EACCES_CASES))
+def test_directory_not_writable_during_run(case, tmp_path, reference):
+    rel, prep, names, again = EACCES_CASES[case]
+    run = tmp_path / "R"
+    prep(run)
+    d = _readonly_dir(run, rel)
+    try:
+        line = assert_fault(pilco(*run_args(run), unprivileged=True), run, "EACCES", run / names)
+        assert f"{d} writable" in line, line
+        if again:
+            assert_fault(pilco(*run_args(run), unprivileged=True), run, "EACCES", run / names)
+    finally:
+        d.chmod(0o755)
+    cli(*run_args(run))
+    assert_same_as(run, reference)
+
+
+def test_report_directory_not_writable(tmp_path, reference):
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+    shutil.rmtree(run / "report", ignore_errors=True)
+    d = _readonly_dir(run, "report")
+    try:
+        r = pilco("report", run, unprivileged=True)
+        line = assert_fault(r, run, "EACCES", run / "report")
+        assert f"make {d} writable" in line, line
+        assert list(d.iterdir()) == []
+    finally:
+        d.chmod(0o755)
+    cli("report", run)
+    assert (d / "index.html").is_file() and partial_files(run) == []
+
+
+# --------------------------------------------------------------------------- ENOSPC
+
+
+def _mount_tmpfs(where: Path, size: str) -> bool:
+    """Mount a tmpfs of ``size`` at ``where``; False where this process may not mount."""
+    where.mkdir()
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+        capture_output=True,
+    )
+    return r.returncode == 0
+
+
+def test_full_disk_during_run(tmp_path, reference):
+    """A disk that fills up (a 1 MiB tmpfs, filled but 4 KiB): the error and the resume."""
+    disk = tmp_path / "disk"
+    if shutil.which("mount") is None or not _mount_tmpfs(disk, "1m"):
+        pytest.skip("cannot mount a tmpfs here (EFBIG covers the failing writes)")
+    try:
+        run = disk / "R"
+        _prep_random(run)
+        st = os.statvfs(disk)
+        (disk / "filler").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - 4096))
+        r = pilco(*run_args(run))
+        line = assert_fault(r, run, "ENOSPC", run)
+        assert "free space on the disk holding" in line, line
+        assert_fault(pilco(*run_args(run)), run, "ENOSPC", run)  # still full: the same
+        (disk / "filler").unlink()
+        cli(*run_args(run))
+        assert_same_as(run, reference)
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
