@@ -83,7 +83,7 @@ import rerun.blueprint as rrb
 
 from pilco_cli.artifacts import load_prediction, load_rollout, read_model
 from pilco_cli.config import Config, config_hash, load_config
-from pilco_cli.errors import UserError
+from pilco_cli.errors import UserError, name_path
 from pilco_cli.rundir import Ledger, RunDir, StageRecord, TrialRecord, predicted_J
 from pilco_cli.trials import Trial, read_trial
 
@@ -992,11 +992,14 @@ def build_recording(
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as e:
         with suppress(Exception):
             rec.disconnect()
         with suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename == str(tmp):
+            e.filename = None
+        name_path(e, target)  # a full disk at the fsync: name the recording
         raise
     return target
 

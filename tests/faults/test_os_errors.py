@@ -30,6 +30,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pilco_cli.app import app
+from pilco_cli.lock import RunLock
 from pilco_cli.rundir import RunDir
 from tests.cli.conftest import PENDULUM
 from tests.cli.test_run import npz, tiny
@@ -297,3 +298,105 @@ def test_full_disk_during_run(tmp_path, reference):
         assert_same_as(run, reference)
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+# ------------------------------------------------------------- every command, in this process
+
+
+def _full_disk_at_fsync(monkeypatch, target: Path):
+    """``os.fsync`` of the files written to ``target`` fails as on a full disk (ENOSPC).
+
+    ``target``: a file (its temporary names ``.NAME.*``) or a directory (every file in it).
+    """
+    real = os.fsync
+
+    def fsync(fd):
+        path = Path(os.readlink(f"/proc/self/fd/{fd}"))
+        if path.parent == target or path.name.startswith(f".{target.name}."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+#: Every command that writes, on a copy of the reference run, and the path its error names.
+COMMANDS = {
+    "init --force": (("init", PENDULUM, "--run", "{run}", "--force", *tiny()), "config.toml"),
+    "collect": (("collect", "{run}", "--random", "--trials", "1"), "trials/trial-003.mcap"),
+    "collect: run.json": (("collect", "{run}", "--random", "--trials", "1"), "run.json"),
+    "import": (("import", "{run}", "{ref}/trials/trial-001.mcap"), "trials/trial-003.mcap"),
+    "fit": (("fit", "{run}", "--iteration", "2", "--force"), "iter-002/model.npz"),
+    "optimize": (("optimize", "{run}", "--iteration", "2", "--force"), "iter-002/"),
+    "rollout": (("rollout", "{run}", "--iteration", "2", "--force"), "trials/trial-002.mcap"),
+    "report": (("report", "{run}"), "report/"),
+    "view (recording)": (("view", "{run}"), "recording.rrd"),
+}
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_every_command_on_a_full_disk(command, tmp_path, reference, monkeypatch):
+    """ENOSPC at the first fsync of an artifact: one error naming it, the stage pending."""
+    args, names = COMMANDS[command]
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+    argv = [str(a).format(run=run, ref=reference) for a in args]
+    with monkeypatch.context() as m:
+        _full_disk_at_fsync(m, (run / names).resolve())
+        r = CliRunner().invoke(app, argv)
+    assert r.exit_code == 2, (r.exit_code, r.output, r.exception)
+    assert "Traceback" not in r.output
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and errors[0].startswith(f"error: {run / names}"), r.stderr
+    assert "No space left on device (ENOSPC); free space on the disk holding" in errors[0]
+    assert running_stages(run) == [] and partial_files(run) == []
+    if command != "init --force":  # the fault gone, the same command succeeds
+        assert CliRunner().invoke(app, argv).exit_code == 0
+
+
+def test_internal_os_errors_keep_their_traceback(tmp_path, reference, monkeypatch):
+    """An OSError that is no fault of the machine (here EBADF) is a bug: not a user error."""
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+
+    def fsync(fd):
+        raise OSError(errno.EBADF, os.strerror(errno.EBADF))
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    r = CliRunner().invoke(app, ["collect", str(run), "--random", "--trials", "1"])
+    assert r.exit_code == 1 and isinstance(r.exception, OSError), r.output
+    assert r.exception.errno == errno.EBADF and "error:" not in r.stderr
+
+
+def test_a_ledger_that_cannot_be_saved_leaves_the_stage_interrupted(
+    tmp_path, reference, monkeypatch
+):
+    """The disk still full when the stage's ``pending`` is saved: run.json keeps ``running``.
+
+    The stage's own error is raised (not the ledger's); ``pilco status`` shows the stage as
+    ``interrupted`` while no process holds the lock (``running`` while one does), and the next
+    command redoes it: the run finishes as if never stopped.
+    """
+    run = tmp_path / "R"
+    _prep_iteration(run)
+    rd = RunDir.open(run)
+    real, saves = RunDir.save_ledger, []
+
+    def save_ledger(self):
+        saves.append(1)
+        if len(saves) > 1:  # the disk fills up after the stage was marked running
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.ledger_path))
+        real(self)
+
+    monkeypatch.setattr(RunDir, "save_ledger", save_ledger)
+    with pytest.raises(OSError) as e, rd.stage("fit", 2):
+        raise OSError(errno.EFBIG, os.strerror(errno.EFBIG), str(rd.iter_dir(2) / "model.npz"))
+    assert e.value.errno == errno.EFBIG and len(saves) == 2
+    monkeypatch.undo()
+    assert running_stages(run) == [(2, "fit")]
+    status = cli("status", run).stdout
+    assert "interrupted" in status and "running" not in status
+    with RunLock(run):  # a live holder: the stage may really be running
+        status = cli("status", run).stdout
+    assert "running" in status and "interrupted" not in status
+    cli(*run_args(run))
+    assert_same_as(run, reference)
