@@ -234,3 +234,35 @@ def test_deleting_or_replacing_the_lock_file_lets_no_second_writer_in(cli, tmp_p
     # the holder is gone: its partial files are debris now, removed by the next command
     with RunLock(run) as lock:
         assert sorted(lock.removed) == sorted(f.relative_to(run).as_posix() for f in partial)
+
+
+def test_a_directory_replaced_while_locking_is_locked_afresh(tmp_path, monkeypatch):
+    """After the flock the path names another directory (moved, a new one in its place):
+    that one is locked instead, and a run that keeps being replaced is refused."""
+    import pilco_cli.lock as lock_module
+
+    real, calls = os.stat, []
+
+    def stat(path, *args, **kwargs):
+        st = real(path, *args, **kwargs)
+        if Path(path) == tmp_path:
+            calls.append(1)
+            if len(calls) == 1:  # the first check: another inode at the path
+                return os.stat_result((st.st_mode, st.st_ino + 1, *tuple(st)[2:]))
+        return st
+
+    monkeypatch.setattr(lock_module.os, "stat", stat)
+    with RunLock(tmp_path) as lock:
+        assert lock.held and len(calls) >= 2
+    monkeypatch.setattr(
+        lock_module.os,
+        "stat",
+        lambda p, *a, **k: (
+            os.stat_result((0, -1, *tuple(real(p))[2:])) if Path(p) == tmp_path else real(p)
+        ),
+    )
+    with pytest.raises(UserError, match="was replaced by another directory"):
+        RunLock(tmp_path).acquire()
+    monkeypatch.undo()
+    with RunLock(tmp_path) as lock:  # and nothing was left locked
+        assert lock.held

@@ -400,3 +400,47 @@ def test_a_ledger_that_cannot_be_saved_leaves_the_stage_interrupted(
     assert "running" in status and "interrupted" not in status
     cli(*run_args(run))
     assert_same_as(run, reference)
+
+
+def test_an_immutable_ledger(tmp_path, reference):
+    """``chattr +i run.json`` (root too is refused): EPERM naming run.json, chattr -i as fix."""
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+    ledger = run / RunDir.LEDGER
+    if subprocess.run(["chattr", "+i", str(ledger)], capture_output=True).returncode != 0:
+        pytest.skip("this file system has no immutable flag (chattr +i)")
+    try:
+        r = CliRunner().invoke(app, ["collect", str(run), "--random", "--trials", "1"])
+        assert r.exit_code == 2 and "Traceback" not in r.output, (r.output, r.exception)
+        line = r.stderr.strip()
+        assert line.count("error:") == 1 and line.startswith(f"error: {ledger}: "), line
+        assert "(EPERM)" in line and f"make {ledger} and {run} writable" in line, line
+        assert "chattr -i" in line, line
+    finally:
+        subprocess.run(["chattr", "-i", str(ledger)], check=True)
+    assert partial_files(run) == [] and running_stages(run) == []
+    cli("collect", run, "--random", "--trials", "1")
+
+
+@pytest.mark.parametrize(
+    ("code", "fix"),
+    [
+        ("ENOSPC", "free space on the disk holding {d} (or raise your disk quota)"),
+        ("EDQUOT", "free space on the disk holding {d} (or raise your disk quota)"),
+        ("EFBIG", "raise the limit (`ulimit -f unlimited`)"),
+        ("EROFS", "the file system holding {d} is mounted read-only; remount it read-write"),
+        ("EACCES", "make {d} writable (`chmod u+w`, and `chattr -i` if immutable)"),
+        ("EPERM", "make {d} writable (`chmod u+w`, and `chattr -i` if immutable)"),
+    ],
+)
+def test_os_error_message(code, fix, tmp_path):
+    from pilco_cli.errors import environment_error, os_error_message
+
+    n = getattr(errno, code)
+    e = OSError(n, os.strerror(n), str(tmp_path / "new.npz"))
+    assert environment_error(e) is e
+    msg = os_error_message(e)
+    assert msg.startswith(f"{tmp_path / 'new.npz'}: {os.strerror(n)} ({code}); "), msg
+    assert fix.format(d=tmp_path) in msg and msg.endswith("and run the command again"), msg
+    assert environment_error(OSError(errno.ENOENT, "x")) is None
+    assert environment_error(ValueError("x")) is None
