@@ -313,12 +313,13 @@ def test_a_failed_write_leaves_nothing(cli, run, write, monkeypatch):
     def failing(path, *args, **kwargs):
         calls.append(path)
         if len(calls) == 2:
-            raise OSError(28, "No space left on device")
+            raise OSError(28, "No space left on device", str(path))  # as atomic_open names it
         real(path, *args, **kwargs)
 
     monkeypatch.setattr(importer, "write_trial", failing)
     result = cli("import", run, a, b)
-    assert isinstance(result.exception, OSError)
+    # a full disk is the user's to fix: one error naming the file (it was a traceback)
+    user_error(result, f"error: {calls[1]}: No space left on device (ENOSPC); free space")
     assert snapshot(run) == before and len(calls) == 2
     assert RunDir.open(run).ledger.trials == []
 
