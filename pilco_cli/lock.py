@@ -110,13 +110,13 @@ def _flock_holders(path: Path) -> list[int] | None:
 def lock_holder(run_path: str | Path) -> int | None:
     """The pid of the live process holding the lock of ``run_path``, or None if it is free.
 
-    Read-only (it takes no lock): from ``/proc/locks`` where the system has it, else the pid
-    note if it names a running process.
+    Read-only (it takes no lock): from ``/proc/locks`` where it lists the lock, else the pid
+    note if it names a running process (a file system whose locks the table does not show).
     """
     lock = RunLock(run_path)
-    pids = _flock_holders(lock.run_path)
-    if pids is not None:
-        return next((p for p in pids if p > 0), None) if pids else None
+    pid = next((p for p in _flock_holders(lock.run_path) or () if p > 0), None)
+    if pid is not None:
+        return pid
     note = lock.holder()
     return note if note is not None and pid_alive(note) else None
 
@@ -270,7 +270,7 @@ def run_lock(run_path: str | Path, *, quiet: bool = False) -> Iterator[RunLock]:
 
     A taken-over stale lock and removed partial files are reported on stderr unless
     ``quiet``. A path that is not a run directory (no ``run.json``) is not locked and gets no
-    lock file: no other command can work on it, and the command's own check then reports
+    pid note: no other command can work on it, and the command's own check then reports
     that it is not a run directory.
 
     Raises

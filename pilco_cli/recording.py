@@ -942,12 +942,14 @@ def build_recording(
     Steps
     -----
     1. Read the run's content and the 3D scene.
-    2. Open a recording stream saving to a temporary file beside the target, with the
-       default blueprint.
+    2. Create a temporary file beside the target (an unwritable directory raises its
+       OSError here) and open a recording stream saving to it; send the default blueprint.
     3. Log the properties, every trial (states, controls, replay), every iteration
        (prediction, cost), the learning curve and the latest model, in bulk
        (``send_columns``).
-    4. Close the stream (the file gets its footer), fsync it and rename it into place.
+    4. Close the stream (the file gets its footer), fsync it and rename it into place. When
+       rerun's file writer fails (a full disk, a file-size limit) the OSError a write gets
+       is raised, naming the target (:func:`_raise_write_error`).
     """
     # 1) content and scene
     content = content if content is not None else load_run_content(run_path)
