@@ -83,7 +83,7 @@ import rerun.blueprint as rrb
 
 from pilco_cli.artifacts import load_prediction, load_rollout, read_model
 from pilco_cli.config import Config, config_hash, load_config
-from pilco_cli.errors import UserError
+from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
 from pilco_cli.rundir import Ledger, RunDir, StageRecord, TrialRecord, predicted_J
 from pilco_cli.trials import Trial, read_trial
@@ -878,6 +878,41 @@ def blueprint(
 # ----------------------------------------------------------------------------- building
 
 
+#: Seconds to wait for rerun's file writer to finish the recording.
+_FLUSH_TIMEOUT_S = 3600.0
+
+
+def _create(tmp: Path, target: Path) -> None:
+    """Create the empty temporary file, so that a directory not writable raises an OSError.
+
+    rerun's own error (a RuntimeError) names no errno; the OSError names ``target``
+    (:func:`pilco_cli.errors.os_error_message`).
+    """
+    try:
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    except OSError as e:
+        if e.filename == str(tmp):
+            e.filename = str(target)
+        raise
+
+
+def _raise_write_error(tmp: Path, target: Path) -> None:
+    """After rerun's file writer failed: raise the OSError a write to ``tmp`` gets now.
+
+    rerun reports only that its writer stopped; the file system's reason (a full disk, a
+    file-size limit) is found by appending one byte to the file it wrote. Returns if that
+    succeeds (the caller re-raises rerun's error).
+    """
+    try:
+        with open(tmp, "ab") as f:
+            f.write(b"\0")
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        e.filename = str(target)
+        raise e from None
+
+
 def build_recording(
     run_path: str | Path,
     path: str | Path | None = None,
@@ -908,12 +943,14 @@ def build_recording(
     Steps
     -----
     1. Read the run's content and the 3D scene.
-    2. Open a recording stream saving to a temporary file beside the target, with the
-       default blueprint.
+    2. Create a temporary file beside the target (an unwritable directory raises its
+       OSError here) and open a recording stream saving to it; send the default blueprint.
     3. Log the properties, every trial (states, controls, replay), every iteration
        (prediction, cost), the learning curve and the latest model, in bulk
        (``send_columns``).
-    4. Close the stream (the file gets its footer), fsync it and rename it into place.
+    4. Close the stream (the file gets its footer), fsync it and rename it into place. When
+       rerun's file writer fails (a full disk, a file-size limit) the OSError a write gets
+       is raised, naming the target (:func:`_raise_write_error`).
     """
     # 1) content and scene
     content = content if content is not None else load_run_content(run_path)
@@ -921,9 +958,12 @@ def build_recording(
     scene = mujoco_scene(content.config)
     # 2) stream to a temporary file
     tmp = target.parent / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    _create(tmp, target)
     rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4(), send_properties=True)
     try:
-        rec.save(tmp, default_blueprint=blueprint(content, scene=scene))
+        # the blueprint after save(): inside save() a failed write hangs rerun for good
+        rec.save(tmp)
+        rec.send_blueprint(blueprint(content, scene=scene), make_active=False, make_default=True)
         rec.send_recording_name(content.path.resolve().name)
         # 3) properties and data
         rec.send_property(
@@ -946,16 +986,23 @@ def build_recording(
         _log_learning(rec, content)
         _log_model(rec, content)
         # 4) close, fsync, rename
-        rec.flush()
+        try:
+            rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)  # (without a timeout, a failed write hangs)
+        except RuntimeError:
+            _raise_write_error(tmp, target)
+            raise
         rec.disconnect()
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as e:
         with suppress(Exception):
             rec.disconnect()
         with suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename == str(tmp):
+            e.filename = None
+        name_path(e, target)  # a full disk at the fsync: name the recording
         raise
     return target
 
