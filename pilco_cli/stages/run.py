@@ -43,7 +43,7 @@ import io
 import sys
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, nullcontext, redirect_stdout
+from contextlib import contextmanager, nullcontext, redirect_stdout, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -317,6 +317,25 @@ def _record_call(path: Path, N: int, continue_to: int, state: str) -> None:
     rd.save_ledger()
 
 
+@contextmanager
+def _call(path: Path, N: int, continue_to: int) -> Iterator[None]:
+    """Record the call as ``running`` for the ``with`` body, then ``done``.
+
+    A call that stops on an error (a :class:`UserError`, a full disk, Ctrl-C) is recorded
+    ``pending`` with the same figures, as far as run.json can still be saved, so no stage is
+    left ``running`` by an error; a killed call stays ``running``. Either way the next call
+    with the same ``--iterations`` resumes its decision (step 3 of :func:`run`).
+    """
+    _record_call(path, N, continue_to, "running")
+    try:
+        yield
+    except BaseException:
+        with suppress(Exception):  # the disk may still be full: the original error matters
+            _record_call(path, N, continue_to, "pending")
+        raise
+    _record_call(path, N, continue_to, "done")
+
+
 def run(
     target: Path,
     *,
@@ -337,12 +356,13 @@ def run(
     1. Resolve the run: an existing run directory, or ``init`` from a config file.
     2. Take the run's lock for the rest; refuse a run with damaged artifacts, naming them
        (:func:`pilco_cli.health.refuse_damage`; ``pilco repair`` re-creates them).
-    3. Decide what this call does: resume the decision of a killed call with the same N
-       (run.json's ``run`` stage left ``running``), or continue a solved run past its solve
-       when ``--iterations`` asks for more iterations than it has.
+    3. Decide what this call does: resume the decision of a killed or failed call with the
+       same N (run.json's ``run`` stage left ``running`` or ``pending``, :func:`_call`), or
+       continue a solved run past its solve when ``--iterations`` asks for more iterations
+       than it has.
     4. If the run has already stopped (solved, or N iterations done): show its table, say so
        (for a solved run: how to continue).
-    5. Record the call as running; record the missing random trials.
+    5. Record the call as running (:func:`_call`); record the missing random trials.
     6. For III = 1..N until the last K trials succeeded (no success stop inside a
        continuation): fit, optimize, rollout; print the iteration's line. Record the call done.
 
@@ -379,7 +399,9 @@ def run(
         last = last_iteration(ledger)
         prev = ledger.stages.get(RUN_STAGE)
         resuming = (
-            prev is not None and prev.state == "running" and prev.figures.get("iterations") == N
+            prev is not None
+            and prev.state in ("running", "pending")
+            and prev.figures.get("iterations") == N
         )
         continue_to = int(prev.figures.get("continue_to", 0)) if resuming else 0
         solved = solved_at(ledger, K)
@@ -408,7 +430,7 @@ def run(
                     f"do; `pilco run {arg(path)} --iterations {last + 1}` (or more) continues "
                     "learning"
                 )
-                if prev is not None and prev.state == "running" and not resuming:
+                if prev is not None and prev.state in ("running", "pending") and not resuming:
                     n_prev = prev.figures.get("iterations")
                     why += (
                         f"; the interrupted call that was continuing it goes on with "
@@ -429,40 +451,39 @@ def run(
                 return fn(*args, **kwargs)
 
         # 5) the call, the random trials
-        _record_call(path, N, continue_to, "running")
-        if continued:
-            out(
-                f"{path}: the run was solved {solved_text}; continuing to iteration {N} as "
-                f"asked (--iterations {N}), without the success stop"
+        with _call(path, N, continue_to):
+            if continued:
+                out(
+                    f"{path}: the run was solved {solved_text}; continuing to iteration {N} as "
+                    f"asked (--iterations {N}), without the success stop"
+                )
+            stage("collecting the random trials ...", collect, path, random=True, progress=console)
+            goal = (
+                f"learning to iteration {N}"
+                if continued
+                else f"learning for at most {N} iteration(s), until {K} trial(s) in a row succeed"
             )
-        stage("collecting the random trials ...", collect, path, random=True, progress=console)
-        goal = (
-            f"learning to iteration {N}"
-            if continued
-            else f"learning for at most {N} iteration(s), until {K} trial(s) in a row succeed"
-        )
-        out(_start_line(path, RunDir.open(path).ledger, dt, goal))
-        # 6) iterations
-        out(header())
-        rows: list[IterationRow] = []
-        reason = "iterations"
-        for it in range(1, N + 1):
-            if _stops_solved(RunDir.open(path).ledger, K, continue_to):
-                reason = "solved"
-                break
-            for label, fn in (
-                ("fitting the model", fit),
-                ("optimising the policy", optimize),
-                ("running the policy", rollout),
-            ):
-                stage(f"iteration {it}: {label} ...", fn, path, iteration=it, progress=console)
-            row = iteration_row(RunDir.open(path).ledger, it, dt)
-            rows.append(row)
-            out(row.line())
-        else:
-            if not continued and _stops_solved(RunDir.open(path).ledger, K, continue_to):
-                reason = "solved"
-        _record_call(path, N, continue_to, "done")
+            out(_start_line(path, RunDir.open(path).ledger, dt, goal))
+            # 6) iterations
+            out(header())
+            rows: list[IterationRow] = []
+            reason = "iterations"
+            for it in range(1, N + 1):
+                if _stops_solved(RunDir.open(path).ledger, K, continue_to):
+                    reason = "solved"
+                    break
+                for label, fn in (
+                    ("fitting the model", fit),
+                    ("optimising the policy", optimize),
+                    ("running the policy", rollout),
+                ):
+                    stage(f"iteration {it}: {label} ...", fn, path, iteration=it, progress=console)
+                row = iteration_row(RunDir.open(path).ledger, it, dt)
+                rows.append(row)
+                out(row.line())
+            else:
+                if not continued and _stops_solved(RunDir.open(path).ledger, K, continue_to):
+                    reason = "solved"
         ledger = RunDir.open(path).ledger
         total = interaction_seconds(ledger, dt)
         streak = success_streak(ledger)

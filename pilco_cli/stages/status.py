@@ -53,12 +53,17 @@ def _figure(value: object) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
+#: What a stage recorded as running is, by whether a process holds the run's lock.
+_MARKS = ("at work now", "interrupted")
+
+
 def progress(rd: RunDir, config: Config) -> str:
     """Where the run stands and the next command: solved, finished or in progress.
 
     * solved: the last ``loop.success.consecutive`` trials succeeded (as ``pilco run`` stops);
     * finished: the rollouts of iterations 1..``loop.iterations`` are done, not solved;
-    * in progress: otherwise, naming the next stage to run (or the interrupted one).
+    * in progress: otherwise, naming the next stage to run (``interrupted`` when run.json
+      marks it running and no process holds the run's lock, ``at work now`` when one does).
     """
     ledger, path = rd.ledger, arg(rd.path)
     K, N = config.loop.success.consecutive, config.loop.iterations
@@ -84,9 +89,9 @@ def progress(rd: RunDir, config: Config) -> str:
         stage = next(s for s in ("fit", "optimize", "rollout") if not done(ledger, s, it))
         rec = ledger.iterations.get(it)
         state = rec.stages[stage].state if rec is not None and stage in rec.stages else ""
-        nxt = f"the {stage} of iteration {it}" + (
-            " (marked running: at work now, or interrupted)" if state == "running" else ""
-        )
+        if state == "running":
+            state = "at work now" if lock_holder(rd.path) is not None else "interrupted"
+        nxt = f"the {stage} of iteration {it}" + (f" ({state})" if state in _MARKS else "")
     return f"in progress: next {nxt}; `pilco run {path}` continues"
 
 

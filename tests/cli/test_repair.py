@@ -150,7 +150,7 @@ def test_status_says_where_the_run_stands(cli, finished, tmp_path):
     rd = RunDir.open(run)
     rd.stage_record("fit", 1).state = "running"
     rd.save_ledger()
-    assert "next the fit of iteration 1 (marked running: at work now, or interrupted)" in ok(
+    assert "next the fit of iteration 1 (interrupted)" in ok(
         cli("status", run)
     )
     # finished: loop.iterations done, not solved

@@ -31,6 +31,7 @@ from typer.testing import CliRunner
 
 from pilco_cli.app import app
 from pilco_cli.lock import RunLock
+from pilco_cli.progress import LINE
 from pilco_cli.rundir import RunDir
 from tests.cli.conftest import PENDULUM
 from tests.cli.test_run import npz, tiny
@@ -180,7 +181,8 @@ def _prep_iteration(run):
 EFBIG_CASES = {
     "init: config.toml": (_prep_none, 1000, "config.toml", False),
     "collect: the trial file (MCAP writer)": (_prep_init, 3000, "trials/trial-000.mcap", True),
-    "optimize: the streaming trace": (_prep_fitted, 2000, "iter-001/optimize.jsonl", False),
+    # (the streaming trace of this tiny run is smaller than run.json, so a file-size limit
+    # always stops run.json first: test_a_full_disk_while_streaming_the_trace covers it)
     "run.json grows past the limit": (
         _prep_iteration,
         lambda run: (run / RunDir.LEDGER).stat().st_size + 150,
@@ -353,6 +355,42 @@ def test_every_command_on_a_full_disk(command, tmp_path, reference, monkeypatch)
         assert CliRunner().invoke(app, argv).exit_code == 0
 
 
+class _FullAfter:
+    """A text file whose writes fail as on a full disk once ``room`` characters are written."""
+
+    def __init__(self, f, room: int) -> None:
+        self._f, self.room = f, room
+
+    def write(self, text: str) -> int:
+        self.room -= len(text)
+        if self.room < 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._f.write(text)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def test_a_full_disk_while_streaming_the_trace(tmp_path, reference, monkeypatch):
+    """ENOSPC in the middle of the optimiser's trace: the error names optimize.jsonl."""
+    import pilco_cli.stages.optimize as optimize_stage
+
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+    argv = ["optimize", str(run), "--iteration", "2", "--force"]
+    with monkeypatch.context() as m:
+        full = lambda *a, **k: _FullAfter(open(*a, **k), 300)  # noqa: E731
+        m.setattr(optimize_stage, "open", full, raising=False)
+        r = CliRunner().invoke(app, argv)
+    assert r.exit_code == 2 and "Traceback" not in r.output, (r.output, r.exception)
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    trace = run / "iter-002" / "optimize.jsonl"
+    assert len(errors) == 1 and errors[0].startswith(f"error: {trace}: No space left"), r.stderr
+    assert running_stages(run) == [] and partial_files(run) == []
+    assert CliRunner().invoke(app, argv).exit_code == 0  # the fault gone, it succeeds
+    assert_same_as(run, reference)
+
+
 def test_internal_os_errors_keep_their_traceback(tmp_path, reference, monkeypatch):
     """An OSError that is no fault of the machine (here EBADF) is a bug: not a user error."""
     run = tmp_path / "R"
@@ -412,8 +450,9 @@ def test_an_immutable_ledger(tmp_path, reference):
     try:
         r = CliRunner().invoke(app, ["collect", str(run), "--random", "--trials", "1"])
         assert r.exit_code == 2 and "Traceback" not in r.output, (r.output, r.exception)
-        line = r.stderr.strip()
-        assert line.count("error:") == 1 and line.startswith(f"error: {ledger}: "), line
+        # progress lines (timestamped, one per stage start) may come before the error
+        line = next(x for x in r.stderr.splitlines() if not LINE.match(x))
+        assert r.stderr.count("error:") == 1 and line.startswith(f"error: {ledger}: "), line
         assert "(EPERM)" in line and f"make {ledger} and {run} writable" in line, line
         assert "chattr -i" in line, line
     finally:
