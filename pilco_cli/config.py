@@ -32,6 +32,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -63,6 +64,31 @@ NonNegFloat = Annotated[float, Field(ge=0)]
 
 # Relative tolerance for horizon / dt being a whole number of steps.
 _STEPS_RTOL = 1e-9
+
+# Upper bounds of the size-like keys. Each bounds a cost that grows with the key: memory
+# (checked against the machine before each stage by pilco_cli.resources) or run time. They are
+# far above the published settings (configs/*.toml) and catch a typo (n_basis = 15000,
+# horizon = 1e9) at `init`, with the key and the limit named, instead of a MemoryError later.
+
+#: system.horizon / system.dt at most: every step is a propagation step of each J evaluation
+#: and a training point of the GP (whose matrices grow as n², n = all steps of all trials);
+#: the published trials have 40 steps, one trial of 5000 steps alone gives 200 MB per GP output
+#: matrix and minutes per J evaluation.
+MAX_STEPS = 5000
+#: policy.n_basis at most: the RBF policy keeps two n_basis x n_basis matrices and its
+#: gradient forms (F + F² + D F) of them per evaluation (32 MB each at 2000); PILCO uses 10-200.
+MAX_BASIS = 2000
+#: model.restarts and optimizer.restarts at most: each is one more full training / optimisation.
+MAX_RESTARTS = 50
+#: model.max_iter and optimizer.max_iter at most (line searches of one training / optimisation;
+#: the published settings are 300 and 150).
+MAX_LINE_SEARCHES = 10_000
+#: optimizer.max_evals at most: 30 per line search of the largest max_iter.
+MAX_EVALS = 30 * MAX_LINE_SEARCHES
+#: loop.initial_random_trials at most (each one trial on the system; PILCO uses 1).
+MAX_RANDOM_TRIALS = 100
+#: loop.iterations at most (each adds a trial to the GP's training set).
+MAX_ITERATIONS = 500
 _ENTRY_RE = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
 
 
@@ -196,6 +222,19 @@ class SystemConfig(_Section):
     def _noise_form(cls, v: Any) -> float | list[float]:
         return _nonneg_number_or_list(v)
 
+    @field_validator("horizon")
+    @classmethod
+    def _at_most_max_steps(cls, v: float, info: ValidationInfo) -> float:
+        dt = info.data.get("dt")
+        if dt is not None and v / dt > MAX_STEPS + 0.5:
+            raise ValueError(
+                f"{v / dt:.6g} steps of system.dt = {dt:g} s, more than the limit of "
+                f"{MAX_STEPS} steps per trial (every step is a GP training point and a "
+                f"prediction step); at most {MAX_STEPS * dt:g} s, or record a long run as "
+                "several trials"
+            )
+        return v
+
     @field_validator("entry")
     @classmethod
     def _entry_form(cls, v: str | None) -> str | None:
@@ -262,10 +301,16 @@ class ModelConfig(_Section):
         "'linearization' of the GP mean, or 'mean' (deterministic model, no model uncertainty)",
     )
     restarts: int = Field(
-        2, ge=0, description="extra GP trainings from perturbed starts; the best is kept"
+        2,
+        ge=0,
+        le=MAX_RESTARTS,
+        description="extra GP trainings from perturbed starts; the best is kept",
     )
     max_iter: int = Field(
-        300, ge=1, description="line searches of one GP training (L-BFGS-B iterations)"
+        300,
+        ge=1,
+        le=MAX_LINE_SEARCHES,
+        description="line searches of one GP training (L-BFGS-B iterations)",
     )
     snr_max: PosFloat = Field(
         500.0,
@@ -297,7 +342,9 @@ class PolicyConfig(_Section):
     kind: Literal["rbf", "linear"] = Field(
         "rbf", description="'rbf' (radial-basis-function network) or 'linear' (u = A x + b)"
     )
-    n_basis: int = Field(50, ge=1, description="number of basis functions of the RBF policy")
+    n_basis: int = Field(
+        50, ge=1, le=MAX_BASIS, description="number of basis functions of the RBF policy"
+    )
     init_log_lengthscales: list[float] | None = Field(
         None,
         description="initial log length scales of the RBF policy, one per policy input "
@@ -381,11 +428,15 @@ class OptimizerConfig(_Section):
         "L-BFGS-B", description="scipy.optimize.minimize method"
     )
     max_iter: int = Field(
-        150, ge=1, description="line searches (optimizer iterations) per policy optimisation"
+        150,
+        ge=1,
+        le=MAX_LINE_SEARCHES,
+        description="line searches (optimizer iterations) per policy optimisation",
     )
     max_evals: int | None = Field(
         None,
         ge=1,
+        le=MAX_EVALS,
         description="evaluations of J and dJ/dtheta per policy optimisation "
         "(not set: 30 per line search, as the MATLAB reference)",
     )
@@ -395,6 +446,7 @@ class OptimizerConfig(_Section):
     restarts: int = Field(
         0,
         ge=0,
+        le=MAX_RESTARTS,
         description="extra policy optimisations per iteration, each from a fresh initial policy "
         "(generator 'policy-init' of the iteration and restart); the policy with the lowest "
         "predicted J is kept, so a warm start stuck in a local minimum can be left (count); "
@@ -435,10 +487,16 @@ class LoopConfig(_Section):
     """[loop]: the learning loop."""
 
     initial_random_trials: int = Field(
-        1, ge=1, description="trials with uniformly random controls before learning starts"
+        1,
+        ge=1,
+        le=MAX_RANDOM_TRIALS,
+        description="trials with uniformly random controls before learning starts",
     )
     iterations: int = Field(
-        15, ge=0, description="learning iterations (fit, optimize, rollout) at most"
+        15,
+        ge=0,
+        le=MAX_ITERATIONS,
+        description="learning iterations (fit, optimize, rollout) at most",
     )
     success: SuccessConfig = SuccessConfig()
 

@@ -228,3 +228,52 @@ def test_config_is_frozen_and_strict():
     c = Config.model_validate(tomllib.loads(CARTPOLE.read_text()))
     with pytest.raises(Exception):  # noqa: B017 - pydantic's frozen-instance error
         c.model.restarts = 5
+
+
+# ----------------------------------------------------------------------------- size bounds
+
+
+@pytest.mark.parametrize(
+    "item, needles",
+    [
+        # the examples: accepted before, then 5 GB or a MemoryError traceback
+        ("policy.n_basis=15000", ["policy.n_basis = 15000", "less than or equal to 2000"]),
+        ("policy.n_basis=100000", ["policy.n_basis = 100000", "less than or equal to 2000"]),
+        ("system.horizon=1e9", ["system.horizon = 1000000000.0", "limit of 5000 steps", "500 s"]),
+        ("system.horizon=500.1", ["system.horizon = 500.1", "5001 steps", "limit of 5000"]),
+        ("model.restarts=51", ["model.restarts = 51", "less than or equal to 50"]),
+        ("model.max_iter=10001", ["model.max_iter = 10001", "less than or equal to 10000"]),
+        ("optimizer.max_iter=10001", ["optimizer.max_iter", "less than or equal to 10000"]),
+        ("optimizer.max_evals=300001", ["optimizer.max_evals", "less than or equal to 300000"]),
+        ("optimizer.restarts=1000", ["optimizer.restarts = 1000", "less than or equal to 50"]),
+        ("loop.initial_random_trials=101", ["loop.initial_random_trials", "or equal to 100"]),
+        ("loop.iterations=501", ["loop.iterations = 501", "less than or equal to 500"]),
+    ],
+)
+def test_size_like_keys_are_bounded_naming_key_and_limit(write, item, needles):
+    msg = error_of(write, SYSTEM, [item])
+    assert msg.startswith(f"--set {item}: ")
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+
+
+def test_the_bounds_themselves_are_allowed(write):
+    items = [
+        "policy.n_basis=2000",
+        "system.horizon=500.0",
+        "model.restarts=50",
+        "optimizer.max_evals=300000",
+        "loop.iterations=500",
+    ]
+    config = load_config(write("ok.toml", SYSTEM), items)
+    assert config.policy.n_basis == 2000 and config.system.steps == 5000
+
+
+def test_cli_refuses_a_bound_with_exit_2_and_no_run(cli, tmp_path):
+    from tests.cli.conftest import user_error
+
+    for item in ("policy.n_basis=100000", "system.horizon=1e9"):
+        run = tmp_path / "R"
+        err = user_error(cli("run", CARTPOLE, "--run", run, "--set", item), f"--set {item}")
+        assert len(err.strip().splitlines()) == 1
+        assert not run.exists()
