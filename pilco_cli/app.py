@@ -59,6 +59,17 @@ app = typer.Typer(
 )
 
 RunArg = Annotated[Path, typer.Argument(help="The run directory (made by `pilco init`).")]
+MaxMemoryOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--max-memory",
+        metavar="SIZE",
+        envvar="PILCO_MAX_MEMORY",
+        help="Memory the stage may use, e.g. 8G or 512M (default: what is available, from "
+        "/proc/meminfo and a cgroup limit); a stage whose estimated peak is larger is refused. "
+        "none skips the check.",
+    ),
+]
 
 
 def _version(value: bool) -> None:
@@ -132,13 +143,14 @@ def collect(
             "loop.initial_random_trials; with --policy: 1).",
         ),
     ] = None,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Run trials on the system and record them as RUN/trials/trial-KKK.mcap."""
     from pilco_cli.lock import run_lock
     from pilco_cli.stages.collect import collect as collect_trials
 
     with run_lock(run):
-        collect_trials(run, random=random, policy=policy, trials=trials)
+        collect_trials(run, random=random, policy=policy, trials=trials, max_memory=max_memory)
 
 
 @app.command("import")
@@ -200,6 +212,7 @@ def fit(
     force: Annotated[
         bool, typer.Option("--force", help="Refit even if the model is up to date.")
     ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Train the GP dynamics model on the run's trials: RUN/iter-III/model.npz (+ model.json).
 
@@ -209,7 +222,7 @@ def fit(
     from pilco_cli.stages.fit import fit as fit_model
 
     with run_lock(run):
-        fit_model(run, iteration=iteration, force=force)
+        fit_model(run, iteration=iteration, force=force, max_memory=max_memory)
 
 
 @app.command()
@@ -228,6 +241,7 @@ def optimize(
     force: Annotated[
         bool, typer.Option("--force", help="Optimise again even if the policy is up to date.")
     ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Optimise the policy under the model: RUN/iter-III/policy.npz, prediction.npz, optimize.jsonl.
 
@@ -239,7 +253,7 @@ def optimize(
     from pilco_cli.stages.optimize import optimize as optimize_policy
 
     with run_lock(run):
-        optimize_policy(run, iteration=iteration, force=force)
+        optimize_policy(run, iteration=iteration, force=force, max_memory=max_memory)
 
 
 @app.command()
@@ -356,6 +370,7 @@ def run_(
     verbose: Annotated[
         bool, typer.Option("--verbose", "-v", help="Show every stage's own output.")
     ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """The learning loop: init if needed, random trials, then fit → optimize → rollout.
 
@@ -372,6 +387,7 @@ def run_(
         seed=seed,
         overrides=set_ or [],
         verbose=verbose,
+        max_memory=max_memory,
     )
 
 

@@ -9,6 +9,7 @@ import typer
 
 from core.rollout import random_controller, run_trial
 from pilco_cli.errors import UserError
+from pilco_cli.resources import check_memory, collect_estimate
 from pilco_cli.rundir import RunDir, TrialRecord, now
 from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
@@ -26,6 +27,7 @@ def collect(
     random: bool = False,
     policy: int | None = None,
     trials: int | None = None,
+    max_memory: str | None = None,
 ) -> list[TrialRecord]:
     """Record trials with random controls (``random``) or a learned policy (``policy``).
 
@@ -37,6 +39,10 @@ def collect(
     3. Per trial k: controls uniform in [-u_max, u_max], drawn once per step and held for dt,
        from ``rng("collect-random", k, 1)``; the system's reset from
        ``rng("collect-random", k, 0)``; write trials/trial-KKK.mcap, then record it.
+
+    Before the first trial (either kind) it refuses if the estimated peak memory
+    (:func:`pilco_cli.resources.collect_estimate`) exceeds ``max_memory`` (a ``--max-memory``
+    value; None: the memory available).
 
     With ``policy`` (III): ``trials`` (default 1) trials of the policy of iteration III, by
     :func:`pilco_cli.stages.rollout.collect_with_policy` (generator
@@ -58,7 +64,10 @@ def collect(
                 f"{rd.path} has no policy of iteration {policy}: collecting with a policy is "
                 "not available until a policy exists (learn one with `pilco optimize`)"
             )
-        return collect_with_policy(rd, config, policy, trials if trials is not None else 1)
+        K = trials if trials is not None else 1
+        system = build_system(config, source=str(rd.config_path))
+        _check_memory(system, config, K, config.policy.kind, max_memory)
+        return collect_with_policy(rd, config, policy, K)
     system = build_system(config, source=str(rd.config_path))
     # 2) how many
     have = sum(t.source == "random" for t in rd.ledger.trials)
@@ -69,6 +78,7 @@ def collect(
             f"{config.loop.initial_random_trials}): nothing to do; --trials K records K more"
         )
         return []
+    _check_memory(system, config, K, None, max_memory)
     # 3) trials
     T, u_max = config.system.steps, np.asarray(system.u_max, dtype=np.float64)
     info = TrialInfo(
@@ -95,3 +105,19 @@ def collect(
             done.append(record)
             typer.echo(f"trial {k}: {record.file} ({T} steps of {system.dt:g} s, random controls)")
     return done
+
+
+def _check_memory(
+    system, config, trials: int, policy_kind: str | None, max_memory: str | None
+) -> None:
+    """:func:`pilco_cli.resources.check_memory` of ``trials`` trials (with a policy's kind)."""
+    estimate = collect_estimate(
+        T=config.system.steps,
+        D=len(system.state_names),
+        F=len(system.control_names),
+        A=len(system.angle_indices),
+        trials=trials,
+        policy_kind=policy_kind,
+        n_basis=config.policy.n_basis,
+    )
+    check_memory(estimate, max_memory)

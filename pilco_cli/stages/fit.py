@@ -45,6 +45,7 @@ from core.gp import fit as gp_fit
 from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
 from pilco_cli.config import ModelConfig
 from pilco_cli.errors import UserError
+from pilco_cli.resources import check_memory, fit_estimate
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
@@ -142,7 +143,13 @@ def _summary_table(gp: GP, inputs: list[str], outputs: list[str], nll: np.ndarra
     return table
 
 
-def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) -> FitResult:
+def fit(
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    force: bool = False,
+    max_memory: str | None = None,
+) -> FitResult:
     """Train the GP dynamics model of one iteration and write ``iter-III/model.npz`` + ``.json``.
 
     Steps
@@ -153,7 +160,9 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
        (:func:`core.dataset.training_data`) and their hash.
     4. Skip if the fit is done, its model is intact and the hash is unchanged (unless
        ``force``); otherwise say why it refits.
-    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled.
+    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled;
+       refuse if the estimated peak memory (:func:`pilco_cli.resources.fit_estimate`) exceeds
+       ``max_memory`` (a ``--max-memory`` value; None: the memory available).
     6. Inside the ``fit`` stage of run.json: train each output with ``rng("fit", III)``, build
        the GP, write model.npz then model.json, record the figures.
     7. Print the summary table.
@@ -166,7 +175,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
     ------
     UserError
         No trials, an iteration whose previous rollout is missing, unreadable or foreign
-        trials, an unusable previous model, or a training failure.
+        trials, an unusable previous model, too little memory, or a training failure.
     """
     console = _console()
     # 1) run, config, system
@@ -277,6 +286,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         start = f"warm start from {rd.relative(prev_path)}"
     else:
         H0, init, start = None, {"kind": "data_scaled"}, "data-scaled start"
+    check_memory(fit_estimate(n, D, E, stage=f"fit of iteration {it}"), max_memory)
     typer.echo(
         f"iteration {it}: fitting {E} GP output(s) on n = {n} transitions from "
         f"{len(records)} trial(s), D = {D} inputs; {start}, {mc.restarts} restart(s), "

@@ -68,6 +68,7 @@ from pilco_cli.artifacts import (
 from pilco_cli.build import POLICY_INIT_STAGE, initial_policy, input_map, policy_problem
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
+from pilco_cli.resources import check_memory, optimize_estimate
 from pilco_cli.rundir import Ledger, RunDir
 from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
@@ -273,7 +274,11 @@ class _Trace:
 
 
 def optimize(
-    run_path: Path, *, iteration: int | None = None, force: bool = False
+    run_path: Path,
+    *,
+    iteration: int | None = None,
+    force: bool = False,
+    max_memory: str | None = None,
 ) -> OptimizeOutcome:
     """Optimise the policy of one iteration and write its policy, prediction and trace.
 
@@ -281,9 +286,12 @@ def optimize(
     -----
     1. Open the run, its config and its system.
     2. Choose the iteration (default :func:`default_iteration`); its fit must be done.
-    3. Load the model; choose the start policy (warm or initial); the ``inputs`` record.
+    3. Read the model's file; choose the start policy (warm or initial); the ``inputs``
+       record.
     4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
-    5. Build the problem (:func:`pilco_cli.build.policy_problem`).
+    5. Refuse if the estimated peak memory (:func:`pilco_cli.resources.optimize_estimate`)
+       exceeds ``max_memory`` (a ``--max-memory`` value; None: the memory available); build
+       the model and the problem (:func:`pilco_cli.build.policy_problem`).
     6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with a
        progress bar and the streamed trace (Ctrl-C: discard the trace, exit 130); predict
        under the optimised policy; write policy, prediction, then the trace; record figures.
@@ -296,7 +304,7 @@ def optimize(
     ------
     UserError
         The fit of the iteration not done, an unusable model or start policy, settings that
-        do not fit together.
+        do not fit together, too little memory.
     typer.Exit
         With code 130 after Ctrl-C.
     """
@@ -323,7 +331,6 @@ def optimize(
     # 3) model, start policy, inputs
     model_path = rd.iter_dir(it) / MODEL_FILE
     _, model_doc = read_model(model_path)
-    gp = load_model(model_path)
     policy0, start, start_text = _start_policy(rd, config, system, it)
     inputs = {
         "model": {"file": rd.relative(model_path), "arrays_sha256": model_doc["arrays_sha256"]},
@@ -350,7 +357,20 @@ def optimize(
             )
         why = "--force" if reason is None else reason
         typer.echo(f"iteration {it}: optimising {rel} again ({why})")
-    # 5) the problems (optimised on, predicted with) and the number of restarts
+    # 5) memory; the problems (optimised on, predicted with) and the number of restarts
+    estimate = optimize_estimate(
+        n=int(model_doc["n"]),
+        D=len(system.state_names),
+        A=len(system.angle_indices),
+        F=len(system.control_names),
+        policy_kind=config.policy.kind,
+        n_basis=config.policy.n_basis,
+        H=config.system.steps,
+        propagation=config.model.propagation,
+        stage=f"optimize of iteration {it}",
+    )
+    check_memory(estimate, max_memory)
+    gp = load_model(model_path)
     oc = config.optimizer
     problem = policy_problem(config, system, gp)
     plan = problem

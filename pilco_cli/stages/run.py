@@ -230,6 +230,7 @@ def run(
     seed: int | None = None,
     overrides: list[str] | tuple[str, ...] = (),
     verbose: bool = False,
+    max_memory: str | None = None,
 ) -> RunSummary:
     """Initialise if needed, collect the random trials, then iterate fit → optimize → rollout.
 
@@ -241,6 +242,9 @@ def run(
     4. Record the missing random trials.
     5. For III = 1..N until the last K trials succeeded: fit, optimize, rollout; print the
        iteration's line.
+
+    ``max_memory`` (``--max-memory``) goes to collect, fit and optimize: each checks its own
+    estimated peak memory before it starts (:mod:`pilco_cli.resources`).
 
     Returns
     -------
@@ -294,7 +298,9 @@ def run(
                 return fn(*args, **kwargs)
 
         # 4) random trials
-        stage("collecting the random trials ...", collect, path, random=True)
+        stage(
+            "collecting the random trials ...", collect, path, random=True, max_memory=max_memory
+        )
         ledger = RunDir.open(path).ledger
         n_random = sum(t.source == "random" for t in ledger.trials)
         out(
@@ -310,8 +316,20 @@ def run(
             if success_streak(RunDir.open(path).ledger) >= K:
                 reason = "solved"
                 break
-            stage(f"iteration {it}: fitting the model ...", fit, path, iteration=it)
-            stage(f"iteration {it}: optimising the policy ...", optimize, path, iteration=it)
+            stage(
+                f"iteration {it}: fitting the model ...",
+                fit,
+                path,
+                iteration=it,
+                max_memory=max_memory,
+            )
+            stage(
+                f"iteration {it}: optimising the policy ...",
+                optimize,
+                path,
+                iteration=it,
+                max_memory=max_memory,
+            )
             stage(f"iteration {it}: running the policy ...", rollout, path, iteration=it)
             row = iteration_row(RunDir.open(path).ledger, it, dt)
             rows.append(row)
