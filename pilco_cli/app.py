@@ -59,10 +59,21 @@ app = typer.Typer(
 )
 
 RunArg = Annotated[Path, typer.Argument(help="The run directory (made by `pilco init`).")]
+
+
+def _max_memory(value: str | None) -> str | None:
+    """Check a ``--max-memory`` value when the command line is read (:func:`parse_size`)."""
+    from pilco_cli.resources import parse_size
+
+    parse_size(value)
+    return value
+
+
 MaxMemoryOpt = Annotated[
     str | None,
     typer.Option(
         "--max-memory",
+        callback=_max_memory,
         metavar="SIZE",
         envvar="PILCO_MAX_MEMORY",
         help="Memory the stage may use, e.g. 8G or 512M (default: what is available, from "

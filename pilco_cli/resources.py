@@ -322,9 +322,10 @@ def format_bytes(n: float) -> str:
 
 def _suggest(n: float) -> str:
     """A ``--max-memory`` value a little above ``n`` bytes, e.g. ``"8G"``."""
-    for unit, size in (("G", 2**30), ("M", 2**20), ("K", 2**10)):
-        if n >= size:
-            return f"{math.ceil(n * 1.1 / size)}{unit}"
+    x = 1.1 * n
+    for unit, size in (("T", 2**40), ("G", 2**30), ("M", 2**20), ("K", 2**10)):
+        if x >= size:
+            return f"{math.ceil(x / size * 10) / 10:g}{unit}"
     return "1K"
 
 
