@@ -202,7 +202,7 @@ def test_check_memory_compares_with_the_limit():
     est = fit_estimate(1000, 6, 4)
     check_memory(est, "none")
     check_memory(est, str(est.bytes))
-    with pytest.raises(UserError, match="n = 1000 training points, D = 6 GP inputs, E = 4"):
+    with pytest.raises(UserError, match=r"n = 1000 training points \(every step of the training trials\), D = 6 GP"):
         check_memory(est, str(est.bytes - 1))
 
 
