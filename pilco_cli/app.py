@@ -193,6 +193,22 @@ def import_(
             help="The files are trials of the policy of iteration III, run on the machine.",
         ),
     ] = None,
+    split: Annotated[
+        bool,
+        typer.Option(
+            "--split",
+            help="Cut a file longer than the run's trial length (system.horizon) into trials "
+            "of that length; a remainder shorter than half of it is dropped.",
+        ),
+    ] = False,
+    allow_long: Annotated[
+        bool,
+        typer.Option(
+            "--allow-long",
+            help="Import a file of more than twice the trial length whole (refused otherwise).",
+        ),
+    ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Add trials recorded elsewhere (a real machine) to the run, as source = imported.
 
@@ -204,7 +220,15 @@ def import_(
     from pilco_cli.stages.importer import import_trials
 
     with run_lock(run):
-        import_trials(run, files, dt_rtol=dt_tol, iteration=iteration)
+        import_trials(
+            run,
+            files,
+            dt_rtol=dt_tol,
+            iteration=iteration,
+            split=split,
+            allow_long=allow_long,
+            max_memory=max_memory,
+        )
 
 
 @app.command()

@@ -44,6 +44,7 @@ __all__ = [
     "BadTrialFile",
     "TrialSpec",
     "check_trial",
+    "count_lines",
     "read_csv_trial",
 ]
 
@@ -141,8 +142,25 @@ def _number(cell: str, where: str) -> float:
     return value
 
 
+def count_lines(path: str | Path) -> int:
+    """An upper bound of the number of lines (CSV rows) of a file, read in 1 MiB chunks.
+
+    Line breaks are ``\\n``, ``\\r\\n`` or ``\\r`` (as the csv module reads them); a
+    ``\\r\\n`` split between two chunks counts twice, so the bound may exceed the count.
+    """
+    n = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(2**20):
+            n += chunk.count(b"\n") + chunk.count(b"\r") - chunk.count(b"\r\n")
+    return n + 1
+
+
 def read_csv_trial(path: str | Path, spec: TrialSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read and check one CSV trial (format in the module docstring).
+    """Read and check one CSV trial (format in the module docstring), row by row.
+
+    The file is streamed: its rows are counted (:func:`count_lines`), the arrays allocated
+    once and filled as the csv module reads each row, so the memory needed is that of the
+    arrays (8 bytes a cell, against the text's usual 10-20) and never the whole text.
 
     Parameters
     ----------
@@ -166,42 +184,51 @@ def read_csv_trial(path: str | Path, spec: TrialSpec) -> tuple[np.ndarray, np.nd
 
     Steps
     -----
-    1. Decode the text and split it into rows (the csv module; row numbers as a spreadsheet
-       shows them).
+    1. Count the rows, allocate the arrays, open the text (UTF-8, a BOM allowed) for the csv
+       module (row numbers as a spreadsheet shows them).
     2. Check the header's column names.
-    3. Parse every row's cells: numbers, empty control cells in the last row only.
+    3. Parse every row's cells, one row behind the reader (a row's control cells must be
+       empty if and only if it is the last row): numbers, empty control cells in the last row
+       only; blank lines at the end are ignored.
     4. The shared checks (:func:`check_trial`): time step, control bounds.
     """
-    # 1) rows, with their spreadsheet row numbers
+    # 1) arrays for at most every line, then the rows one by one
+    R = count_lines(path)
     try:
-        text = Path(path).read_bytes().decode("utf-8-sig")
+        with open(path, encoding="utf-8-sig", newline="") as f:
+            reader = csv.reader(f)
+            t, states, controls, line = _parse_rows(reader, spec, R)
     except UnicodeDecodeError as e:
-        raise BadTrialFile("file", f"not UTF-8 text ({e})") from None
-    reader = csv.reader(text.splitlines())
-    rows: list[tuple[int, list[str]]] = [(reader.line_num, cells) for cells in reader]
-    while rows and not any(c.strip() for c in rows[-1][1]):  # blank lines at the end
-        rows.pop()
-    if not rows:
-        raise BadTrialFile("file", f"empty; expected a header {spec.columns()} and rows")
-    # 2) header
-    (_, header), body = rows[0], rows[1:]
-    names = _header(header, spec)
-    if len(body) < 2:
         raise BadTrialFile(
-            "file",
-            f"{len(body)} row(s) after the header; a trial needs at least 2 (one transition)",
-        )
+            "file", f"not UTF-8 text (byte 0x{e.object[e.start]:02x}: {e.reason})"
+        ) from None
+    # 4) shared checks
+    return check_trial(states, controls, t, spec, lambda k, name: f"row {line[k]}, column {name}")
+
+
+def _blank(cells: list[str]) -> bool:
+    return not any(c.strip() for c in cells)
+
+
+def _parse_rows(reader, spec: TrialSpec, R: int):
+    """Steps 2 and 3 of :func:`read_csv_trial`: arrays of R rows at most, trimmed to T + 1."""
+    # 2) header (the first row, even if blank: then the file is empty if nothing follows)
+    header = next(reader, None)
+    if header is None or (_blank(header) and all(_blank(c) for c in reader)):
+        raise BadTrialFile("file", f"empty; expected a header {spec.columns()} and rows")
+    names = _header(header, spec)
     col = {n: i for i, n in enumerate(names)}
     state_cols = [(n, col[n]) for n in spec.state_names]
     control_cols = [(n, col[n]) for n in spec.control_names]
-    # 3) cells
-    T = len(body) - 1
-    t = np.empty(T + 1)
-    states = np.empty((T + 1, len(spec.state_names)))
-    controls = np.empty((T, len(spec.control_names)))
-    for k, (row, cells) in enumerate(body):
+    t = np.empty(R)
+    states = np.empty((R, len(spec.state_names)))
+    controls = np.empty((R, len(spec.control_names)))
+    line = np.empty(R, dtype=np.int64)  # spreadsheet row of each step
+
+    def parse(k: int, row: int, cells: list[str], last: bool) -> None:
+        line[k] = row
         if len(cells) != len(names):
-            what = "empty" if not any(c.strip() for c in cells) else f"{len(cells)} cells"
+            what = "empty" if _blank(cells) else f"{len(cells)} cells"
             raise BadTrialFile(f"row {row}", f"{what}, but the header has {len(names)} columns")
         for name, i in ((TIME_COLUMN, col[TIME_COLUMN]), *state_cols):
             if not cells[i].strip():
@@ -212,23 +239,41 @@ def read_csv_trial(path: str | Path, spec: TrialSpec) -> tuple[np.ndarray, np.nd
         states[k] = [_number(cells[i], f"row {row}, column {n}") for n, i in state_cols]
         for n, i in control_cols:
             empty = not cells[i].strip()
-            if k < T and empty:
+            if not last and empty:
                 raise BadTrialFile(
                     f"row {row}, column {n}",
                     "empty control cell: only the last row (the final state) has no control",
                 )
-            if k == T and not empty:
+            if last and not empty:
                 raise BadTrialFile(
                     f"row {row}, column {n}",
                     f"the last row (the final state) must leave its control cells empty, got "
                     f"{cells[i].strip()!r:.40}: the control of a row is applied from its t to "
                     "the next row's",
                 )
-        if k < T:
+        if not last:
             controls[k] = [_number(cells[i], f"row {row}, column {n}") for n, i in control_cols]
-    # 4) shared checks
-    line = [row for row, _ in body]
-    return check_trial(states, controls, t, spec, lambda k, name: f"row {line[k]}, column {name}")
+
+    # 3) cells, one row behind the reader; blank rows count only if a row follows them
+    k, pending, blanks = 0, None, []
+    for cells in reader:
+        row = reader.line_num
+        if _blank(cells):
+            blanks.append((row, cells))
+            continue
+        for item in ([pending] if pending is not None else []) + blanks:
+            parse(k, *item, last=False)
+            k += 1
+        pending, blanks = (row, cells), []
+    n_rows = k + (pending is not None)
+    if n_rows < 2:
+        raise BadTrialFile(
+            "file",
+            f"{n_rows} row(s) after the header; a trial needs at least 2 (one transition)",
+        )
+    parse(k, *pending, last=True)
+    T = k
+    return t[: T + 1], states[: T + 1], controls[:T], line[: T + 1]
 
 
 def check_trial(

@@ -140,8 +140,7 @@ def fit_estimate(n: int, D: int, E: int, *, stage: str = "fit") -> Estimate:
         f"inputs, E = {E} outputs",
         dominant=f"the {max(_FIT_TRAIN_NN, E + _FIT_BUILD_NN)} n x n matrices of the GP "
         f"({format_bytes(FLOAT * n * n)} each)",
-        remedy="train on fewer or shorter trials (system.horizon; each step is a training "
-        "point)",
+        remedy="train on fewer or shorter trials (system.horizon; each step is a training point)",
     )
 
 

@@ -6,6 +6,23 @@ against the run's system and config: the state and control names, a regular time
 ``system.dt``, finite values, controls within the bounds, at least one transition. A file's
 length may differ from ``system.horizon``: the GP is trained on every step of every trial.
 
+Long recordings
+---------------
+A file of more than :data:`LONG_FACTOR` times the run's trial length H = ``system.horizon /
+system.dt`` steps is rejected (one such file would outweigh all the run's trials in the GP
+and its n x n matrices), unless ``split`` (``--split``): every file longer than H steps is
+cut into trials of H steps, one after the other (trial j covers steps j H .. (j + 1) H, the
+state at a cut ending one piece and starting the next); the remainder of r < H steps is kept
+as a shorter last trial when r >= :data:`MIN_REMAINDER` · H, else dropped (the output says
+so); or ``allow_long`` (``--allow-long``): the file is imported whole.
+
+Memory
+------
+Before reading, the import's peak memory is estimated from the files' sizes and row counts
+(:func:`pilco_cli.resources.import_estimate`) and checked against the memory available
+(``--max-memory``). CSV files are parsed row by row (:func:`pilco_cli.csvtrials.read_csv_trial`),
+so the peak stays below 3 times the file's size.
+
 All or nothing
 --------------
 Every file is read and checked before anything is written. If any is rejected, the command
@@ -33,17 +50,30 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from mcap.reader import make_reader
 
-from pilco_cli.csvtrials import DT_RTOL, BadTrialFile, TrialSpec, check_trial, read_csv_trial
+from pilco_cli.csvtrials import (
+    DT_RTOL,
+    BadTrialFile,
+    TrialSpec,
+    check_trial,
+    count_lines,
+    read_csv_trial,
+)
 from pilco_cli.errors import UserError
+from pilco_cli.resources import check_memory, import_estimate
 from pilco_cli.rundir import RunDir, TrialRecord, now
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, read_trial, write_trial
 
-__all__ = ["ImportedTrial", "import_trials", "read_any"]
+__all__ = ["LONG_FACTOR", "MIN_REMAINDER", "ImportedTrial", "import_trials", "read_any"]
 
 #: Characters of the file's SHA-256 kept in the trial's ``sha256`` figure.
 _SHA_CHARS = 16
+#: A file of more than LONG_FACTOR x the run's trial length (steps) needs --split/--allow-long.
+LONG_FACTOR = 2
+#: With --split, a remainder of at least MIN_REMAINDER x the trial length is kept as a trial.
+MIN_REMAINDER = 0.5
 
 
 @dataclass(frozen=True)
@@ -61,6 +91,8 @@ class ImportedTrial:
         Time since the trial start, s.
     sha256 : str
         The first characters of the source file's SHA-256.
+    first_step : int or None
+        With ``--split``: the step of the file this piece starts at (None: the whole file).
     """
 
     path: Path
@@ -69,6 +101,48 @@ class ImportedTrial:
     controls: np.ndarray
     t: np.ndarray
     sha256: str
+    first_step: int | None = None
+
+
+def _pieces(trial: ImportedTrial, H: int) -> tuple[list[ImportedTrial], int]:
+    """``trial`` cut into pieces of H steps (module docstring), and the steps dropped."""
+    T = trial.controls.shape[0]
+    starts = list(range(0, T, H))
+    dropped, r = 0, T - starts[-1]  # r: the last piece's steps, 1..H
+    if len(starts) > 1 and r < MIN_REMAINDER * H:
+        dropped = r
+        starts.pop()
+    out = []
+    for a in starts:
+        b = min(a + H, T)
+        t = trial.t[a : b + 1]
+        out.append(
+            ImportedTrial(
+                trial.path,
+                trial.fmt,
+                trial.states[a : b + 1],
+                trial.controls[a:b],
+                t - t[0],
+                trial.sha256,
+                first_step=a,
+            )
+        )
+    return out, dropped
+
+
+def _sizes(path: Path, columns: int) -> tuple[int, int, bool] | None:
+    """(bytes, rows, is_mcap) of a file for :func:`import_estimate` (None: unreadable)."""
+    try:
+        size = path.stat().st_size
+        if path.suffix.lower() != ".mcap":
+            return size, count_lines(path), False
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        stats = summary.statistics if summary is not None else None
+        rows = stats.message_count if stats is not None else size // 16
+        return size, int(rows), True
+    except Exception:  # unreadable or not MCAP: read_any rejects it with the reason
+        return None
 
 
 def _read_mcap(path: Path, spec: TrialSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -119,7 +193,14 @@ def read_any(path: Path, spec: TrialSpec) -> ImportedTrial:
 
 
 def import_trials(
-    run_path: Path, files: list[Path], *, dt_rtol: float = DT_RTOL, iteration: int | None = None
+    run_path: Path,
+    files: list[Path],
+    *,
+    dt_rtol: float = DT_RTOL,
+    iteration: int | None = None,
+    split: bool = False,
+    allow_long: bool = False,
+    max_memory: str | None = None,
 ) -> list[TrialRecord]:
     """Check every file, then add them all to the run as imported trials (or none).
 
@@ -127,7 +208,10 @@ def import_trials(
     -----
     1. Open the run, its config and its system (names, dt, bounds); with ``iteration``,
        check that its policy exists.
-    2. Read and check every file (:func:`read_any`); skip files already imported.
+    2. Refuse if the estimated peak memory exceeds ``max_memory`` (``--max-memory``; None:
+       the memory available). Read and check every file (:func:`read_any`); skip files
+       already imported; reject one longer than :data:`LONG_FACTOR` x the trial length
+       unless ``split`` (cut it, :func:`_pieces`) or ``allow_long``.
     3. Any rejected file: one :class:`UserError` with one line per rejected file; nothing
        is written.
     4. Write each trial as ``trials/trial-KKK.mcap`` (source ``imported``); on a failure
@@ -142,6 +226,11 @@ def import_trials(
         Relative tolerance of every time step against ``system.dt``.
     iteration : int, optional
         The files are trials of the policy of this iteration (see the module docstring).
+    split, allow_long : bool
+        Cut files longer than the trial length into trials of that length / import long
+        files whole (module docstring, "Long recordings").
+    max_memory : str, optional
+        A ``--max-memory`` value (:func:`pilco_cli.resources.check_memory`).
 
     Returns
     -------
@@ -175,7 +264,14 @@ def import_trials(
         u_max=u_max,
         dt_rtol=dt_rtol,
     )
-    # 2) read and check every file
+    # 2) memory, then read and check every file
+    if split and allow_long:
+        raise UserError("give --split (cut long files into trials) or --allow-long, not both")
+    columns = 1 + len(spec.state_names) + len(spec.control_names)
+    sizes = [s for s in (_sizes(Path(p), columns) for p in files) if s is not None]
+    check_memory(import_estimate(sizes, columns), max_memory)
+    H = config.system.steps
+    notes: list[str] = []
     known = {t.figures.get("sha256"): t.file for t in rd.ledger.trials if t.source == "imported"}
     accepted: list[ImportedTrial] = []
     rejected: list[str] = []
@@ -188,8 +284,30 @@ def import_trials(
         if trial.sha256 in known:
             typer.echo(f"{path}: already imported as {known[trial.sha256]}: skipped")
             continue
+        T = trial.controls.shape[0]
+        if T > LONG_FACTOR * H and not (split or allow_long):
+            rejected.append(
+                f"{path}: {T} steps, more than {LONG_FACTOR} x the run's trial length of {H} "
+                f"steps (system.horizon = {config.system.horizon:g} s at system.dt = "
+                f"{spec.dt:g} s); --split cuts it into trials of {H} steps, --allow-long "
+                "imports it whole"
+            )
+            continue
         known[trial.sha256] = str(path)
-        accepted.append(trial)
+        if split and T > H:
+            pieces, dropped = _pieces(trial, H)
+            accepted.extend(pieces)
+            notes.append(
+                f"{path}: {T} steps cut into {len(pieces)} trial(s) of at most {H} steps"
+                + (
+                    f"; its last {dropped} step(s) are dropped (shorter than "
+                    f"{MIN_REMAINDER:g} x {H})"
+                    if dropped
+                    else ""
+                )
+            )
+        else:
+            accepted.append(trial)
     # 3) all or nothing
     if rejected:
         raise UserError(
@@ -226,7 +344,8 @@ def import_trials(
                     iteration=iteration,
                     steps=trial.controls.shape[0],
                     recorded=now(),
-                    figures={"imported_from": trial.path.name, "sha256": trial.sha256},
+                    figures={"imported_from": trial.path.name, "sha256": trial.sha256}
+                    | ({} if trial.first_step is None else {"first_step": trial.first_step}),
                 )
             )
         # 5) one ledger save
@@ -240,9 +359,12 @@ def import_trials(
             with suppress(FileNotFoundError):
                 path.unlink()
         raise
+    for note in notes:
+        typer.echo(note)
     for rec, trial in zip(records, accepted, strict=True):
+        piece = "" if trial.first_step is None else f", from its step {trial.first_step}"
         typer.echo(
             f"trial {rec.index}: {rec.file} ({rec.steps} steps of {spec.dt:g} s, imported from "
-            f"{trial.path})"
+            f"{trial.path}{piece})"
         )
     return records

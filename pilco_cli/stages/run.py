@@ -298,9 +298,7 @@ def run(
                 return fn(*args, **kwargs)
 
         # 4) random trials
-        stage(
-            "collecting the random trials ...", collect, path, random=True, max_memory=max_memory
-        )
+        stage("collecting the random trials ...", collect, path, random=True, max_memory=max_memory)
         ledger = RunDir.open(path).ledger
         n_random = sum(t.source == "random" for t in ledger.trials)
         out(

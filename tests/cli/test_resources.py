@@ -110,9 +110,10 @@ def test_estimates_grow_with_the_sizes():
     small = fit_estimate(1000, 6, 4).bytes
     assert fit_estimate(2000, 6, 4).bytes > 3.5 * (small - resources.OVERHEAD)
     kw = dict(n=500, D=4, A=1, F=1, policy_kind="rbf", H=40, propagation="moment_matching")
-    assert optimize_estimate(n_basis=2000, **kw).bytes > 10 * optimize_estimate(
-        n_basis=200, **kw
-    ).bytes
+    assert (
+        optimize_estimate(n_basis=2000, **kw).bytes
+        > 10 * optimize_estimate(n_basis=200, **kw).bytes
+    )
     # the n_basis = 15000 (now beyond the config's bound) would have needed > 40 GiB
     assert optimize_estimate(n_basis=15000, **kw).bytes > 40 * 2**30
 
@@ -159,8 +160,22 @@ def test_the_environment_sets_the_limit(cli, write, tmp_path, monkeypatch):
 def test_a_large_policy_is_refused_by_the_memory_check(cli, write, tmp_path):
     # within the config's bound (2000) but about 940 MiB for the cart-pole's policy gradient
     run = tmp_path / "C"
-    ok(cli("init", CARTPOLE, "--run", run, "--set", "system.horizon=1.0", "--set",
-           "policy.n_basis=2000", "--set", "model.restarts=0", "--set", "model.max_iter=5"))
+    ok(
+        cli(
+            "init",
+            CARTPOLE,
+            "--run",
+            run,
+            "--set",
+            "system.horizon=1.0",
+            "--set",
+            "policy.n_basis=2000",
+            "--set",
+            "model.restarts=0",
+            "--set",
+            "model.max_iter=5",
+        )
+    )
     ok(cli("collect", run, "--random"))
     ok(cli("fit", run))
     before = files(run)
@@ -202,7 +217,7 @@ def test_check_memory_compares_with_the_limit():
     est = fit_estimate(1000, 6, 4)
     check_memory(est, "none")
     check_memory(est, str(est.bytes))
-    with pytest.raises(UserError, match=r"n = 1000 training points \(every step of the training trials\), D = 6 GP"):
+    with pytest.raises(UserError, match=r"n = 1000 training points \(every step of the"):
         check_memory(est, str(est.bytes - 1))
 
 
