@@ -270,7 +270,8 @@ def import_estimate(files: list[tuple[int, int, bool]], columns: int) -> Estimat
     return Estimate(
         stage="import",
         bytes=int(total),
-        sizes=f"{len(files)} file(s) of {format_bytes(size)}, {rows} rows of {columns} columns",
+        sizes=f"{len(files)} file(s) of {format_bytes(size)}, at most {rows} rows of {columns} "
+        "columns",
         dominant="the parsed trials",
         remedy="import fewer files at a time",
     )

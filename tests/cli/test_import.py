@@ -330,3 +330,101 @@ def test_user_errors(cli, run, write, tmp_path):
     with RunLock(run):
         user_error(cli("import", run, path), "is in use by process")
     assert RunDir.open(run).ledger.trials == []
+
+
+# ----------------------------------------------------------------------------- size limits
+
+
+def big_csv(path, rows, seed=0):
+    """A valid CSV of ``rows`` rows (random states and controls within the bounds)."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(rows, 2))
+    u = rng.uniform(-2.0, 2.0, rows)
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("t,theta_dot,theta,torque\n")
+        for k in range(rows):
+            last = "" if k == rows - 1 else repr(float(u[k]))
+            f.write(f"{0.1 * k!r},{float(x[k, 0])!r},{float(x[k, 1])!r},{last}\n")
+    return path
+
+
+def test_csv_import_memory_is_bounded_by_3x_the_file(tmp_path):
+    import tracemalloc
+
+    from pilco_cli.csvtrials import TrialSpec
+
+    path = big_csv(tmp_path / "long.csv", 60_000)  # about 4 MB
+    size = path.stat().st_size
+    spec = TrialSpec(("theta_dot", "theta"), ("torque",), 0.1, (2.0,))
+    tracemalloc.start()
+    try:
+        trial = importer.read_any(path, spec)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert trial.states.shape == (60_000, 2) and trial.controls.shape == (59_999, 1)
+    assert peak <= 3 * size, (peak, size)  # reading the whole text took about 18x
+
+
+def long_csv(write, name, T, seed=3):
+    states, controls = recorded(T, seed)
+    return write(name, csv_text(states, controls, 0.1 * np.arange(T + 1))), states, controls
+
+
+def test_a_recording_far_longer_than_the_horizon_is_refused_unless_told(cli, run, write):
+    path, states, controls = long_csv(write, "long.csv", 45)  # the run's trials: 10 steps
+    before = snapshot(run)
+    err = user_error(
+        cli("import", run, path),
+        f"{path}: 45 steps, more than 2 x the run's trial length of 10 steps",
+        "system.horizon = 1 s",
+        "--split cuts it into trials of 10 steps, --allow-long imports it whole",
+    )
+    assert "nothing was imported" in err
+    assert snapshot(run) == before
+    # twice the horizon is still fine
+    ok(cli("import", run, long_csv(write, "twice.csv", 20, seed=4)[0]))
+    before = snapshot(run)
+    user_error(cli("import", run, path, "--split", "--allow-long"), "not both")
+    assert snapshot(run) == before
+    # --split: 4 trials of 10 steps and the remainder of 5 (half the horizon: kept)
+    out = ok(cli("import", run, path, "--split"))
+    assert f"{path}: 45 steps cut into 5 trial(s) of at most 10 steps" in out
+    ledger = RunDir.open(run).ledger
+    pieces = ledger.trials[1:]
+    assert [t.steps for t in pieces] == [10, 10, 10, 10, 5]
+    assert [t.figures["first_step"] for t in pieces] == [0, 10, 20, 30, 40]
+    for rec in pieces:
+        a = rec.figures["first_step"]
+        trial = read_trial(run / rec.file)
+        np.testing.assert_array_equal(trial.states, states[a : a + rec.steps + 1])
+        np.testing.assert_array_equal(trial.controls, controls[a : a + rec.steps])
+        np.testing.assert_allclose(trial.t, 0.1 * np.arange(rec.steps + 1), atol=1e-12)
+    # importing it again adds nothing (the same file)
+    assert "already imported" in ok(cli("import", run, path, "--split"))
+    assert len(RunDir.open(run).ledger.trials) == 6
+
+
+def test_split_drops_a_short_remainder_and_allow_long_imports_whole(cli, run, write):
+    path, _, _ = long_csv(write, "long43.csv", 43)
+    out = ok(cli("import", run, path, "--split"))
+    assert "cut into 4 trial(s)" in out and "its last 3 step(s) are dropped" in out
+    assert [t.steps for t in RunDir.open(run).ledger.trials] == [10, 10, 10, 10]
+    other, _, _ = long_csv(write, "long50.csv", 50, seed=6)
+    ok(cli("import", run, other, "--allow-long"))
+    assert RunDir.open(run).ledger.trials[-1].steps == 50
+
+
+def test_import_checks_its_memory(cli, run, write):
+    path, _, _ = long_csv(write, "long.csv", 45)
+    before = snapshot(run)
+    user_error(
+        cli("import", run, path, "--split", "--max-memory", "1K"),
+        "import would need about",
+        "1 file(s) of",
+        "at most 48 rows of 4 columns",
+        "(--max-memory 1K)",
+    )
+    user_error(cli("import", run, path, "--max-memory", "lots"), "--max-memory 'lots'")
+    assert snapshot(run) == before
+    ok(cli("import", run, path, "--split", "--max-memory", "1G"))
