@@ -203,7 +203,8 @@ class SystemConfig(_Section):
     )
     dt: PosFloat = Field(description="control period, s (the control is held for dt)")
     horizon: PosFloat = Field(
-        description="duration of one trial, s (a whole number of dt: T = horizon / dt steps)"
+        description="duration of one trial, s (a whole number of dt: T = horizon / dt steps, "
+        "at most 5000)"
     )
     init_mean: list[float] = Field(
         description="mean of the initial state x0, one entry per state dimension (state units)"
@@ -304,13 +305,13 @@ class ModelConfig(_Section):
         2,
         ge=0,
         le=MAX_RESTARTS,
-        description="extra GP trainings from perturbed starts; the best is kept",
+        description="extra GP trainings from perturbed starts; the best is kept (at most 50)",
     )
     max_iter: int = Field(
         300,
         ge=1,
         le=MAX_LINE_SEARCHES,
-        description="line searches of one GP training (L-BFGS-B iterations)",
+        description="line searches of one GP training (L-BFGS-B iterations, at most 10000)",
     )
     snr_max: PosFloat = Field(
         500.0,
@@ -343,7 +344,10 @@ class PolicyConfig(_Section):
         "rbf", description="'rbf' (radial-basis-function network) or 'linear' (u = A x + b)"
     )
     n_basis: int = Field(
-        50, ge=1, le=MAX_BASIS, description="number of basis functions of the RBF policy"
+        50,
+        ge=1,
+        le=MAX_BASIS,
+        description="number of basis functions of the RBF policy (at most 2000)",
     )
     init_log_lengthscales: list[float] | None = Field(
         None,
@@ -431,14 +435,14 @@ class OptimizerConfig(_Section):
         150,
         ge=1,
         le=MAX_LINE_SEARCHES,
-        description="line searches (optimizer iterations) per policy optimisation",
+        description="line searches (optimizer iterations) per policy optimisation (at most 10000)",
     )
     max_evals: int | None = Field(
         None,
         ge=1,
         le=MAX_EVALS,
         description="evaluations of J and dJ/dtheta per policy optimisation "
-        "(not set: 30 per line search, as the MATLAB reference)",
+        "(not set: 30 per line search, as the MATLAB reference; at most 300000)",
     )
     tol: PosFloat = Field(
         1e-8, description="convergence tolerance passed to scipy (relative decrease of J)"
@@ -450,7 +454,7 @@ class OptimizerConfig(_Section):
         description="extra policy optimisations per iteration, each from a fresh initial policy "
         "(generator 'policy-init' of the iteration and restart); the policy with the lowest "
         "predicted J is kept, so a warm start stuck in a local minimum can be left (count); "
-        "see restart_after_success",
+        "see restart_after_success; at most 50",
     )
     init_std_scale: PosFloat = Field(
         1.0,
@@ -490,13 +494,13 @@ class LoopConfig(_Section):
         1,
         ge=1,
         le=MAX_RANDOM_TRIALS,
-        description="trials with uniformly random controls before learning starts",
+        description="trials with uniformly random controls before learning starts (at most 100)",
     )
     iterations: int = Field(
         15,
         ge=0,
         le=MAX_ITERATIONS,
-        description="learning iterations (fit, optimize, rollout) at most",
+        description="learning iterations (fit, optimize, rollout) at most (at most 500)",
     )
     success: SuccessConfig = SuccessConfig()
 
