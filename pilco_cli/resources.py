@@ -144,18 +144,23 @@ def fit_estimate(n: int, D: int, E: int, *, stage: str = "fit") -> Estimate:
     )
 
 
-def _policy_terms(kind: str, n_basis: int, D_pol: int, F: int) -> tuple[int, int]:
+def _policy_terms(
+    kind: str, n_basis: int, D_pol: int, F: int, *, grad: bool = True
+) -> tuple[int, int]:
     """(P, bytes) of the policy: its parameter count and its arrays at one evaluation.
 
-    RBF: :data:`_POLICY_NB` n_b x n_b matrices, :data:`_CHAIN_O_NB` · O more in the chain rule
-    through the weights, and the (F, n_b, D_pol, D_pol) and (O, P) arrays of
-    :func:`core.kernels.se_moments` with parameter derivatives. Linear: P = F D_pol + F.
+    RBF: :data:`_POLICY_NB` n_b x n_b matrices and, with ``grad`` (the policy gradient),
+    :data:`_CHAIN_O_NB` · O more in the chain rule through the weights and the
+    (F, n_b, D_pol, D_pol) and (O, P) arrays of :func:`core.kernels.se_moments` with parameter
+    derivatives. Linear: P = F D_pol + F.
     """
     if kind != "rbf":
         P = F * D_pol + F
         return P, FLOAT * P * (F + F * F + D_pol * F) * 4
     nb = n_basis
     P = nb * D_pol + nb * F + D_pol
+    if not grad:
+        return P, FLOAT * (nb * nb * _POLICY_NB + nb * (D_pol + F) * 4)
     O = F + F * F + D_pol * F
     nbnb = FLOAT * nb * nb * (_POLICY_NB + _CHAIN_O_NB * O)
     per_basis = FLOAT * nb * (6 * F * D_pol * D_pol + 10 * F * D_pol + 8)
@@ -229,12 +234,12 @@ def collect_estimate(
 
     Dominant arrays: the trial's states (T + 1, D) and controls (T, F) with their copies
     (measurement, clipping, MCAP messages); with an RBF policy its n_b x n_b matrices
-    (:func:`_policy_terms`). One trial at a time is held.
+    (:func:`_policy_terms` without the gradient). One trial at a time is held.
     """
     trial = FLOAT * (T + 1) * (D + F + 1) * 8 + 400 * (T + 1)
     policy = 0
     if policy_kind is not None:
-        _, policy = _policy_terms(policy_kind, n_basis, D + A, F)
+        _, policy = _policy_terms(policy_kind, n_basis, D + A, F, grad=False)
     return Estimate(
         stage="collect",
         bytes=int(trial + policy + OVERHEAD),

@@ -147,6 +147,18 @@ def test_a_stage_over_the_limit_is_refused_and_the_run_is_unchanged(cli, write, 
     assert files(run)["iter-001/model.npz"] == files(run)["iter-001/model.npz"]
     ok(cli("optimize", run, "--max-memory", "none"))
     assert (run / "iter-001" / "policy.npz").is_file()
+    # collecting with that policy: its estimate includes the policy
+    before = files(run)
+    user_error(
+        cli("collect", run, "--policy", "1", "--max-memory", "1M"),
+        "collect would need about",
+        "1 trial(s) of T = 10 steps",
+        "rbf policy of n_basis = 50",
+    )
+    assert files(run) == before
+    # and the loop goes on under a large explicit limit
+    ok(cli("run", run, "--iterations", "1", "--max-memory", "64G"))
+    assert (run / "iter-001" / "rollout.npz").is_file()
 
 
 def test_the_environment_sets_the_limit(cli, write, tmp_path, monkeypatch):
@@ -193,7 +205,13 @@ def test_a_large_policy_is_refused_by_the_memory_check(cli, write, tmp_path):
 def test_bad_max_memory_values(cli, write, tmp_path):
     run = pendulum_run(cli, write, tmp_path, 10, 1)
     ok(cli("fit", run))
-    for args in (("fit", run), ("optimize", run), ("run", run)):
+    for args in (
+        ("fit", run),
+        ("optimize", run),
+        ("run", run),
+        ("collect", run, "--random"),
+        ("import", run, tmp_path / "x.csv"),
+    ):
         # refused as the command line is read, even when there would be nothing to do
         err = user_error(cli(*args, "--max-memory", "lots"), "--max-memory 'lots'", "such as 8G")
         assert len(err.strip().splitlines()) == 1
