@@ -162,6 +162,28 @@ app = _Typer(
 RunArg = Annotated[Path, typer.Argument(help="The run directory (made by `pilco init`).")]
 
 
+def _max_memory(value: str | None) -> str | None:
+    """Check a ``--max-memory`` value when the command line is read (:func:`parse_size`)."""
+    from pilco_cli.resources import parse_size
+
+    parse_size(value)
+    return value
+
+
+MaxMemoryOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--max-memory",
+        callback=_max_memory,
+        metavar="SIZE",
+        envvar="PILCO_MAX_MEMORY",
+        help="Memory the stage may use, e.g. 8G or 512M (default: what is available, from "
+        "/proc/meminfo and a cgroup limit); a stage whose estimated peak is larger is refused. "
+        "none skips the check.",
+    ),
+]
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"pilco {__version__}")
@@ -233,13 +255,14 @@ def collect(
             "loop.initial_random_trials; with --policy: 1).",
         ),
     ] = None,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Run trials on the system and record them as RUN/trials/trial-KKK.mcap."""
     from pilco_cli.lock import run_lock
     from pilco_cli.stages.collect import collect as collect_trials
 
     with run_lock(run):
-        collect_trials(run, random=random, policy=policy, trials=trials)
+        collect_trials(run, random=random, policy=policy, trials=trials, max_memory=max_memory)
 
 
 @app.command("import")
@@ -271,6 +294,22 @@ def import_(
             help="The files are trials of the policy of iteration III, run on the machine.",
         ),
     ] = None,
+    split: Annotated[
+        bool,
+        typer.Option(
+            "--split",
+            help="Cut a file longer than the run's trial length (system.horizon) into trials "
+            "of that length; a remainder shorter than half of it is dropped.",
+        ),
+    ] = False,
+    allow_long: Annotated[
+        bool,
+        typer.Option(
+            "--allow-long",
+            help="Import a file of more than twice the trial length whole (refused otherwise).",
+        ),
+    ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Add trials recorded elsewhere (a real machine) to the run, as source = imported.
 
@@ -282,7 +321,15 @@ def import_(
     from pilco_cli.stages.importer import import_trials
 
     with run_lock(run):
-        import_trials(run, files, dt_rtol=dt_tol, iteration=iteration)
+        import_trials(
+            run,
+            files,
+            dt_rtol=dt_tol,
+            iteration=iteration,
+            split=split,
+            allow_long=allow_long,
+            max_memory=max_memory,
+        )
 
 
 @app.command()
@@ -301,6 +348,7 @@ def fit(
     force: Annotated[
         bool, typer.Option("--force", help="Refit even if the model is up to date.")
     ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Train the GP dynamics model on the run's trials: RUN/iter-III/model.npz (+ model.json).
 
@@ -310,7 +358,7 @@ def fit(
     from pilco_cli.stages.fit import fit as fit_model
 
     with run_lock(run):
-        fit_model(run, iteration=iteration, force=force)
+        fit_model(run, iteration=iteration, force=force, max_memory=max_memory)
 
 
 @app.command()
@@ -329,6 +377,7 @@ def optimize(
     force: Annotated[
         bool, typer.Option("--force", help="Optimise again even if the policy is up to date.")
     ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Optimise the policy under the model: RUN/iter-III/policy.npz, prediction.npz, optimize.jsonl.
 
@@ -340,7 +389,7 @@ def optimize(
     from pilco_cli.stages.optimize import optimize as optimize_policy
 
     with run_lock(run):
-        optimize_policy(run, iteration=iteration, force=force)
+        optimize_policy(run, iteration=iteration, force=force, max_memory=max_memory)
 
 
 @app.command()
@@ -458,6 +507,7 @@ def run_(
     verbose: Annotated[
         bool, typer.Option("--verbose", "-v", help="Show every stage's own output.")
     ] = False,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """The learning loop: init if needed, random trials, then fit → optimize → rollout.
 
@@ -474,6 +524,7 @@ def run_(
         seed=seed,
         overrides=set_ or [],
         verbose=verbose,
+        max_memory=max_memory,
     )
 
 

@@ -13,6 +13,7 @@ from core.systems.base import System
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.progress import StageLog
+from pilco_cli.resources import check_memory, collect_estimate
 from pilco_cli.rundir import RunDir, TrialRecord, file_sha256, now
 from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
@@ -55,6 +56,7 @@ def collect(
     policy: int | None = None,
     trials: int | None = None,
     progress: Console | None = None,
+    max_memory: str | None = None,
 ) -> list[TrialRecord]:
     """Record trials with random controls (``random``) or a learned policy (``policy``).
 
@@ -67,6 +69,10 @@ def collect(
        from ``rng("collect-random", k, 1)``; the system's reset from
        ``rng("collect-random", k, 0)`` (:func:`random_trial`); write trials/trial-KKK.mcap,
        then record it with its SHA-256.
+
+    Before the first trial (either kind) it refuses if the estimated peak memory
+    (:func:`pilco_cli.resources.collect_estimate`) exceeds ``max_memory`` (a ``--max-memory``
+    value; None: the memory available).
 
     With ``policy`` (III): ``trials`` (default 1) trials of the policy of iteration III, by
     :func:`pilco_cli.stages.rollout.collect_with_policy` (generator
@@ -97,6 +103,8 @@ def collect(
                 "not available until a policy exists (learn one with `pilco optimize`)"
             )
         K = trials if trials is not None else 1
+        system = build_system(config, source=str(rd.config_path))
+        _check_memory(system, config, K, config.policy.kind, max_memory)
         return collect_with_policy(rd, config, policy, K, progress=progress)
     system = build_system(config, source=str(rd.config_path))
     # 2) how many
@@ -108,6 +116,7 @@ def collect(
             f"{config.loop.initial_random_trials}): nothing to do; --trials K records K more"
         )
         return []
+    _check_memory(system, config, K, None, max_memory)
     # 3) trials
     T = config.system.steps
     info = random_trial_info(rd, config, system)
@@ -133,3 +142,19 @@ def collect(
             typer.echo(f"trial {k}: {record.file} ({T} steps of {system.dt:g} s, random controls)")
     log.end(f"{len(done)} trial(s): {', '.join(r.file for r in done)}")
     return done
+
+
+def _check_memory(
+    system, config, trials: int, policy_kind: str | None, max_memory: str | None
+) -> None:
+    """:func:`pilco_cli.resources.check_memory` of ``trials`` trials (with a policy's kind)."""
+    estimate = collect_estimate(
+        T=config.system.steps,
+        D=len(system.state_names),
+        F=len(system.control_names),
+        A=len(system.angle_indices),
+        trials=trials,
+        policy_kind=policy_kind,
+        n_basis=config.policy.n_basis,
+    )
+    check_memory(estimate, max_memory)

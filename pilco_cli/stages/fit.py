@@ -47,6 +47,7 @@ from pilco_cli.config import ModelConfig
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.progress import StageLog
+from pilco_cli.resources import check_memory, fit_estimate
 from pilco_cli.rundir import Ledger, RunDir, TrialRecord
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
@@ -152,6 +153,7 @@ def fit(
     trials: list[int] | None = None,
     data_sha256: str | None = None,
     progress: Console | None = None,
+    max_memory: str | None = None,
 ) -> FitResult:
     """Train the GP dynamics model of one iteration and write ``iter-III/model.npz`` + ``.json``.
 
@@ -169,7 +171,9 @@ def fit(
        (:func:`core.dataset.training_data`) and their hash.
     4. Skip if the fit is done, its model is intact and the hash is unchanged (unless
        ``force``); otherwise say why it refits.
-    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled.
+    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled;
+       refuse if the estimated peak memory (:func:`pilco_cli.resources.fit_estimate`) exceeds
+       ``max_memory`` (a ``--max-memory`` value; None: the memory available).
     6. Inside the ``fit`` stage of run.json: train each output with ``rng("fit", III)``, build
        the GP, write model.npz then model.json, record their hashes and the figures. Off a terminal,
        ``progress`` (:class:`pilco_cli.progress.StageLog`; default stderr) gets a start line
@@ -184,7 +188,7 @@ def fit(
     ------
     UserError
         No trials, an iteration whose previous rollout is missing, unreadable or foreign
-        trials, an unusable previous model, or a training failure.
+        trials, an unusable previous model, too little memory, or a training failure.
     """
     console = _console()
     # 1) run, config, system
@@ -307,6 +311,7 @@ def fit(
         start = f"warm start from {rd.relative(prev_path)}"
     else:
         H0, init, start = None, {"kind": "data_scaled"}, "data-scaled start"
+    check_memory(fit_estimate(n, D, E, stage=f"fit of iteration {it}"), max_memory)
     typer.echo(
         f"iteration {it}: fitting {E} GP output(s) on n = {n} transitions from "
         f"{len(records)} trial(s), D = {D} inputs; {start}, {mc.restarts} restart(s), "

@@ -345,6 +345,7 @@ def run(
     overrides: list[str] | tuple[str, ...] = (),
     verbose: bool = False,
     console: Console | None = None,
+    max_memory: str | None = None,
 ) -> RunSummary:
     """Initialise if needed, collect the random trials, then iterate fit → optimize → rollout.
 
@@ -365,6 +366,9 @@ def run(
     5. Record the call as running (:func:`_call`); record the missing random trials.
     6. For III = 1..N until the last K trials succeeded (no success stop inside a
        continuation): fit, optimize, rollout; print the iteration's line. Record the call done.
+
+    ``max_memory`` (``--max-memory``) goes to collect, fit and optimize: each checks its own
+    estimated peak memory before it starts (:mod:`pilco_cli.resources`).
 
     Returns
     -------
@@ -457,7 +461,14 @@ def run(
                     f"{path}: the run was solved {solved_text}; continuing to iteration {N} as "
                     f"asked (--iterations {N}), without the success stop"
                 )
-            stage("collecting the random trials ...", collect, path, random=True, progress=console)
+            stage(
+                "collecting the random trials ...",
+                collect,
+                path,
+                random=True,
+                progress=console,
+                max_memory=max_memory,
+            )
             goal = (
                 f"learning to iteration {N}"
                 if continued
@@ -472,12 +483,19 @@ def run(
                 if _stops_solved(RunDir.open(path).ledger, K, continue_to):
                     reason = "solved"
                     break
-                for label, fn in (
-                    ("fitting the model", fit),
-                    ("optimising the policy", optimize),
-                    ("running the policy", rollout),
+                for label, fn, limit in (
+                    ("fitting the model", fit, {"max_memory": max_memory}),
+                    ("optimising the policy", optimize, {"max_memory": max_memory}),
+                    ("running the policy", rollout, {}),
                 ):
-                    stage(f"iteration {it}: {label} ...", fn, path, iteration=it, progress=console)
+                    stage(
+                        f"iteration {it}: {label} ...",
+                        fn,
+                        path,
+                        iteration=it,
+                        progress=console,
+                        **limit,
+                    )
                 row = iteration_row(RunDir.open(path).ledger, it, dt)
                 rows.append(row)
                 out(row.line())
