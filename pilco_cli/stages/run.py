@@ -324,16 +324,31 @@ def _call(path: Path, N: int, continue_to: int) -> Iterator[None]:
     A call that stops on an error (a :class:`UserError`, a full disk, Ctrl-C) is recorded
     ``pending`` with the same figures, as far as run.json can still be saved, so no stage is
     left ``running`` by an error; a killed call stays ``running``. Either way the next call
-    with the same ``--iterations`` resumes its decision (step 3 of :func:`run`).
+    with the same ``--iterations`` resumes its decision (step 3 of :func:`run`). A call that
+    stopped before any stage changed the run (e.g. refused by the memory check) leaves
+    run.json as it found it.
     """
+    before = RunDir.open(path).ledger
     _record_call(path, N, continue_to, "running")
     try:
         yield
     except BaseException:
         with suppress(Exception):  # the disk may still be full: the original error matters
-            _record_call(path, N, continue_to, "pending")
+            rd = RunDir.open(path)
+            if _but_the_call(rd.ledger) == _but_the_call(before):
+                rd.ledger = before
+                rd.save_ledger()
+            else:
+                _record_call(path, N, continue_to, "pending")
         raise
     _record_call(path, N, continue_to, "done")
+
+
+def _but_the_call(ledger: Ledger) -> dict[str, Any]:
+    """The ledger's content without the call's record (:data:`RUN_STAGE`)."""
+    out = ledger.model_dump(mode="json")
+    out["stages"].pop(RUN_STAGE, None)
+    return out
 
 
 def run(
