@@ -42,6 +42,7 @@ __all__ = [
     "GPError",
     "MODES",
     "Prediction",
+    "SEModel",
     "cholesky_jitter",
     "data_scaled_start",
     "fit",
@@ -177,49 +178,47 @@ def _readonly(a) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True, eq=False)
-class GP:
-    """One independent SE-ARD GP per output, with derived K̃⁻¹ and β (MATH.md §1).
-
-    Parameters
-    ----------
-    X : ndarray of shape (n, D)
-        Training inputs q_i.
-    Y : ndarray of shape (n, E)
-        Training targets (state differences Δ).
-    log_ell : ndarray of shape (E, D)
-        Log length scales log ℓ_ad.
-    log_sf : ndarray of shape (E,)
-        Log signal standard deviations log α_a.
-    log_sn : ndarray of shape (E,)
-        Log noise standard deviations log σ_ε,a.
-
-    Attributes
-    ----------
-    iK : ndarray of shape (E, n, n)
-        K̃_a⁻¹ (including any jitter that the factorisation needed).
-    beta : ndarray of shape (E, n)
-        β_a = K̃_a⁻¹ y_a.
-    jitter : ndarray of shape (E,)
-        Absolute jitter added to the diagonal of each K̃_a (0 when none was needed).
+def _validate_se(model, what: str) -> tuple[np.ndarray, ...]:
+    """Check and freeze X, Y, log_ell, log_sf, log_sn of an SE model (read-only copies set on it).
 
     Raises
     ------
     ValueError
         Inconsistent shapes or non-finite values.
-    GPError
-        K̃_a not positive definite even with jitter; names the output and the condition.
+    """
+    X, Y = _readonly(model.X), _readonly(model.Y)
+    log_ell, log_sf, log_sn = (
+        _readonly(model.log_ell),
+        _readonly(model.log_sf),
+        _readonly(model.log_sn),
+    )
+    if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0] or X.shape[0] == 0:
+        raise ValueError(f"{what} needs X (n, D) and Y (n, E), got {X.shape} and {Y.shape}")
+    n, D = X.shape
+    E = Y.shape[1]
+    if log_ell.shape != (E, D) or log_sf.shape != (E,) or log_sn.shape != (E,):
+        raise ValueError(
+            f"{what} hyperparameters need log_ell ({E}, {D}), log_sf ({E},), log_sn ({E},); "
+            f"got {log_ell.shape}, {log_sf.shape}, {log_sn.shape}"
+        )
+    arrays = {"X": X, "Y": Y, "log_ell": log_ell, "log_sf": log_sf, "log_sn": log_sn}
+    for name, arr in arrays.items():
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{what}: {name} contains non-finite values")
+    for name, arr in arrays.items():
+        object.__setattr__(model, name, arr)
+    return X, Y, log_ell, log_sf, log_sn
 
-    Notes
-    -----
-    All arrays are read-only copies; the model is immutable. Construction costs one
-    Cholesky factorisation and one inverse per output, O(E n³).
 
-    Steps (construction)
-    --------------------
-    1) validate shapes and finiteness, store read-only copies;
-    2) per output: K̃_a = K_a + σ_ε,a² I on centred inputs, its Cholesky factor with growing
-       jitter (:func:`cholesky_jitter`), K̃_a⁻¹ from the factor and β_a = K̃_a⁻¹ y_a.
+class SEModel:
+    """Views shared by the SE-ARD models (:class:`GP`, :class:`core.sparse.SparseGP`).
+
+    A subclass has the attributes ``X`` (n, D) and ``Y`` (n, E) (the training set),
+    ``log_ell`` (E, D), ``log_sf`` (E,), ``log_sn`` (E,) and ``jitter`` (E,), and the triple that
+    prediction and moment matching consume: ``support`` (the inputs of the predictive's kernel
+    expansion), ``beta`` (E, len(support)) and ``iK`` (E, len(support), len(support)), so that
+
+        mean_a(x) = k_a(x, support)ᵀ β_a,   var_a(x) = α_a² - k_a(x, support)ᵀ iK_a k_a(x, support).
     """
 
     X: np.ndarray
@@ -227,59 +226,10 @@ class GP:
     log_ell: np.ndarray
     log_sf: np.ndarray
     log_sn: np.ndarray
-    iK: np.ndarray = field(init=False, repr=False)
-    beta: np.ndarray = field(init=False, repr=False)
-    jitter: np.ndarray = field(init=False, repr=False)
+    jitter: np.ndarray
 
-    def __post_init__(self) -> None:
-        # 1) validate and freeze the inputs
-        X, Y = _readonly(self.X), _readonly(self.Y)
-        log_ell, log_sf, log_sn = (
-            _readonly(self.log_ell),
-            _readonly(self.log_sf),
-            _readonly(self.log_sn),
-        )
-        if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0] or X.shape[0] == 0:
-            raise ValueError(f"GP needs X (n, D) and Y (n, E), got {X.shape} and {Y.shape}")
-        n, D = X.shape
-        E = Y.shape[1]
-        if log_ell.shape != (E, D) or log_sf.shape != (E,) or log_sn.shape != (E,):
-            raise ValueError(
-                f"GP hyperparameters need log_ell ({E}, {D}), log_sf ({E},), log_sn ({E},); "
-                f"got {log_ell.shape}, {log_sf.shape}, {log_sn.shape}"
-            )
-        for name, arr in (
-            ("X", X),
-            ("Y", Y),
-            ("log_ell", log_ell),
-            ("log_sf", log_sf),
-            ("log_sn", log_sn),
-        ):
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"GP: {name} contains non-finite values")
-        for name, arr in (
-            ("X", X),
-            ("Y", Y),
-            ("log_ell", log_ell),
-            ("log_sf", log_sf),
-            ("log_sn", log_sn),
-        ):
-            object.__setattr__(self, name, arr)
-        # 2) per output: K̃_a, its Cholesky factor with jitter, K̃_a⁻¹ and β_a
-        iK = np.empty((E, n, n))
-        beta = np.empty((E, n))
-        jitter = np.empty(E)
-        Xc = X - X.mean(axis=0)  # centred: the kernel's distance expansion loses nothing
-        for a in range(E):
-            with np.errstate(over="ignore", invalid="ignore"):
-                Kt = se_kernel(Xc, Xc, log_ell[a], np.exp(2.0 * log_sf[a]))
-                Kt[np.diag_indices(n)] += np.exp(2.0 * log_sn[a])
-            L, jitter[a] = cholesky_jitter(Kt, what=f"GP output {a}: the noisy Gram matrix K̃")
-            iK[a] = _chol_inverse(L)
-            beta[a] = _chol_solve(L, Y[:, a])
-        object.__setattr__(self, "iK", _readonly(iK))
-        object.__setattr__(self, "beta", _readonly(beta))
-        object.__setattr__(self, "jitter", _readonly(jitter))
+    def _title(self) -> str:
+        return f"GP with n = {self.n} training points, D = {self.D} inputs, E = {self.E}"
 
     # shapes and derived hyperparameters ------------------------------------------------------
     @property
@@ -317,28 +267,6 @@ class GP:
     def hyp_vector(self) -> np.ndarray:
         """The flat log-space hyperparameter vector ``[h_1, …, h_E]`` of shape (E (D + 2),)."""
         return self.hyp_matrix().ravel()
-
-    @classmethod
-    def from_hyp_vector(cls, X: np.ndarray, Y: np.ndarray, hyp: np.ndarray) -> GP:
-        """Build a GP from data and a hyperparameter vector (or matrix) as of :meth:`hyp_vector`.
-
-        Parameters
-        ----------
-        X : ndarray of shape (n, D)
-        Y : ndarray of shape (n, E)
-        hyp : ndarray of shape (E (D + 2),) or (E, D + 2)
-        """
-        X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
-        if X.ndim != 2 or Y.ndim != 2:
-            raise ValueError(f"GP needs X (n, D) and Y (n, E), got {X.shape} and {Y.shape}")
-        D, E = X.shape[1], Y.shape[1]
-        hyp = np.asarray(hyp, dtype=float)
-        if hyp.size != E * (D + 2):
-            raise ValueError(
-                f"hyperparameter vector of size {hyp.size}, expected E (D + 2) = {E * (D + 2)}"
-            )
-        H = hyp.reshape(E, D + 2)
-        return cls(X, Y, H[:, :D], H[:, D], H[:, D + 1])
 
     def hyp_names(self, input_names=None, output_names=None) -> list[str]:
         """Names of the entries of :meth:`hyp_vector`.
@@ -397,13 +325,116 @@ class GP:
         w = max([len(s) for s in inp + out] + [9])
         head = "output".ljust(w) + "".join(f"  ℓ[{i}]".rjust(w + 5) for i in inp)
         head += "  signal std".rjust(13) + "  noise std".rjust(12) + "      SNR"
-        rows = [f"GP with n = {self.n} training points, D = {self.D} inputs, E = {self.E}", head]
+        rows = [self._title(), head]
         for a, o in enumerate(out):
             row = o.ljust(w) + "".join(f"{np.exp(v):.4g}".rjust(w + 5) for v in self.log_ell[a])
             row += f"{np.exp(self.log_sf[a]):.4g}".rjust(13)
             row += f"{np.exp(self.log_sn[a]):.4g}".rjust(12) + f"{self.snr[a]:.4g}".rjust(9)
             rows.append(row)
         return "\n".join(rows)
+
+
+@dataclass(frozen=True, eq=False)
+class GP(SEModel):
+    """One independent SE-ARD GP per output, with derived K̃⁻¹ and β (MATH.md §1).
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, D)
+        Training inputs q_i.
+    Y : ndarray of shape (n, E)
+        Training targets (state differences Δ).
+    log_ell : ndarray of shape (E, D)
+        Log length scales log ℓ_ad.
+    log_sf : ndarray of shape (E,)
+        Log signal standard deviations log α_a.
+    log_sn : ndarray of shape (E,)
+        Log noise standard deviations log σ_ε,a.
+
+    Attributes
+    ----------
+    iK : ndarray of shape (E, n, n)
+        K̃_a⁻¹ (including any jitter that the factorisation needed).
+    beta : ndarray of shape (E, n)
+        β_a = K̃_a⁻¹ y_a.
+    jitter : ndarray of shape (E,)
+        Absolute jitter added to the diagonal of each K̃_a (0 when none was needed).
+
+    Raises
+    ------
+    ValueError
+        Inconsistent shapes or non-finite values.
+    GPError
+        K̃_a not positive definite even with jitter; names the output and the condition.
+
+    Notes
+    -----
+    All arrays are read-only copies; the model is immutable. Construction costs one
+    Cholesky factorisation and one inverse per output, O(E n³).
+
+    Steps (construction)
+    --------------------
+    1) validate shapes and finiteness, store read-only copies;
+    2) per output: K̃_a = K_a + σ_ε,a² I on centred inputs, its Cholesky factor with growing
+       jitter (:func:`cholesky_jitter`), K̃_a⁻¹ from the factor and β_a = K̃_a⁻¹ y_a.
+    """
+
+    X: np.ndarray
+    Y: np.ndarray
+    log_ell: np.ndarray
+    log_sf: np.ndarray
+    log_sn: np.ndarray
+    iK: np.ndarray = field(init=False, repr=False)
+    beta: np.ndarray = field(init=False, repr=False)
+    jitter: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # 1) validate and freeze the inputs
+        X, Y, log_ell, log_sf, log_sn = _validate_se(self, "GP")
+        n, D = X.shape
+        E = Y.shape[1]
+        # 2) per output: K̃_a, its Cholesky factor with jitter, K̃_a⁻¹ and β_a
+        iK = np.empty((E, n, n))
+        beta = np.empty((E, n))
+        jitter = np.empty(E)
+        Xc = X - X.mean(axis=0)  # centred: the kernel's distance expansion loses nothing
+        for a in range(E):
+            with np.errstate(over="ignore", invalid="ignore"):
+                Kt = se_kernel(Xc, Xc, log_ell[a], np.exp(2.0 * log_sf[a]))
+                Kt[np.diag_indices(n)] += np.exp(2.0 * log_sn[a])
+            L, jitter[a] = cholesky_jitter(Kt, what=f"GP output {a}: the noisy Gram matrix K̃")
+            iK[a] = _chol_inverse(L)
+            beta[a] = _chol_solve(L, Y[:, a])
+        object.__setattr__(self, "iK", _readonly(iK))
+        object.__setattr__(self, "beta", _readonly(beta))
+        object.__setattr__(self, "jitter", _readonly(jitter))
+
+    @property
+    def support(self) -> np.ndarray:
+        """The inputs of the predictive's kernel expansion: the training inputs X, (n, D)."""
+        return self.X
+
+    @classmethod
+    def from_hyp_vector(cls, X: np.ndarray, Y: np.ndarray, hyp: np.ndarray) -> GP:
+        """Build a GP from data and a hyperparameter vector (or matrix) as of :meth:`hyp_vector`.
+
+        Parameters
+        ----------
+        X : ndarray of shape (n, D)
+        Y : ndarray of shape (n, E)
+        hyp : ndarray of shape (E (D + 2),) or (E, D + 2)
+        """
+        X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
+        if X.ndim != 2 or Y.ndim != 2:
+            raise ValueError(f"GP needs X (n, D) and Y (n, E), got {X.shape} and {Y.shape}")
+        D, E = X.shape[1], Y.shape[1]
+        hyp = np.asarray(hyp, dtype=float)
+        if hyp.size != E * (D + 2):
+            raise ValueError(
+                f"hyperparameter vector of size {hyp.size}, expected E (D + 2) = {E * (D + 2)}"
+            )
+        H = hyp.reshape(E, D + 2)
+        return cls(X, Y, H[:, :D], H[:, D], H[:, D + 1])
 
     def neg_log_likelihoods(self) -> np.ndarray:
         """Negative log marginal likelihood per output (no penalty; with the model's jitter).
@@ -781,15 +812,17 @@ class Prediction:
     d2mean: np.ndarray | None = None
 
 
-def predict(gp: GP, x: np.ndarray, *, grad: bool = False) -> Prediction:
+def predict(gp: SEModel, x: np.ndarray, *, grad: bool = False) -> Prediction:
     """Posterior mean and latent variance at deterministic inputs, with input derivatives.
 
     ``mean_a(x) = k_a(x)ᵀ β_a``, ``var_a(x) = α_a² - k_a(x)ᵀ K̃_a⁻¹ k_a(x)`` with
-    ``k_a(x)_i = k_a(x, q_i)``.
+    ``k_a(x)_i = k_a(x, q_i)``, the q_i being the model's ``support`` (the training inputs of
+    a :class:`GP`; the pseudo-inputs of a :class:`core.sparse.SparseGP`, whose β and ``iK``
+    take the place of K̃⁻¹ y and K̃⁻¹).
 
     Parameters
     ----------
-    gp : GP
+    gp : GP or core.sparse.SparseGP
     x : ndarray of shape (D,) or (N, D)
     grad : bool
         Also return the derivatives (single input of shape (D,) only).
@@ -817,8 +850,8 @@ def predict(gp: GP, x: np.ndarray, *, grad: bool = False) -> Prediction:
     mean, var = np.empty((N, E)), np.empty((N, E))
     if grad:
         dmean, dvar, d2mean = np.empty((E, D)), np.empty((E, D)), np.empty((E, D, D))
-    centre = gp.X.mean(axis=0)
-    Xc, xc = gp.X - centre, xb - centre
+    centre = gp.support.mean(axis=0)
+    Xc, xc = gp.support - centre, xb - centre
     for a in range(E):
         # 1) kernel vector(s)
         inv_ell = np.exp(-gp.log_ell[a])
@@ -853,7 +886,9 @@ class GPBlock:
 
     Parameters
     ----------
-    gp : GP
+    gp : GP or core.sparse.SparseGP
+        The model; a sparse one propagates through the same kernel expectations
+        (:func:`core.kernels.se_moments` of its pseudo-inputs, β and ``iK``).
     mode : {"moment_matching", "linearization", "mean"}
         * ``moment_matching`` (default): exact moments of the GP prediction at a Gaussian
           input (MATH.md §2), incl. the model uncertainty δ_ab(α_a² - tr(K̃_a⁻¹ Q^aa));
@@ -871,7 +906,7 @@ class GPBlock:
     params : ndarray of shape (0,)
     """
 
-    gp: GP
+    gp: SEModel
     mode: str = "moment_matching"
     n_params: int = field(default=0, init=False)
 
@@ -907,10 +942,10 @@ class GPBlock:
         if self.mode == "linearization":
             return _linearized(gp, m, s, grad)
         iK = gp.iK if self.mode == "moment_matching" else None
-        return se_moments(gp.X, gp.beta, gp.log_ell, gp.sf2, m, s, iK=iK, grad=grad)
+        return se_moments(gp.support, gp.beta, gp.log_ell, gp.sf2, m, s, iK=iK, grad=grad)
 
 
-def _linearized(gp: GP, m: np.ndarray, s: np.ndarray, grad: bool) -> Moments:
+def _linearized(gp: SEModel, m: np.ndarray, s: np.ndarray, grad: bool) -> Moments:
     """Moments of the GP linearised at m (MATH.md §2 "Ablations").
 
     Steps
