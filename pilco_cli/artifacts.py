@@ -21,11 +21,16 @@ Generic format (every kind: the GP model, the policy, the prediction and the rol
 The GP dynamics model, kind ``"pilco.gp"`` (:data:`MODEL_KIND`, :data:`MODEL_VERSION`)
 ---------------------------------------------------------------------------------------
 ``model.npz`` holds ``X`` (n, D), ``Y`` (n, E), ``log_ell`` (E, D), ``log_sf`` (E,),
-``log_sn`` (E,) of :class:`core.gp.GP`; ``model.json`` adds ``data_sha256`` (the training-set
-hash :func:`training_set_hash` of X and Y), ``n``, ``D``, ``E``, ``input_names``,
+``log_sn`` (E,) of :class:`core.gp.GP`; a sparse model (:class:`core.sparse.SparseGP`) adds its
+pseudo-inputs ``U`` (M, D) and its relative Kmm jitter ``ridge`` (0-d). ``model.json`` adds
+``model_kind`` (``"full"`` or ``"sparse"``; ``M`` too for a sparse model), ``data_sha256`` (the
+training-set hash :func:`training_set_hash` of X and Y), ``n``, ``D``, ``E``, ``input_names``,
 ``output_names``, ``hyperparameters`` (:meth:`core.gp.GP.hyp_names` → log-space value),
 ``summary`` (:meth:`core.gp.GP.summary`, natural units) and whatever the writing stage adds
 (per-output NLL, SNR, timings, targets, angle indices, ...).
+
+Format versions: 2 (this code) added ``model_kind`` and the sparse arrays; version 1 (a full GP
+without ``model_kind``) is still read (:data:`MODEL_OLDER_VERSIONS`).
 
 The policy, kind ``"pilco.policy"`` (:data:`POLICY_KIND`, :data:`POLICY_VERSION`)
 -------------------------------------------------------------------------------
@@ -59,7 +64,7 @@ import hashlib
 import io
 import json
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +73,7 @@ import numpy as np
 from core.dataset import InputMap
 from core.gp import GP, GPError
 from core.policy import LinearPolicy, RBFPolicy
+from core.sparse import SparseGP
 from pilco_cli import __version__
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
@@ -75,7 +81,9 @@ from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
 __all__ = [
     "MODEL_KIND",
     "MODEL_SHAPES",
+    "MODEL_OLDER_VERSIONS",
     "MODEL_VERSION",
+    "SPARSE_MODEL_SHAPES",
     "POLICY_KIND",
     "POLICY_SHAPES",
     "POLICY_VERSION",
@@ -107,7 +115,9 @@ __all__ = [
 _META_ARRAYS = ("kind", "format_version")
 
 MODEL_KIND = "pilco.gp"
-MODEL_VERSION = 1
+MODEL_VERSION = 2
+#: Older model format versions still read (1: the full GP only, no ``model_kind``).
+MODEL_OLDER_VERSIONS = (1,)
 #: Symbolic shapes of the model's arrays: n training points, D inputs, E outputs.
 MODEL_SHAPES: dict[str, tuple[str, ...]] = {
     "X": ("n", "D"),
@@ -115,6 +125,12 @@ MODEL_SHAPES: dict[str, tuple[str, ...]] = {
     "log_ell": ("E", "D"),
     "log_sf": ("E",),
     "log_sn": ("E",),
+}
+#: ... and those of a sparse model: M pseudo-inputs, the 0-d relative ridge.
+SPARSE_MODEL_SHAPES: dict[str, tuple[str, ...]] = {
+    **MODEL_SHAPES,
+    "U": ("M", "D"),
+    "ridge": (),
 }
 
 
@@ -254,8 +270,11 @@ def _bad(path: Path, problem: str, remedy: str) -> UserError:
     return UserError(f"{path}: {problem}{'; ' + remedy if remedy else ''}")
 
 
-def _read_json(path: Path, kind: str, version: int, remedy: str) -> dict[str, Any]:
-    """The ``.json`` of an artifact, with its kind, format version and hash checked."""
+def _read_json(
+    path: Path, kind: str, version: int, remedy: str, older: Sequence[int] = ()
+) -> dict[str, Any]:
+    """The ``.json`` of an artifact, with its kind, format version (``version`` or one of the
+    ``older`` ones still read) and hash checked."""
     jpath = _json_path(path)
     if not jpath.is_file():
         raise _bad(
@@ -273,7 +292,7 @@ def _read_json(path: Path, kind: str, version: int, remedy: str) -> dict[str, An
     if doc.get("kind") != kind:
         raise _bad(jpath, f"kind {doc.get('kind')!r}, expected {kind!r}", remedy)
     got = doc.get("format_version")
-    if got != version:
+    if got != version and not (isinstance(got, int) and got in older):
         newer = isinstance(got, int) and got > version
         hint = " (written by a newer pilco)" if newer else ""
         raise _bad(
@@ -339,8 +358,10 @@ def load_npz_artifact(
     *,
     kind: str,
     version: int,
-    expected_shapes: Mapping[str, Sequence[int | str]],
+    expected_shapes: Mapping[str, Sequence[int | str]]
+    | Callable[[dict[str, Any]], Mapping[str, Sequence[int | str]]],
     remedy: str = "",
+    older: Sequence[int] = (),
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read and check an artifact written by :func:`save_npz_artifact`.
 
@@ -351,11 +372,17 @@ def load_npz_artifact(
     kind : str
     version : int
         The format version this code reads.
-    expected_shapes : mapping of str to tuple of (int or str)
+    expected_shapes : mapping of str to tuple of (int or str), or callable
         Every array of the kind with its shape; a str is a symbol (``"n"``, ``"D"``) that must
-        take the same size wherever it appears (bound by the first array using it).
+        take the same size wherever it appears (bound by the first array using it). A callable
+        gets the checked ``.json`` document and returns the mapping (arrays that depend on the
+        format version or on a variant the document names); it raises
+        :class:`~pilco_cli.errors.UserError` for a document it cannot place.
     remedy : str
         How to fix a bad artifact, appended to every error (e.g. the command that remakes it).
+    older : sequence of int
+        Older format versions this code still reads (the ``.npz`` must carry the same version
+        as its ``.json``).
 
     Returns
     -------
@@ -379,7 +406,10 @@ def load_npz_artifact(
     path = Path(path)
     path = path.with_suffix(".npz") if path.suffix == ".json" else path
     # 1) the summary
-    doc = _read_json(path, kind, version, remedy)
+    doc = _read_json(path, kind, version, remedy, older)
+    if callable(expected_shapes):
+        expected_shapes = expected_shapes(doc)
+    version = doc["format_version"]
     # 2) the arrays and their self-description
     raw = _read_npz(path, remedy)
     meta = {name: raw.pop(name, None) for name in _META_ARRAYS}
@@ -440,7 +470,7 @@ def _model_remedy(path: Path) -> str:
 
 def save_model(
     path: str | Path,
-    gp: GP,
+    gp: GP | SparseGP,
     *,
     input_names: Sequence[str],
     output_names: Sequence[str],
@@ -452,7 +482,7 @@ def save_model(
     ----------
     path : path-like
         The ``.npz`` file, e.g. ``RUN/iter-001/model.npz``.
-    gp : core.gp.GP
+    gp : core.gp.GP or core.sparse.SparseGP
     input_names : sequence of str of length D
     output_names : sequence of str of length E
     extra : mapping, optional
@@ -464,7 +494,10 @@ def save_model(
         The JSON document written.
     """
     names = gp.hyp_names(input_names, output_names)  # also checks the name counts
+    sparse = isinstance(gp, SparseGP)
     summary = {
+        "model_kind": "sparse" if sparse else "full",
+        **({"M": gp.M} if sparse else {}),
         "data_sha256": training_set_hash(gp.X, gp.Y),
         "n": gp.n,
         "D": gp.D,
@@ -478,6 +511,8 @@ def save_model(
         **dict(extra or {}),
     }
     arrays = {"X": gp.X, "Y": gp.Y, "log_ell": gp.log_ell, "log_sf": gp.log_sf, "log_sn": gp.log_sn}
+    if sparse:
+        arrays.update(U=gp.U, ridge=np.array(gp.ridge))
     return save_npz_artifact(path, arrays, summary, kind=MODEL_KIND, version=MODEL_VERSION)
 
 
@@ -486,13 +521,16 @@ def read_model(
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The checked arrays and JSON document of a model, without building the GP.
 
-    Besides the checks of :func:`load_npz_artifact`, the JSON's ``data_sha256``, ``n``/``D``/
-    ``E`` and name lists must agree with the arrays.
+    Besides the checks of :func:`load_npz_artifact`, the JSON's ``model_kind``,
+    ``data_sha256``, ``n``/``D``/``E`` (and ``M``) and name lists must agree with the arrays.
+    A format-version-1 document (no ``model_kind``) reads as a full GP and gets
+    ``doc["model_kind"] = "full"``.
 
     Returns
     -------
     arrays : dict
-        ``X`` (n, D), ``Y`` (n, E), ``log_ell`` (E, D), ``log_sf`` (E,), ``log_sn`` (E,).
+        ``X`` (n, D), ``Y`` (n, E), ``log_ell`` (E, D), ``log_sf`` (E,), ``log_sn`` (E,); for a
+        sparse model also ``U`` (M, D) and ``ridge`` (0-d).
     doc : dict
         The ``model.json`` document.
 
@@ -504,14 +542,28 @@ def read_model(
     path = Path(path)
     path = path.with_suffix(".npz") if path.suffix == ".json" else path
     remedy = _model_remedy(path) if remedy is None else remedy
-    arrays, doc = load_npz_artifact(
-        path, kind=MODEL_KIND, version=MODEL_VERSION, expected_shapes=MODEL_SHAPES, remedy=remedy
-    )
     jpath = _json_path(path)
+
+    def shapes(doc: dict[str, Any]) -> dict[str, tuple[str, ...]]:
+        if doc["format_version"] == 1:
+            doc.setdefault("model_kind", "full")
+        kind = doc.get("model_kind")
+        if kind not in ("full", "sparse"):
+            raise _bad(jpath, f"model_kind {kind!r}, expected 'full' or 'sparse'", remedy)
+        return SPARSE_MODEL_SHAPES if kind == "sparse" else MODEL_SHAPES
+
+    arrays, doc = load_npz_artifact(
+        path,
+        kind=MODEL_KIND,
+        version=MODEL_VERSION,
+        expected_shapes=shapes,
+        remedy=remedy,
+        older=MODEL_OLDER_VERSIONS,
+    )
     sizes = doc["sizes"]
     if doc.get("data_sha256") != training_set_hash(arrays["X"], arrays["Y"]):
         raise _bad(jpath, "its data_sha256 is not the hash of X and Y in the .npz", remedy)
-    for key in ("n", "D", "E"):
+    for key in ("n", "D", "E", "M") if "M" in sizes else ("n", "D", "E"):
         if doc.get(key) != sizes[key]:
             raise _bad(jpath, f"{key} = {doc.get(key)!r} but the arrays have {sizes[key]}", remedy)
     for key, size in (("input_names", "D"), ("output_names", "E")):
@@ -527,8 +579,9 @@ def read_model(
     return arrays, doc
 
 
-def load_model(path: str | Path, *, remedy: str | None = None) -> GP:
-    """Load ``model.npz`` (+ ``model.json``) as a :class:`core.gp.GP`.
+def load_model(path: str | Path, *, remedy: str | None = None) -> GP | SparseGP:
+    """Load ``model.npz`` (+ ``model.json``) as a :class:`core.gp.GP` or, for a sparse model,
+    a :class:`core.sparse.SparseGP`.
 
     Parameters
     ----------
@@ -550,6 +603,16 @@ def load_model(path: str | Path, *, remedy: str | None = None) -> GP:
     remedy = _model_remedy(path) if remedy is None else remedy
     a, _ = read_model(path, remedy=remedy)
     try:
+        if "U" in a:
+            return SparseGP(
+                a["X"],
+                a["Y"],
+                a["U"],
+                a["log_ell"],
+                a["log_sf"],
+                a["log_sn"],
+                ridge=float(a["ridge"]),
+            )
         return GP(a["X"], a["Y"], a["log_ell"], a["log_sf"], a["log_sn"])
     except (GPError, ValueError) as e:
         raise _bad(path, f"the model cannot be built ({e})", remedy) from None

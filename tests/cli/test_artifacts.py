@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from core.dataset import augment
 from core.gp import GP, predict
+from core.sparse import SparseGP
 from pilco_cli.artifacts import (
     MODEL_KIND,
     MODEL_VERSION,
@@ -174,6 +176,44 @@ def test_model_roundtrip_predicts_the_same(tmp_path):
     assert set(arrays) == {"X", "Y", "log_ell", "log_sf", "log_sn"} and meta["E"] == 2
 
 
+def test_sparse_model_roundtrip(tmp_path):
+    rng = np.random.default_rng(4)
+    full = random_gp(rng, n=12)
+    sp = SparseGP(full.X, full.Y, full.X[:5] + 0.1, full.log_ell, full.log_sf, full.log_sn)
+    path = tmp_path / "iter-003" / "model.npz"
+    doc = save_model(path, sp, input_names=["a", "b", "c"], output_names=["d_a", "d_b"])
+    assert doc["model_kind"] == "sparse" and doc["M"] == 5 and doc["n"] == 12
+    arrays, meta = read_model(path)
+    assert set(arrays) == {"X", "Y", "log_ell", "log_sf", "log_sn", "U", "ridge"}
+    assert meta["sizes"]["M"] == 5
+    back = load_model(path)
+    assert isinstance(back, SparseGP) and back.ridge == sp.ridge
+    np.testing.assert_array_equal(back.U, sp.U)
+    x = rng.normal(size=(4, 3))
+    assert np.array_equal(predict(back, x).mean, predict(sp, x).mean)
+    # the json's M must agree with the arrays
+    rewrite_json(path.with_suffix(".json"), M=6)
+    with pytest.raises(UserError, match="M = 6 but the arrays have 5"):
+        load_model(path)
+    # a full model says so
+    _, _, doc = saved_model(tmp_path, rng)
+    assert doc["model_kind"] == "full" and "M" not in doc
+
+
+def test_format_version_1_model_still_loads(tmp_path):
+    """tests/cli/data/model-v1 was written by save_model before the sparse GP (version 1)."""
+    import shutil
+
+    src = Path(__file__).parent / "data" / "model-v1"
+    run = tmp_path / "iter-001"
+    shutil.copytree(src, run)
+    arrays, doc = read_model(run / "model.npz")
+    assert doc["format_version"] == 1 and doc["model_kind"] == "full"
+    gp = load_model(run / "model.npz")
+    assert isinstance(gp, GP) and (gp.n, gp.D, gp.E) == (12, 3, 2)
+    np.testing.assert_array_equal(gp.X, arrays["X"])
+
+
 def _truncate(path):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
@@ -190,16 +230,28 @@ BREAKAGES = {
         "kind 'pilco.policy', expected 'pilco.gp'",
     ),
     "newer version": (
-        lambda p: rewrite_json(p.with_suffix(".json"), format_version=2),
-        "format version 2 (written by a newer pilco), this pilco reads version 1",
+        lambda p: rewrite_json(p.with_suffix(".json"), format_version=3),
+        "format version 3 (written by a newer pilco), this pilco reads version 2",
     ),
     "npz of another kind": (
         lambda p: rewrite_npz(p, kind=np.array("pilco.policy")),
-        "model.npz: kind 'pilco.policy' and format version 1, expected 'pilco.gp' version 1",
+        "model.npz: kind 'pilco.policy' and format version 2, expected 'pilco.gp' version 2",
     ),
     "npz older version": (
         lambda p: rewrite_npz(p, format_version=np.array(0)),
-        "format version 0, expected 'pilco.gp' version 1",
+        "format version 0, expected 'pilco.gp' version 2",
+    ),
+    "json says version 1, npz 2": (
+        lambda p: rewrite_json(p.with_suffix(".json"), format_version=1),
+        "format version 2, expected 'pilco.gp' version 1",
+    ),
+    "unknown model_kind": (
+        lambda p: rewrite_json(p.with_suffix(".json"), model_kind="dense"),
+        "model.json: model_kind 'dense', expected 'full' or 'sparse'",
+    ),
+    "sparse without pseudo-inputs": (
+        lambda p: rewrite_json(p.with_suffix(".json"), model_kind="sparse"),
+        "lacks the array(s) U, ridge",
     ),
     "array missing": (
         lambda p: rewrite_npz(p, log_sn=None),

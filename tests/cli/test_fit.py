@@ -83,7 +83,7 @@ def test_fit_random_trials_writes_a_model_that_loads_back(cli, tmp_path):
     assert doc["data_sha256"] == training_set_hash(X, Y)
     assert (doc["kind"], doc["format_version"], doc["n"], doc["D"], doc["E"]) == (
         "pilco.gp",
-        1,
+        2,
         10,
         6,
         4,
