@@ -282,6 +282,29 @@ class ModelConfig(_Section):
         description="state names whose differences x[t+1] - x[t] the GP predicts "
         "(not set: every state)",
     )
+    kind: Literal["full", "sparse", "auto"] = Field(
+        "full",
+        description="'full' GP on every training point, 'sparse' GP (FITC) on model.inducing "
+        "pseudo-inputs (all the training inputs while there are at most that many), or 'auto': "
+        "the full GP while n <= model.inducing, the sparse one beyond",
+    )
+    inducing: int = Field(
+        300, ge=1, description="number M of pseudo-inputs of the sparse GP (the reference's 300)"
+    )
+    inducing_train: Literal["pseudo_inputs", "joint"] = Field(
+        "pseudo_inputs",
+        description="what the FITC likelihood trains: the 'pseudo_inputs' with the full GP's "
+        "hyperparameters held (the reference), or both 'joint'ly",
+    )
+    inducing_max_iter: int = Field(
+        300, ge=1, description="L-BFGS-B iterations of the sparse GP's FITC training"
+    )
+    hyp_subset: int = Field(
+        1500,
+        ge=2,
+        description="sparse GP only: when n exceeds it, the full GP's hyperparameters are "
+        "trained on a seeded random subset of this many training points",
+    )
 
     @field_validator("targets")
     @classmethod

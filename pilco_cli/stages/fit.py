@@ -18,6 +18,22 @@ done (a warm start; that model must then load), else the data-scaled start of
 config, the trial files and the previous model's file: a resumed run reproduces an
 uninterrupted one, and refitting with ``--force`` rewrites identical arrays.
 
+Sparse model
+------------
+``model.kind`` chooses the model: ``"full"`` (default), ``"sparse"`` (FITC on
+M = min(model.inducing, n) pseudo-inputs shared by the outputs, :mod:`core.sparse`) or
+``"auto"`` (the full GP while n <= model.inducing, the sparse one beyond). A sparse fit is the
+reference's two phases: the full GP's hyperparameters as above -- on a random subset of
+``model.hyp_subset`` points when n exceeds it --, then the pseudo-inputs by the FITC
+likelihood with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``) or both
+(``"joint"``). The subset and the first pseudo-inputs are drawn from a second generator
+``RunDir.rng("fit", III, 1)`` (the full GP's stream is the same as for a full fit); the first
+pseudo-inputs are the previous iteration's model's (when it is sparse and its fit is done),
+completed by random training inputs when M grew. model.json records ``model_kind``, ``M``, the
+FITC NLL per output (``nll``), the full GP's NLL on all n points at its hyperparameters
+(``nll_full``) and their difference ``nll_gap`` = Σ nll - Σ nll_full (the reference's
+"sparse - full").
+
 Idempotence
 -----------
 If run.json records the fit of the iteration as done, its model loads, and the training-set
@@ -40,8 +56,9 @@ from rich.markup import escape
 from rich.table import Table
 
 from core.dataset import training_data
-from core.gp import GP, FitInfo, GPError
+from core.gp import GP, FitInfo, GPError, neg_log_likelihood
 from core.gp import fit as gp_fit
+from core.sparse import SparseGP, fit_sparse, initial_inducing
 from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
 from pilco_cli.config import ModelConfig
 from pilco_cli.errors import UserError
@@ -122,9 +139,14 @@ def _console() -> Console:
     return console if console.is_terminal else Console(width=_PIPE_WIDTH)
 
 
-def _summary_table(gp: GP, inputs: list[str], outputs: list[str], nll: np.ndarray) -> Table:
+def _summary_table(
+    gp: GP | SparseGP, inputs: list[str], outputs: list[str], nll: np.ndarray
+) -> Table:
     """GP hyperparameters (natural units) per output, with NLL and SNR."""
-    table = Table(title=f"GP model: n = {gp.n}, D = {gp.D} inputs", title_justify="left")
+    title = f"GP model: n = {gp.n}, D = {gp.D} inputs"
+    if isinstance(gp, SparseGP):
+        title = f"sparse GP model (FITC): n = {gp.n}, M = {gp.M} pseudo-inputs, D = {gp.D} inputs"
+    table = Table(title=title, title_justify="left")
     table.add_column("output")
     for name in inputs:
         table.add_column(escape(f"ℓ[{name}]"), justify="right")
@@ -153,9 +175,12 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
        (:func:`core.dataset.training_data`) and their hash.
     4. Skip if the fit is done, its model is intact and the hash is unchanged (unless
        ``force``); otherwise say why it refits.
-    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled.
-    6. Inside the ``fit`` stage of run.json: train each output with ``rng("fit", III)``, build
-       the GP, write model.npz then model.json, record the figures.
+    5. First starts: the previous iteration's model (warm) if its fit is done, else data-scaled;
+       full or sparse (``model.kind``, module docstring), and the previous pseudo-inputs.
+    6. Inside the ``fit`` stage of run.json: train each output's hyperparameters with
+       ``rng("fit", III)`` (on a subset from ``rng("fit", III, 1)`` for a large sparse fit),
+       then, if sparse, the pseudo-inputs (:func:`_fit_sparse`); build the model, write
+       model.npz then model.json, record the figures.
     7. Print the summary table.
 
     Returns
@@ -268,6 +293,7 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
                 f"`pilco fit {rd.path} --iteration {it - 1} --force`"
             )
         H0 = np.column_stack([prev["log_ell"], prev["log_sf"], prev["log_sn"]])
+        warm_U = prev.get("U")
         init = {
             "kind": "warm",
             "iteration": it - 1,
@@ -277,14 +303,31 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         start = f"warm start from {rd.relative(prev_path)}"
     else:
         H0, init, start = None, {"kind": "data_scaled"}, "data-scaled start"
+        warm_U = None
+    sparse = mc.kind == "sparse" or (mc.kind == "auto" and n > mc.inducing)
+    M = min(mc.inducing, n) if sparse else None
+    subset = mc.hyp_subset if sparse and n > mc.hyp_subset else None
     typer.echo(
         f"iteration {it}: fitting {E} GP output(s) on n = {n} transitions from "
         f"{len(records)} trial(s), D = {D} inputs; {start}, {mc.restarts} restart(s), "
         f"at most {mc.max_iter} iterations each"
+        + (
+            f"; then a sparse GP (FITC) on M = {M} pseudo-inputs"
+            + (" (warm start)" if warm_U is not None else " (random subset)")
+            + (f", hyperparameters on a random subset of {subset} points" if subset else "")
+            if sparse
+            else ""
+        )
     )
     # 6) train, write, record
     with rd.stage(STAGE, it) as stage_rec:
         rng = rd.rng(STAGE, it)
+        sparse_rng = rd.rng(STAGE, it, 1)
+        if subset:
+            rows = np.sort(sparse_rng.choice(n, size=subset, replace=False))
+            Xh, Yh = X[rows], Y[rows]
+        else:
+            Xh, Yh = X, Y
         H, infos = np.empty((E, D + 2)), []
         t_all = time.perf_counter()
         for a, out in enumerate(outputs):
@@ -294,9 +337,9 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             h0 = None if H0 is None else H0[a]
             if console.is_terminal:
                 with console.status(f"{label}: training ..."):
-                    gp_a, info = _fit_one(X, Y[:, [a]], rng, mc, h0)
+                    gp_a, info = _fit_one(Xh, Yh[:, [a]], rng, mc, h0)
             else:
-                gp_a, info = _fit_one(X, Y[:, [a]], rng, mc, h0)
+                gp_a, info = _fit_one(Xh, Yh[:, [a]], rng, mc, h0)
             H[a] = gp_a.hyp_matrix()[0]
             infos.append(info)
             typer.echo(
@@ -307,8 +350,15 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             np.concatenate([getattr(info, key) for info in infos])
             for key in ("nlml", "snr", "objective", "n_evals", "best_start", "time")
         )
+        sparse_doc = None
         try:
-            gp = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1])
+            if sparse:
+                gp, nll, sparse_doc = _fit_sparse(
+                    X, Y, H, nll, subset is not None, M, warm_U, sparse_rng, mc, console
+                )
+                snr = gp.snr.copy()
+            else:
+                gp = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1])
         except GPError as e:
             raise UserError(
                 f"{rd.path}: the trained model of iteration {it} cannot be factorised ({e}); "
@@ -335,7 +385,19 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
                 "targets": targets,
                 "target_indices": target_indices,
                 "trials": [r.file for r in records],
+                **(
+                    {
+                        "nll_full": per(np.asarray(sparse_doc["nll_full"])),
+                        "nll_gap": sparse_doc["nll_gap"],
+                    }
+                    if sparse
+                    else {}
+                ),
                 "fit": {
+                    "model_kind": "sparse" if sparse else "full",
+                    "kind_setting": mc.kind,
+                    "inducing": mc.inducing,
+                    **({"sparse": sparse_doc} if sparse else {}),
                     "init": init,
                     "rng": {"stage": STAGE, "iteration": it, "seed": ledger.seed},
                     "restarts": mc.restarts,
@@ -356,12 +418,115 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
             "seconds": round(total, 3),
             "data_sha256": data_hash,
             "warm_start": init["kind"] == "warm",
+            "model_kind": "sparse" if sparse else "full",
         }
+        if sparse:
+            stage_rec.figures.update(
+                M=M,
+                nll_gap=sparse_doc["nll_gap"],
+                seconds_sparse=round(sparse_doc["seconds"], 3),
+            )
         ledger.iterations[it].figures.update({"train_nll": float(nll.sum()), "train_n": n})
     # 7) summary
     console.print(_summary_table(gp, inputs, outputs, nll))
     typer.echo(f"iteration {it}: wrote {rel} and {rd.relative(path.with_suffix('.json'))}")
     return FitResult(it, path, False, data_hash)
+
+
+def _fit_sparse(
+    X: np.ndarray,
+    Y: np.ndarray,
+    H: np.ndarray,
+    nll_hyp: np.ndarray,
+    on_subset: bool,
+    M: int,
+    warm_U: np.ndarray | None,
+    rng: np.random.Generator,
+    mc: ModelConfig,
+    console: Console,
+) -> tuple[SparseGP, np.ndarray, dict]:
+    """The sparse phase of a fit: pseudo-inputs (and, if joint, hyperparameters) by FITC.
+
+    Parameters
+    ----------
+    X, Y : ndarray of shape (n, D), (n, E)
+        The whole training set.
+    H : ndarray of shape (E, D + 2)
+        The full GP's trained hyperparameters.
+    nll_hyp : ndarray of shape (E,)
+        The full GP's NLL from its training (on all n points unless ``on_subset``).
+    on_subset : bool
+        The hyperparameters were trained on a subset: the full GP's NLL on all n points is
+        recomputed (one Cholesky factorisation per output).
+    M : int
+        Number of pseudo-inputs (<= n).
+    warm_U : ndarray of shape (M', D) or None
+        The previous model's pseudo-inputs.
+    rng : numpy.random.Generator
+        ``rd.rng("fit", III, 1)`` (after the subset draw).
+    mc : ModelConfig
+
+    Returns
+    -------
+    gp : SparseGP
+    nll : ndarray of shape (E,)
+        FITC NLL per output.
+    doc : dict
+        ``init`` ("warm" or "random"), ``train``, ``max_iter``, ``hyp_subset`` (size or None),
+        ``n_evals``, ``seconds``, ``objective_start``, ``objective``, ``nll_full`` (per output,
+        None where K̃ cannot be factorised) and ``nll_gap`` (Σ nll - Σ nll_full, or None).
+
+    Steps
+    -----
+    1) the first pseudo-inputs (:func:`core.sparse.initial_inducing`, warm if given);
+    2) :func:`core.sparse.fit_sparse`;
+    3) the full GP's NLL on all n points and the gap.
+    """
+    # 1) first pseudo-inputs
+    U0 = initial_inducing(X, M, rng, warm=warm_U)
+    # 2) FITC training
+    label = f"  pseudo-inputs: {M} shared by {Y.shape[1]} output(s)"
+    joint = mc.inducing_train == "joint"
+    kw = {
+        "max_iter": mc.inducing_max_iter,
+        "joint": joint,
+        "snr_max": mc.snr_max,
+        "ls_max": mc.lengthscale_max_factor,
+    }
+    if console.is_terminal:
+        with console.status(f"{label}: training ..."):
+            gp, info = fit_sparse(X, Y, H, U0, **kw)
+    else:
+        gp, info = fit_sparse(X, Y, H, U0, **kw)
+    # 3) the full GP's NLL on all points and the gap
+    if on_subset:
+        nll_full = []
+        for a in range(Y.shape[1]):
+            try:
+                nll_full.append(neg_log_likelihood(H[a], X, Y[:, a], grad=False)[0])
+            except np.linalg.LinAlgError:
+                nll_full.append(None)
+    else:
+        nll_full = [float(v) for v in nll_hyp]
+    gap = None if None in nll_full else float(info.nll.sum() - sum(nll_full))
+    full = "" if gap is None else f", full GP {sum(nll_full):.6g}, gap (sparse - full) {gap:.4g}"
+    typer.echo(
+        f"{label}: FITC NLL {info.nll.sum():.6g}{full}, {info.n_evals} evaluations, "
+        f"{info.time:.2f} s"
+    )
+    doc = {
+        "init": "warm" if warm_U is not None else "random",
+        "train": mc.inducing_train,
+        "max_iter": mc.inducing_max_iter,
+        "hyp_subset": mc.hyp_subset if on_subset else None,
+        "n_evals": info.n_evals,
+        "seconds": info.time,
+        "objective_start": info.objective_start,
+        "objective": info.objective,
+        "nll_full": nll_full,
+        "nll_gap": gap,
+    }
+    return gp, info.nll, doc
 
 
 def _fit_one(

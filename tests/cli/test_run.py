@@ -191,15 +191,16 @@ def env(**extra):
     return {**os.environ, "OPENBLAS_NUM_THREADS": "1", **extra}
 
 
-def killed_at(tmp_path, args, on, at, sig=signal.SIGKILL):
+def killed_at(tmp_path, args, on, at, sig=signal.SIGKILL, driver=DRIVER):
     """Run ``pilco ARGS`` until it pauses at the ``at``-th ``on`` event, then send it ``sig``.
 
-    Returns the pid, the exit status and stderr.
+    ``driver`` is :data:`DRIVER` or an extension of it with more pause points. Returns the
+    pid, the exit status and stderr.
     """
     marker = tmp_path / "paused"
     marker.unlink(missing_ok=True)
     p = subprocess.Popen(
-        [sys.executable, "-c", DRIVER, *map(str, args)],
+        [sys.executable, "-c", driver, *map(str, args)],
         env=env(PAUSE_MARKER=str(marker), PAUSE_ON=on, PAUSE_AT=str(at)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

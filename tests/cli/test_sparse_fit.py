@@ -1,0 +1,134 @@
+"""The sparse GP through the CLI: model.kind, the auto switch-over, warm starts, kill -9.
+
+Tiny pendulum runs (10 points per trial): ``model.inducing = 15`` makes ``auto`` fit the full GP
+at iteration 1 (n = 10) and the sparse one at iteration 2 (n = 20).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from core.gp import GP, neg_log_likelihood
+from core.sparse import SparseGP
+from pilco_cli.artifacts import load_model
+from pilco_cli.rundir import RunDir
+from tests.cli.conftest import PENDULUM
+from tests.cli.test_fit import add_policy_trial, make_run, model_doc
+from tests.cli.test_run import DRIVER, check_intact, env, killed_at, npz, ok, stage_state, tiny
+
+AUTO = ("model.kind=auto", "model.inducing=15")
+
+#: test_run's driver with one more pause point: ``fitc``, an evaluation of the FITC likelihood
+#: (inside the sparse training).
+SPARSE_DRIVER = DRIVER.replace(
+    'elif what == "trial":',
+    """elif what == "fitc":
+    import core.sparse
+
+    real_nll = core.sparse.fitc_nll
+
+    def fitc_nll(*args, **kwargs):
+        pause()
+        return real_nll(*args, **kwargs)
+
+    core.sparse.fitc_nll = fitc_nll
+elif what == "trial":""",
+)
+
+
+def _figures(ledger, it, stage):
+    figs = ledger.iterations[it].stages[stage].figures
+    return {k: v for k, v in figs.items() if k not in ("seconds", "seconds_sparse")}
+
+
+def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(cli, tmp_path):
+    ref, run = tmp_path / "ref", tmp_path / "K"
+    ok(cli("run", PENDULUM, "--run", ref, *tiny(*AUTO)))
+    # iteration 1: n = 10 <= 15, the full GP; iteration 2: n = 20 > 15, the sparse one
+    d1, d2 = model_doc(ref, 1), model_doc(ref, 2)
+    assert d1["model_kind"] == "full" and "M" not in d1 and d1["n"] == 10
+    assert d2["model_kind"] == "sparse" and d2["M"] == 15 and d2["n"] == 20
+    assert isinstance(load_model(ref / "iter-001" / "model.npz"), GP)
+    sp = load_model(ref / "iter-002" / "model.npz")
+    assert isinstance(sp, SparseGP) and sp.U.shape == (15, 4)
+    # the recorded NLLs: FITC per output, the full GP's at the same hyperparameters, the gap
+    nll = sp.neg_log_likelihoods()
+    np.testing.assert_allclose([d2["nll"][o] for o in d2["output_names"]], nll, rtol=1e-12)
+    full = [
+        neg_log_likelihood(sp.hyp_matrix()[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(2)
+    ]
+    np.testing.assert_allclose([d2["nll_full"][o] for o in d2["output_names"]], full, rtol=1e-9)
+    assert abs(d2["nll_gap"] - (nll.sum() - sum(full))) < 1e-9
+    assert d2["fit"]["model_kind"] == "sparse" and d2["fit"]["sparse"]["init"] == "random"
+    assert d2["fit"]["sparse"]["hyp_subset"] is None and d2["fit"]["sparse"]["n_evals"] > 1
+    figs = RunDir.open(ref).ledger.iterations[2].stages["fit"].figures
+    assert figs["model_kind"] == "sparse" and figs["M"] == 15
+    assert figs["nll_gap"] == d2["nll_gap"] and figs["seconds_sparse"] >= 0
+    assert RunDir.open(ref).ledger.iterations[1].stages["fit"].figures["model_kind"] == "full"
+    # the policy of iteration 2 was optimised on the sparse model (GPBlock, moment matching)
+    assert stage_state(RunDir.open(ref).ledger, 2, "optimize") == "done"
+
+    # kill -9 at the 10th FITC evaluation of iteration 2's sparse training, then resume
+    first = ["run", PENDULUM, "--run", run, *tiny(*AUTO)]
+    killed_at(tmp_path, first, "fitc", 10, driver=SPARSE_DRIVER)
+    ledger = check_intact(run)
+    assert stage_state(ledger, 1, "rollout") == "done"
+    assert stage_state(ledger, 2, "fit") == "running"
+    assert not (run / "iter-002" / "model.npz").exists()
+    r = subprocess.run(
+        [sys.executable, "-c", DRIVER, "run", str(run)],
+        env=env(PAUSE_MARKER=str(tmp_path / "never"), PAUSE_ON="none", PAUSE_AT="0"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    a, b = check_intact(run), check_intact(ref)
+    for it in (1, 2):
+        for name in ("model.npz", "policy.npz"):
+            x, y = npz(run / f"iter-00{it}" / name), npz(ref / f"iter-00{it}" / name)
+            assert x.keys() == y.keys()
+            for k in x:
+                assert np.array_equal(x[k], y[k]), (it, name, k)
+        assert _figures(a, it, "fit") == _figures(b, it, "fit")
+
+
+def test_sparse_kind_subset_warm_start_and_force(cli, tmp_path):
+    """kind = sparse, M = 6 < n: a hyperparameter subset (n = 10 > 8), then a warm start."""
+    run = make_run(cli, tmp_path, "model.kind=sparse", "model.inducing=6", "model.hyp_subset=8")
+    out = ok(cli("fit", run))
+    assert "hyperparameters on a random subset of 8 points" in out
+    assert "pseudo-inputs: 6 shared by 4 output(s): FITC NLL" in out, out
+    doc = model_doc(run, 1)
+    assert doc["model_kind"] == "sparse" and doc["M"] == 6
+    assert doc["fit"]["sparse"]["hyp_subset"] == 8
+    sp = load_model(run / "iter-001" / "model.npz")
+    full = [
+        neg_log_likelihood(sp.hyp_matrix()[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(4)
+    ]
+    np.testing.assert_allclose([doc["nll_full"][o] for o in doc["output_names"]], full, rtol=1e-9)
+    # refitting reproduces the model exactly
+    before = npz(run / "iter-001" / "model.npz")
+    ok(cli("fit", run, "--force"))
+    after = npz(run / "iter-001" / "model.npz")
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+    # iteration 2 starts from iteration 1's pseudo-inputs
+    add_policy_trial(run, 1)
+    out = ok(cli("fit", run))
+    assert "(warm start)" in out
+    doc2 = model_doc(run, 2)
+    assert doc2["fit"]["sparse"]["init"] == "warm" and doc2["fit"]["init"]["kind"] == "warm"
+    assert doc2["M"] == 6 and doc2["n"] == 20
+
+
+def test_sparse_kind_with_few_points_uses_every_input(cli, tmp_path):
+    """kind = sparse with n <= M: M = n pseudo-inputs (starting at the training inputs)."""
+    run = make_run(cli, tmp_path, "model.kind=sparse", "model.inducing=50")
+    ok(cli("fit", run))
+    doc = model_doc(run, 1)
+    assert doc["model_kind"] == "sparse" and doc["M"] == 10
+    json.dumps(doc)  # JSON-clean
