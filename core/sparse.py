@@ -47,7 +47,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg import lapack, solve_triangular
 from scipy.optimize import minimize
 
 from core.gp import (
@@ -84,7 +84,8 @@ def _fitc_factors(
 ) -> dict:
     """The factors of one output's FITC model on centred U and X.
 
-    Returns a dict with ``Kmm0`` (k(U, U), no ridge), ``Kmm``, ``Kmn``, ``Lm``, ``V``, ``lam``
+    Returns a dict with ``Kmm0`` (k(U, U), no ridge), ``Kmm``, ``Kmn``, ``Lm``, ``iLm`` (Lm⁻¹),
+    ``V``, ``lam``
     (diagonal of Λ), ``La`` (Cholesky factor of A) and the hyperparameters; raises
     numpy.linalg.LinAlgError where Kmm or A cannot be factorised or Λ is not positive.
     ``extra`` is an absolute jitter added to Kmm on top of the ridge (model construction).
@@ -99,7 +100,12 @@ def _fitc_factors(
     Lm = _chol(Kmm)
     if Lm is None:
         raise np.linalg.LinAlgError("Kmm is not positive definite")
-    V = solve_triangular(Lm, Kmn, lower=True, check_finite=False)
+    # Lm⁻¹ explicitly (O(M³)): a product by it is ~3x faster than a triangular solve with n
+    # right-hand sides, and Lm is well conditioned (Kmm carries the ridge)
+    iLm, info = lapack.dtrtri(Lm, lower=1)
+    if info != 0:  # pragma: no cover - Lm comes from a successful potrf
+        raise np.linalg.LinAlgError("Kmm's Cholesky factor cannot be inverted")
+    V = iLm @ Kmn
     lam = sf2 - np.einsum("mn,mn->n", V, V) + sn2
     if not np.all(lam > 0.0):
         raise np.linalg.LinAlgError("the FITC diagonal Λ is not positive")
@@ -117,6 +123,7 @@ def _fitc_factors(
         "Kmm": Kmm,
         "Kmn": Kmn,
         "Lm": Lm,
+        "iLm": iLm,
         "V": V,
         "Vs": Vs,
         "lam": lam,
@@ -176,9 +183,10 @@ def fitc_nll(
        + ½ Σ log Λ + n/2 log 2π;
     3) (grad) with Σ = Q + Λ, α = Σ⁻¹ y, W = Σ⁻¹ - ααᵀ, w = diag W, W̃ = W - diag w and
        R = Kmm⁻¹ Kmn, ``dnll = tr(P1 dKnm) - ½ tr(P2 dKmm) + ½ wᵀ diag dKnn + ½ Σw dσ_ε²``
-       with ``P1 = R W̃`` (M × n) and ``P2 = R W̃ Rᵀ`` (M × M), computed as
-       ``R Σ⁻¹ = Lm⁻ᵀ A⁻¹ V Λ⁻¹`` and ``R Σ⁻¹ Rᵀ = iK``; then the kernels' derivatives in
-       U, log ℓ, log α through F = P1 ∘ Kmn and G = P2 ∘ k(U, U).
+       with ``P1 = R W̃`` (M × n) and ``P2 = R W̃ Rᵀ`` (M × M), computed from
+       ``R = Lm⁻ᵀ V``, ``R Σ⁻¹ = Lm⁻ᵀ A⁻¹ V Λ⁻¹`` and ``R Σ⁻¹ Rᵀ = iK`` (five M × M by M × n
+       products in all); then the kernels' derivatives in U, log ℓ, log α through
+       F = P1 ∘ Kmn and G = P2 ∘ k(U, U).
     """
     U = np.asarray(U, dtype=float)
     X = np.asarray(X, dtype=float)
@@ -189,7 +197,7 @@ def fitc_nll(
     centre = X.mean(axis=0)
     Xc, Uc = X - centre, U - centre
     f = _fitc_factors(Uc, Xc, hyp_a, ridge, extra=jitter)
-    V, lam, La, Lm = f["V"], f["lam"], f["La"], f["Lm"]
+    V, lam, La, iLm = f["V"], f["lam"], f["La"], f["iLm"]
     # 2) nll
     ys = y / np.sqrt(lam)
     c = solve_triangular(La, f["Vs"] @ ys, lower=True, check_finite=False)
@@ -207,13 +215,15 @@ def fitc_nll(
     Z = iA @ V  # A⁻¹ V
     alpha = (y - Z.T @ (V @ (y / lam))) / lam  # Σ⁻¹ y
     w = 1.0 / lam - np.einsum("mn,mn->n", Z, V) / lam**2 - alpha**2
-    iLm = solve_triangular(Lm, np.eye(M), lower=True, check_finite=False)
-    R = iLm.T @ V  # Kmm⁻¹ Kmn
-    Ra = R @ alpha
-    Rw = R * w
-    P1 = iLm.T @ (Z / lam) - np.outer(Ra, alpha) - Rw
+    Va = V @ alpha  # Lm Kmm⁻¹ Kmn α
+    # P1 = R W̃ = Lm⁻ᵀ (A⁻¹ V Λ⁻¹ - (V α) αᵀ - V diag w), one M × M by M × n product
+    T = Z / lam
+    T -= np.outer(Va, alpha)
+    T -= V * w
+    P1 = iLm.T @ T
     iK = symmetrize(iLm.T @ (np.eye(M) - iA) @ iLm)
-    P2 = iK - np.outer(Ra, Ra) - symmetrize(Rw @ R.T)
+    Ra = iLm.T @ Va
+    P2 = iK - np.outer(Ra, Ra) - symmetrize(iLm.T @ ((V * w) @ V.T) @ iLm)
     F = P1 * f["Kmn"]
     G = P2 * f["Kmm0"]
     il2 = np.exp(-2.0 * f["log_ell"])
@@ -316,9 +326,8 @@ class SparseGP(SEModel):
                         f = _fitc_factors(Uc, Xc, H[a], self.ridge, extra=jitter[a])
                     except np.linalg.LinAlgError as e:
                         raise GPError(f"sparse GP output {a}: {e}") from None
-            Lm, La = f["Lm"], f["La"]
+            La, iLm = f["La"], f["iLm"]
             iA = _chol_inverse(La)
-            iLm = solve_triangular(Lm, np.eye(M), lower=True, check_finite=False)
             beta[a] = iLm.T @ (iA @ (f["V"] @ (Y[:, a] / f["lam"])))
             iK[a] = symmetrize(iLm.T @ (np.eye(M) - iA) @ iLm)
         object.__setattr__(self, "iK", _readonly(iK))
