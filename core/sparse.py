@@ -221,9 +221,10 @@ def fitc_nll(
     T -= np.outer(Va, alpha)
     T -= V * w
     P1 = iLm.T @ T
-    iK = symmetrize(iLm.T @ (np.eye(M) - iA) @ iLm)
-    Ra = iLm.T @ Va
-    P2 = iK - np.outer(Ra, Ra) - symmetrize(iLm.T @ ((V * w) @ V.T) @ iLm)
+    # P2 = R W̃ Rᵀ = iK - (R α)(R α)ᵀ - R diag(w) Rᵀ = Lm⁻ᵀ (I - A⁻¹ - Va Vaᵀ - V diag(w) Vᵀ) Lm⁻¹
+    core = -iA - np.outer(Va, Va) - (V * w) @ V.T
+    core[np.diag_indices(M)] += 1.0
+    P2 = symmetrize(iLm.T @ core @ iLm)
     F = P1 * f["Kmn"]
     G = P2 * f["Kmm0"]
     il2 = np.exp(-2.0 * f["log_ell"])

@@ -49,6 +49,8 @@ directory), ``<state>``, ``<control>``, ``<input>``, ``<output>`` are names from
                                                  model's hyperparameters
     /model/training_data/inputs/<input>          Scalars on training_point (SeriesPoints): the
     /model/training_data/targets/<output>        latest model's training inputs X and targets Y
+    /model/training_data/pseudo_inputs/<input>   Scalars on training_point (rows 0..M-1): a
+                                                 sparse model's pseudo-inputs U
     /__properties/pilco                          AnyValues: run, config hash, iterations, ...
 
 Default blueprint (:func:`blueprint`, saved in the recording)
@@ -59,7 +61,8 @@ the latest iteration (or the one asked for). A trial's tab holds one time-series
 state dimension (actual, predicted mean and ±2σ band), the immediate cost (actual against
 predicted with its ±2σ band), the controls, and the 3D replay (camera facing the x-z plane).
 The ``GP model`` tab shows the hyperparameters and the training set as a table (a dataframe
-view on the ``training_point`` timeline). Below the tabs the learning curve: bar charts
+view on the ``training_point`` timeline), with a sparse model's pseudo-inputs as further
+columns (rows 0..M-1). Below the tabs the learning curve: bar charts
 (predicted J, trial cost of successful and of failed trials; static, so visible on any
 timeline) and a table on the ``iteration`` timeline. The time panel starts on ``time``.
 A rerun view cannot choose its own timeline (rerun issue #6828), hence the static bar charts
@@ -185,8 +188,8 @@ class RunContent:
     model_iteration : int or None
         The iteration of the latest fitted model.
     model_arrays : dict of str to ndarray
-        That model's ``X`` (n, D_in), ``Y`` (n, E), ``log_ell``, ``log_sf``, ``log_sn``
-        (empty without a model).
+        That model's ``X`` (n, D_in), ``Y`` (n, E), ``log_ell``, ``log_sf``, ``log_sn`` (and
+        ``U``, ``ridge`` of a sparse one; empty without a model).
     config_matches : bool
         Whether config.toml still has the hash recorded in run.json (False: it was edited
         after ``pilco init``, or the config schema changed since; shown as it is).
@@ -693,6 +696,17 @@ def _hyperparameter_text(content: RunContent) -> str:
         "",
         f"{doc['n']} training points, {len(inputs)} inputs, {len(outputs)} outputs.",
         "",
+        *(
+            [
+                f"Sparse GP (FITC) on M = {doc['M']} pseudo-inputs (the columns pseudo_inputs of "
+                "the training data); NLL gap (sparse - full GP): "
+                + ("n/a" if doc.get("nll_gap") is None else f"{doc['nll_gap']:.4g}")
+                + ".",
+                "",
+            ]
+            if doc.get("model_kind") == "sparse"
+            else []
+        ),
         "| output | signal std | noise std | SNR | " + " | ".join(f"ℓ {n}" for n in inputs) + " |",
         "|---" * (4 + len(inputs)) + "|",
     ]
@@ -715,8 +729,11 @@ def _log_model(rec: rr.RecordingStream, content: RunContent) -> None:
         rr.TextDocument(_hyperparameter_text(content), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
-    index = [rr.TimeColumn("training_point", sequence=np.arange(len(X)))]
-    for group, names, A in (("inputs", doc["input_names"], X), ("targets", doc["output_names"], Y)):
+    groups = [("inputs", doc["input_names"], X), ("targets", doc["output_names"], Y)]
+    if "U" in content.model_arrays:
+        groups.append(("pseudo_inputs", doc["input_names"], content.model_arrays["U"]))
+    for group, names, A in groups:
+        index = [rr.TimeColumn("training_point", sequence=np.arange(len(A)))]
         for j, name in enumerate(names):
             path = f"/model/training_data/{group}/{rr.escape_entity_path_part(name)}"
             rec.log(path, rr.SeriesPoints(names=[name], marker_sizes=[2]), static=True)
@@ -753,11 +770,14 @@ _LEARNING_PATHS = ("/learning/trial_cost", "/learning/predicted_J", "/learning/s
 
 
 def _training_paths(content: RunContent) -> list[str]:
-    """The entity paths of the latest model's training inputs and targets."""
+    """The entity paths of the latest model's training inputs and targets (and pseudo-inputs)."""
     doc = content.model
+    groups = [("inputs", "input_names"), ("targets", "output_names")]
+    if "U" in content.model_arrays:
+        groups.append(("pseudo_inputs", "input_names"))
     return [
         f"/model/training_data/{group}/{rr.escape_entity_path_part(name)}"
-        for group, key in (("inputs", "input_names"), ("targets", "output_names"))
+        for group, key in groups
         for name in doc[key]
     ]
 

@@ -235,6 +235,9 @@ def summarize(content: RunContent) -> dict[str, Any]:
             "output_names": doc["output_names"],
             "hyperparameters": doc["hyperparameters"],
             "summary": doc["summary"],
+            "model_kind": doc.get("model_kind", "full"),
+            "M": doc.get("M"),
+            "nll_gap": doc.get("nll_gap"),
         }
     # 5) timings
     timings = [
@@ -485,6 +488,13 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
             f"<p>Model of iteration {model['iteration']}: {model['n']} training points; inputs "
             f"[{e(', '.join(model['input_names']))}]. Length scales ℓ in input units.</p>\n"
         )
+        if model["model_kind"] == "sparse":
+            gap = "" if model["nll_gap"] is None else f"{model['nll_gap']:.4g}"
+            parts.append(
+                f"<p>Sparse GP (FITC) on M = {model['M']} pseudo-inputs; NLL gap "
+                f"(sparse − full GP, summed over the outputs): {e(gap or 'not available')}"
+                ".</p>\n"
+            )
         header = ["output", "signal std", "noise std", "SNR"]
         header += [f"ℓ {n}" for n in model["input_names"]]
         rows = []

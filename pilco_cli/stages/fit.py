@@ -22,7 +22,10 @@ Sparse model
 ------------
 ``model.kind`` chooses the model: ``"full"`` (default), ``"sparse"`` (FITC on
 M = min(model.inducing, n) pseudo-inputs shared by the outputs, :mod:`core.sparse`) or
-``"auto"`` (the full GP while n <= model.inducing, the sparse one beyond). A sparse fit is the
+``"auto"`` (the full GP while n <= model.inducing, the sparse one beyond). With n <=
+model.inducing a ``"sparse"`` model takes every training input as a pseudo-input, untrained
+(the full GP up to the ridge, :data:`core.sparse.RIDGE`), as the reference does not train FITC
+then. A sparse fit is the
 reference's two phases: the full GP's hyperparameters as above -- on a random subset of
 ``model.hyp_subset`` points when n exceeds it --, then the pseudo-inputs by the FITC
 likelihood with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``) or both
@@ -46,7 +49,7 @@ model, are refitted, saying why. The warm start's source is recorded in model.js
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +61,7 @@ from rich.table import Table
 from core.dataset import training_data
 from core.gp import GP, FitInfo, GPError, neg_log_likelihood
 from core.gp import fit as gp_fit
-from core.sparse import SparseGP, fit_sparse, initial_inducing
+from core.sparse import SparseFitInfo, SparseGP, fit_sparse, initial_inducing
 from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
 from pilco_cli.config import ModelConfig
 from pilco_cli.errors import UserError
@@ -472,32 +475,45 @@ def _fit_sparse(
     nll : ndarray of shape (E,)
         FITC NLL per output.
     doc : dict
-        ``init`` ("warm" or "random"), ``train``, ``max_iter``, ``hyp_subset`` (size or None),
-        ``n_evals``, ``seconds``, ``objective_start``, ``objective``, ``nll_full`` (per output,
-        None where K̃ cannot be factorised) and ``nll_gap`` (Σ nll - Σ nll_full, or None).
+        ``init`` ("warm", "random" or "training_inputs"), ``train``, ``max_iter``,
+        ``hyp_subset`` (size or None), ``n_evals``, ``seconds``, ``objective_start``,
+        ``objective``, ``nll_full`` (per output, None where K̃ cannot be factorised) and
+        ``nll_gap`` (Σ nll - Σ nll_full, or None).
 
     Steps
     -----
-    1) the first pseudo-inputs (:func:`core.sparse.initial_inducing`, warm if given);
+    1) the first pseudo-inputs (:func:`core.sparse.initial_inducing`, warm if given); with
+       M = n the training inputs themselves, and no training (step 2 skipped: the sparse
+       model is then the full GP up to the ridge);
     2) :func:`core.sparse.fit_sparse`;
     3) the full GP's NLL on all n points and the gap.
     """
-    # 1) first pseudo-inputs
-    U0 = initial_inducing(X, M, rng, warm=warm_U)
-    # 2) FITC training
     label = f"  pseudo-inputs: {M} shared by {Y.shape[1]} output(s)"
-    joint = mc.inducing_train == "joint"
-    kw = {
-        "max_iter": mc.inducing_max_iter,
-        "joint": joint,
-        "snr_max": mc.snr_max,
-        "ls_max": mc.lengthscale_max_factor,
-    }
-    if console.is_terminal:
-        with console.status(f"{label}: training ..."):
-            gp, info = fit_sparse(X, Y, H, U0, **kw)
+    n, D = X.shape
+    if M == n:
+        # 1-2) as many pseudo-inputs as points: the training inputs themselves, not trained
+        t0 = time.perf_counter()
+        gp = SparseGP(X, Y, X, H[:, :D], H[:, D], H[:, D + 1])
+        nll = gp.neg_log_likelihoods()
+        info = SparseFitInfo(nll, float(nll.sum()), float(nll.sum()), 0, 0.0, False)
+        info = replace(info, time=time.perf_counter() - t0)
+        init = "training_inputs"
     else:
-        gp, info = fit_sparse(X, Y, H, U0, **kw)
+        # 1) first pseudo-inputs
+        U0 = initial_inducing(X, M, rng, warm=warm_U)
+        init = "warm" if warm_U is not None else "random"
+        # 2) FITC training
+        kw = {
+            "max_iter": mc.inducing_max_iter,
+            "joint": mc.inducing_train == "joint",
+            "snr_max": mc.snr_max,
+            "ls_max": mc.lengthscale_max_factor,
+        }
+        if console.is_terminal:
+            with console.status(f"{label}: training ..."):
+                gp, info = fit_sparse(X, Y, H, U0, **kw)
+        else:
+            gp, info = fit_sparse(X, Y, H, U0, **kw)
     # 3) the full GP's NLL on all points and the gap
     if on_subset:
         nll_full = []
@@ -515,7 +531,7 @@ def _fit_sparse(
         f"{info.time:.2f} s"
     )
     doc = {
-        "init": "warm" if warm_U is not None else "random",
+        "init": init,
         "train": mc.inducing_train,
         "max_iter": mc.inducing_max_iter,
         "hyp_subset": mc.hyp_subset if on_subset else None,

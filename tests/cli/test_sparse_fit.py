@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from core.gp import GP, neg_log_likelihood
 from core.sparse import SparseGP
@@ -45,9 +46,21 @@ def _figures(ledger, it, stage):
     return {k: v for k, v in figs.items() if k not in ("seconds", "seconds_sparse")}
 
 
-def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(cli, tmp_path):
-    ref, run = tmp_path / "ref", tmp_path / "K"
-    ok(cli("run", PENDULUM, "--run", ref, *tiny(*AUTO)))
+@pytest.fixture(scope="module")
+def auto_run(tmp_path_factory):
+    """``pilco run`` on the pendulum, 2 iterations, model.kind = auto, model.inducing = 15."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    run = tmp_path_factory.mktemp("sparse") / "ref"
+    result = CliRunner().invoke(app, ["run", str(PENDULUM), "--run", str(run), *tiny(*AUTO)])
+    assert result.exit_code == 0, result.output
+    return run
+
+
+def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(auto_run, tmp_path):
+    ref, run = auto_run, tmp_path / "K"
     # iteration 1: n = 10 <= 15, the full GP; iteration 2: n = 20 > 15, the sparse one
     d1, d2 = model_doc(ref, 1), model_doc(ref, 2)
     assert d1["model_kind"] == "full" and "M" not in d1 and d1["n"] == 10
@@ -132,3 +145,38 @@ def test_sparse_kind_with_few_points_uses_every_input(cli, tmp_path):
     doc = model_doc(run, 1)
     assert doc["model_kind"] == "sparse" and doc["M"] == 10
     json.dumps(doc)  # JSON-clean
+
+
+def test_report_and_recording_show_the_sparse_model(auto_run, tmp_path):
+    import shutil
+    import warnings
+
+    from rerun.error_utils import RerunWarning
+
+    from pilco_cli.recording import RECORDING_FILE, build_recording, entity
+    from pilco_cli.report import REPORT_DIR, write_report
+    from tests.cli.test_recording import read_store, scalars
+
+    run = tmp_path / "copy"
+    shutil.copytree(auto_run, run)
+    doc = model_doc(run, 2)
+    write_report(run)
+    summary = json.loads((run / REPORT_DIR / "summary.json").read_text())
+    assert summary["model"]["model_kind"] == "sparse" and summary["model"]["M"] == 15
+    assert summary["model"]["nll_gap"] == doc["nll_gap"]
+    html = (run / REPORT_DIR / "index.html").read_text()
+    assert "Sparse GP (FITC) on M = 15 pseudo-inputs; NLL gap (sparse − full GP" in html
+    assert f"{doc['nll_gap']:.4g}" in html
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RerunWarning)
+        build_recording(run)
+    store = read_store(run / RECORDING_FILE)
+    U = load_model(run / "iter-002" / "model.npz").U
+    for j, name in enumerate(doc["input_names"]):
+        e = store[entity("model", "training_data", "pseudo_inputs", name)]
+        np.testing.assert_array_equal(scalars(e), U[:, j])
+        assert e["training_point"] == list(range(15))
+        x = store[entity("model", "training_data", "inputs", name)]
+        assert x["training_point"] == list(range(20))
+    text = store["/model/hyperparameters"]["static"]["TextDocument:text"][0]
+    assert "Sparse GP (FITC) on M = 15 pseudo-inputs" in text

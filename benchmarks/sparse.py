@@ -1,0 +1,190 @@
+"""Sparse GP (FITC) against the full GP on cart-pole transitions (issue 14's benchmark).
+
+Data: transitions of the MuJoCo cart-pole (dt = 0.1 s) under uniformly random forces, from
+trials of 40 steps started at N(0, 0.5² I) (so the pole swings through a range of angles); the
+GP input is 6-D ``[x, x_dot, theta_dot, sin(theta), cos(theta), force]`` and the 4 outputs the
+state changes, as in ``pilco fit``. The training set of size n is the first n transitions of
+trials drawn with seed 0; the held-out set is 1000 transitions of *other* trials (seed 1).
+
+For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
+
+* training time: the full GP (:func:`core.gp.fit`, all n points; run in a child process and
+  given up after ``--full-limit`` = 300 s) and the sparse GP as ``pilco fit`` trains it: the
+  full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1500 points when n is
+  larger), then the pseudo-inputs by the FITC likelihood (:func:`core.sparse.fit_sparse`,
+  hyperparameters held); the two phases are shown separately;
+* one moment-matching call (:class:`core.gp.GPBlock`, ``moment_matching``) at a Gaussian
+  input, without and with derivatives (median of repeated calls);
+* peak memory of each training (numpy's allocations, by tracemalloc);
+* held-out accuracy per output: mean squared error of the posterior mean and mean negative
+  log predictive density ``½ log(2π v) + (y - μ)² / (2 v)`` with ``v`` = latent variance +
+  noise variance.
+
+Run (one core): ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/sparse.py [--n 300 1000]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import statistics
+import time
+import tracemalloc
+
+import numpy as np
+
+from core.dataset import training_data
+from core.gp import GP, GPBlock, fit, predict
+from core.rollout import random_controller, run_trial
+from core.sparse import fit_sparse, initial_inducing
+from core.systems import make_system
+
+STEPS = 40
+
+
+def transitions(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first n cart-pole transitions of random-force trials drawn with ``seed``."""
+    rng = np.random.default_rng(seed)
+    system = make_system("cartpole", dt=0.1, init_std=0.5, noise_std=0.01)
+    trials = [
+        run_trial(system, random_controller(rng, system.u_max), STEPS, rng)
+        for _ in range(-(-n // STEPS))
+    ]
+    X, Y = training_data(trials, system.angle_indices, (0, 1, 2, 3))
+    return X[:n], Y[:n]
+
+
+def _traced(f):
+    """Run f(); return its result, wall seconds and the peak of numpy's allocations (MB)."""
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    out = f()
+    seconds = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    return out, seconds, peak
+
+
+def _full_child(X, Y, max_iter, restarts, queue) -> None:
+    def train():
+        gp, info = fit(X, Y, rng=np.random.default_rng(2), restarts=restarts, max_iter=max_iter)
+        return gp.hyp_matrix(), info.n_evals.tolist()
+
+    (H, evals), seconds, peak = _traced(train)
+    queue.put((H, evals, seconds, peak))
+
+
+def train_full(X, Y, args):
+    """Train the full GP in a child process; None if it runs past ``args.full_limit``."""
+    queue = mp.get_context("fork").Queue()
+    p = mp.get_context("fork").Process(
+        target=_full_child, args=(X, Y, args.max_iter, args.restarts, queue)
+    )
+    p.start()
+    p.join(args.full_limit)
+    if p.is_alive():
+        p.terminate()
+        p.join()
+        return None
+    H, evals, seconds, peak = queue.get()
+    D = X.shape[1]
+    return GP(X, Y, H[:, :D], H[:, D], H[:, D + 1]), evals, seconds, peak
+
+
+def train_sparse(X, Y, args):
+    """The two phases of a sparse ``pilco fit``: hyperparameters (subset), pseudo-inputs."""
+    rng = np.random.default_rng(3)
+    n = X.shape[0]
+    if n > args.hyp_subset:
+        rows = np.sort(rng.choice(n, size=args.hyp_subset, replace=False))
+        Xh, Yh = X[rows], Y[rows]
+    else:
+        Xh, Yh = X, Y
+    (gp_h, _), t_hyp, peak_hyp = _traced(
+        lambda: fit(
+            Xh, Yh, rng=np.random.default_rng(2), restarts=args.restarts, max_iter=args.max_iter
+        )
+    )
+    U0 = initial_inducing(X, args.M, rng)
+    (sp, info), t_u, peak_u = _traced(
+        lambda: fit_sparse(X, Y, gp_h.hyp_matrix(), U0, max_iter=args.inducing_max_iter)
+    )
+    return sp, info, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
+
+
+def mm_times(model, m, s, repeats):
+    block = GPBlock(model, "moment_matching")
+    out = []
+    for grad in (False, True):
+        block(m, s, grad=grad)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            block(m, s, grad=grad)
+            times.append(time.perf_counter() - t0)
+        out.append(1e3 * statistics.median(times))
+    return out
+
+
+def accuracy(model, Xt, Yt):
+    """Held-out MSE and mean NLPD per output."""
+    p = predict(model, Xt)
+    v = p.var + model.sn2
+    mse = np.mean((Yt - p.mean) ** 2, axis=0)
+    nlpd = np.mean(0.5 * np.log(2 * np.pi * v) + (Yt - p.mean) ** 2 / (2 * v), axis=0)
+    return mse, nlpd
+
+
+def _row(values, fmt="{:10.3g}"):
+    return " ".join(fmt.format(v) for v in values)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[300, 1000, 2000, 4000])
+    ap.add_argument("--M", type=int, default=300)
+    ap.add_argument("--full-limit", type=float, default=300.0, help="seconds")
+    ap.add_argument("--max-iter", type=int, default=300)
+    ap.add_argument("--inducing-max-iter", type=int, default=300)
+    ap.add_argument("--hyp-subset", type=int, default=1500)
+    ap.add_argument("--restarts", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=15)
+    args = ap.parse_args()
+
+    Xt, Yt = transitions(1000, seed=1)
+    rng = np.random.default_rng(4)
+    m = Xt[rng.integers(len(Xt))]
+    s = np.diag((0.05 * Xt.std(axis=0)) ** 2)
+    print(
+        f"cart-pole transitions, D = 6 inputs, E = 4 outputs, M = {args.M}, held-out 1000; "
+        f"restarts = {args.restarts}, max_iter = {args.max_iter}, inducing_max_iter = "
+        f"{args.inducing_max_iter}, hyp_subset = {args.hyp_subset}"
+    )
+    for n in args.n:
+        X, Y = transitions(n, seed=0)
+        print(f"\nn = {n}")
+        full = train_full(X, Y, args)
+        if full is None:
+            print(f"  full GP   training did not finish within {args.full_limit:.0f} s")
+        else:
+            gp, evals, seconds, peak = full
+            t0, t1 = mm_times(gp, m, s, args.repeats)
+            mse, nlpd = accuracy(gp, Xt, Yt)
+            print(
+                f"  full GP   training {seconds:8.2f} s (evals/output {evals}), peak "
+                f"{peak:7.1f} MB; moment matching {t0:8.3f} ms, with derivatives {t1:8.3f} ms"
+            )
+            print(f"            held-out MSE  {_row(mse)}\n            held-out NLPD {_row(nlpd)}")
+        sp, info, t_hyp, t_u, peak, n_hyp = train_sparse(X, Y, args)
+        t0, t1 = mm_times(sp, m, s, args.repeats)
+        mse, nlpd = accuracy(sp, Xt, Yt)
+        print(
+            f"  sparse GP training {t_hyp + t_u:8.2f} s = hyperparameters on {n_hyp} points "
+            f"{t_hyp:.2f} s + {sp.M} pseudo-inputs {t_u:.2f} s ({info.n_evals} evals), peak "
+            f"{peak:7.1f} MB; moment matching {t0:8.3f} ms, with derivatives {t1:8.3f} ms"
+        )
+        print(f"            held-out MSE  {_row(mse)}\n            held-out NLPD {_row(nlpd)}")
+
+
+if __name__ == "__main__":
+    main()
