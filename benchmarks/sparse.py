@@ -12,9 +12,11 @@ For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
   given up after ``--full-limit`` = 300 s) and the sparse GP as ``pilco fit`` trains it: the
   full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1500 points when n is
   larger), then the pseudo-inputs by the FITC likelihood (:func:`core.sparse.fit_sparse`,
-  hyperparameters held); the two phases are shown separately;
+  hyperparameters held; with M >= n the training inputs, untrained); the two phases are
+  shown separately;
 * one moment-matching call (:class:`core.gp.GPBlock`, ``moment_matching``) at a Gaussian
-  input, without and with derivatives (median of repeated calls);
+  input, without and with derivatives (median of repeated calls), and at the end all of them
+  again back to back (the machine's load varies over a run);
 * peak memory of each training (numpy's allocations, by tracemalloc);
 * held-out accuracy per output: mean squared error of the posterior mean and mean negative
   log predictive density ``½ log(2π v) + (y - μ)² / (2 v)`` with ``v`` = latent variance +
@@ -36,7 +38,7 @@ import numpy as np
 from core.dataset import training_data
 from core.gp import GP, GPBlock, fit, predict
 from core.rollout import random_controller, run_trial
-from core.sparse import fit_sparse, initial_inducing
+from core.sparse import SparseGP, fit_sparse, initial_inducing
 from core.systems import make_system
 
 STEPS = 40
@@ -105,11 +107,16 @@ def train_sparse(X, Y, args):
             Xh, Yh, rng=np.random.default_rng(2), restarts=args.restarts, max_iter=args.max_iter
         )
     )
+    H = gp_h.hyp_matrix()
+    if args.M >= n:  # as pilco fit: every training input a pseudo-input, untrained
+        D = X.shape[1]
+        sp, t_u, peak_u = _traced(lambda: SparseGP(X, Y, X, H[:, :D], H[:, D], H[:, D + 1]))
+        return sp, 0, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
     U0 = initial_inducing(X, args.M, rng)
     (sp, info), t_u, peak_u = _traced(
-        lambda: fit_sparse(X, Y, gp_h.hyp_matrix(), U0, max_iter=args.inducing_max_iter)
+        lambda: fit_sparse(X, Y, H, U0, max_iter=args.inducing_max_iter)
     )
-    return sp, info, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
+    return sp, info.n_evals, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
 
 
 def mm_times(model, m, s, repeats):
@@ -160,6 +167,7 @@ def main() -> None:
         f"restarts = {args.restarts}, max_iter = {args.max_iter}, inducing_max_iter = "
         f"{args.inducing_max_iter}, hyp_subset = {args.hyp_subset}"
     )
+    models = {}
     for n in args.n:
         X, Y = transitions(n, seed=0)
         print(f"\nn = {n}")
@@ -168,6 +176,7 @@ def main() -> None:
             print(f"  full GP   training did not finish within {args.full_limit:.0f} s")
         else:
             gp, evals, seconds, peak = full
+            models[f"full n={n}"] = gp
             t0, t1 = mm_times(gp, m, s, args.repeats)
             mse, nlpd = accuracy(gp, Xt, Yt)
             print(
@@ -175,15 +184,21 @@ def main() -> None:
                 f"{peak:7.1f} MB; moment matching {t0:8.3f} ms, with derivatives {t1:8.3f} ms"
             )
             print(f"            held-out MSE  {_row(mse)}\n            held-out NLPD {_row(nlpd)}")
-        sp, info, t_hyp, t_u, peak, n_hyp = train_sparse(X, Y, args)
+        sp, evals, t_hyp, t_u, peak, n_hyp = train_sparse(X, Y, args)
+        models[f"sparse n={n}"] = sp
         t0, t1 = mm_times(sp, m, s, args.repeats)
         mse, nlpd = accuracy(sp, Xt, Yt)
         print(
             f"  sparse GP training {t_hyp + t_u:8.2f} s = hyperparameters on {n_hyp} points "
-            f"{t_hyp:.2f} s + {sp.M} pseudo-inputs {t_u:.2f} s ({info.n_evals} evals), peak "
+            f"{t_hyp:.2f} s + {sp.M} pseudo-inputs {t_u:.2f} s ({evals} evals), peak "
             f"{peak:7.1f} MB; moment matching {t0:8.3f} ms, with derivatives {t1:8.3f} ms"
         )
         print(f"            held-out MSE  {_row(mse)}\n            held-out NLPD {_row(nlpd)}")
+    # the moment-matching calls again, back to back (the machine's load varies over a run)
+    print("\nmoment matching, re-timed back to back (ms, without / with derivatives):")
+    for name, model in models.items():
+        t0, t1 = mm_times(model, m, s, args.repeats)
+        print(f"  {name:16s} {t0:9.3f} {t1:9.3f}")
 
 
 if __name__ == "__main__":

@@ -180,3 +180,24 @@ def test_report_and_recording_show_the_sparse_model(auto_run, tmp_path):
         assert x["training_point"] == list(range(20))
     text = store["/model/hyperparameters"]["static"]["TextDocument:text"][0]
     assert "Sparse GP (FITC) on M = 15 pseudo-inputs" in text
+
+
+def test_benchmark_helpers_on_a_tiny_problem():
+    """benchmarks/sparse.py's data, sparse training and accuracy (its figures are not tested)."""
+    import argparse
+
+    from tests.cli.test_benchmarks import bench
+
+    b = bench("sparse")
+    X, Y = b.transitions(50, seed=0)
+    assert X.shape == (50, 6) and Y.shape == (50, 4)
+    Xt, Yt = b.transitions(30, seed=1)
+    assert not np.isin(Xt[:, 0], X[:, 0]).any()  # other trials
+    args = argparse.Namespace(M=10, hyp_subset=40, max_iter=5, restarts=0, inducing_max_iter=5)
+    sp, evals, t_hyp, t_u, peak, n_hyp = b.train_sparse(X, Y, args)
+    assert isinstance(sp, SparseGP) and sp.M == 10 and n_hyp == 40 and evals >= 1
+    mse, nlpd = b.accuracy(sp, Xt, Yt)
+    assert mse.shape == nlpd.shape == (4,) and np.all(np.isfinite(nlpd)) and np.all(mse >= 0)
+    args.M = 60  # M >= n: the training inputs, untrained
+    sp, evals, *_ = b.train_sparse(X, Y, args)
+    assert evals == 0 and np.array_equal(sp.U, X)
