@@ -201,3 +201,19 @@ def test_benchmark_helpers_on_a_tiny_problem():
     args.M = 60  # M >= n: the training inputs, untrained
     sp, evals, *_ = b.train_sparse(X, Y, args)
     assert evals == 0 and np.array_equal(sp.U, X)
+
+
+def test_joint_training_of_pseudo_inputs_and_hyperparameters(cli, tmp_path):
+    run = make_run(
+        cli, tmp_path, "model.kind=sparse", "model.inducing=6", "model.inducing_train=joint"
+    )
+    ok(cli("fit", run))
+    doc = model_doc(run, 1)
+    assert doc["fit"]["sparse"]["train"] == "joint"
+    sp = load_model(run / "iter-001" / "model.npz")
+    # the hyperparameters moved away from the full GP's (whose NLL nll_full records)
+    full = [
+        neg_log_likelihood(sp.hyp_matrix()[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(4)
+    ]
+    assert not np.allclose(full, [doc["nll_full"][o] for o in doc["output_names"]])
+    assert doc["fit"]["sparse"]["objective"] <= doc["fit"]["sparse"]["objective_start"]
