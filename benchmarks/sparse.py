@@ -152,7 +152,7 @@ def main() -> None:
     ap.add_argument("--M", type=int, default=300)
     ap.add_argument("--full-limit", type=float, default=300.0, help="seconds")
     ap.add_argument("--max-iter", type=int, default=300)
-    ap.add_argument("--inducing-max-iter", type=int, default=300)
+    ap.add_argument("--inducing-max-iter", type=int, default=50)
     ap.add_argument("--hyp-subset", type=int, default=1500)
     ap.add_argument("--restarts", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=15)

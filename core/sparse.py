@@ -446,7 +446,7 @@ def fit_sparse(
     hyp: np.ndarray,
     U0: np.ndarray,
     *,
-    max_iter: int = 300,
+    max_iter: int = 50,
     joint: bool = False,
     ridge: float = RIDGE,
     snr_max: float = 500.0,

@@ -297,7 +297,10 @@ class ModelConfig(_Section):
         "hyperparameters held (the reference), or both 'joint'ly",
     )
     inducing_max_iter: int = Field(
-        300, ge=1, description="L-BFGS-B iterations of the sparse GP's FITC training"
+        50,
+        ge=1,
+        description="L-BFGS-B iterations of the sparse GP's FITC training (50: on held-out "
+        "cart-pole transitions 30 were as accurate as 300, at a tenth of the time)",
     )
     hyp_subset: int = Field(
         1500,
