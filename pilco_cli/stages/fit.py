@@ -20,22 +20,21 @@ uninterrupted one, and refitting with ``--force`` rewrites identical arrays.
 
 Sparse model
 ------------
-``model.kind`` chooses the model: ``"full"`` (default), ``"sparse"`` (FITC on
-M = min(model.inducing, n) pseudo-inputs shared by the outputs, :mod:`core.sparse`) or
-``"auto"`` (the full GP while n <= model.inducing, the sparse one beyond). With n <=
-model.inducing a ``"sparse"`` model takes every training input as a pseudo-input, untrained
-(the full GP up to the ridge, :data:`core.sparse.RIDGE`), as the reference does not train FITC
-then. A sparse fit is the
-reference's two phases: the full GP's hyperparameters as above -- on a random subset of
-``model.hyp_subset`` points when n exceeds it --, then the pseudo-inputs by the FITC
-likelihood with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``) or both
+``model.kind`` chooses the model: ``"full"`` (default), ``"sparse"`` (FITC on M =
+min(model.inducing, n) pseudo-inputs shared by the outputs, :mod:`core.sparse`) or ``"auto"``
+(the full GP while n <= model.inducing, the sparse one beyond). With n <= model.inducing a
+``"sparse"`` model takes every training input as a pseudo-input, untrained (the full GP up to
+the ridge, :data:`core.sparse.RIDGE`), as the reference does not train FITC then. A sparse fit
+is the reference's two phases: the full GP's hyperparameters as above -- on a random subset of
+``model.hyp_subset`` points when n exceeds it --, then the pseudo-inputs by the FITC likelihood
+with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``) or both
 (``"joint"``). The subset and the first pseudo-inputs are drawn from a second generator
 ``RunDir.rng("fit", III, 1)`` (the full GP's stream is the same as for a full fit); the first
 pseudo-inputs are the previous iteration's model's (when it is sparse and its fit is done),
 completed by random training inputs when M grew. model.json records ``model_kind``, ``M``, the
 FITC NLL per output (``nll``), the full GP's NLL on all n points at its hyperparameters
-(``nll_full``) and their difference ``nll_gap`` = Σ nll - Σ nll_full (the reference's
-"sparse - full").
+(``nll_full``) and their difference ``nll_gap`` = Σ nll - Σ nll_full (the reference's "sparse -
+full").
 
 Idempotence
 -----------
@@ -316,7 +315,13 @@ def fit(run_path: Path, *, iteration: int | None = None, force: bool = False) ->
         f"at most {mc.max_iter} iterations each"
         + (
             f"; then a sparse GP (FITC) on M = {M} pseudo-inputs"
-            + (" (warm start)" if warm_U is not None else " (random subset)")
+            + (
+                " (the training inputs)"
+                if M == n
+                else " (warm start)"
+                if warm_U is not None
+                else " (random subset)"
+            )
             + (f", hyperparameters on a random subset of {subset} points" if subset else "")
             if sparse
             else ""
