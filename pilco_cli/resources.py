@@ -66,6 +66,10 @@ _FIT_TRAIN_NN = 9
 # ... beside the E matrices K̃_a⁻¹ of the finished model: the last output's one-output model,
 # the Gram matrix, its factor and se_kernel's temporaries while it is built.
 _FIT_BUILD_NN = 8
+# n x M arrays held by the FITC likelihood and its gradient (core.sparse.fitc_nll), and
+# M x M arrays per output of the FITC likelihood and of the sparse model.
+_FITC_NM = 8
+_FITC_MM = 8
 # n x n matrices of one moment-matching step beyond the model's E (core.kernels.se_moments: Q
 # and iK ∘ Q), and those of building the model from model.npz (core.gp.GP: K̃, L, temporaries).
 _MM_STEP_NN = 3
@@ -118,29 +122,40 @@ class Available:
 # ----------------------------------------------------------------------------- the estimates
 
 
-def fit_estimate(n: int, D: int, E: int, *, stage: str = "fit") -> Estimate:
+def fit_estimate(
+    n: int, D: int, E: int, *, M: int | None = None, n_hyp: int | None = None, stage: str = "fit"
+) -> Estimate:
     """Peak memory of ``pilco fit``: training E GP outputs on n points of D inputs.
 
     Dominant arrays: n x n matrices. Training one output (:func:`core.gp.neg_log_likelihood`
     with its gradient) holds :data:`_FIT_TRAIN_NN` of them at once; the finished model
     (:class:`core.gp.GP`) holds E matrices K̃_a⁻¹ (E, n, n) and is built beside
     :data:`_FIT_BUILD_NN` more. The inputs and targets, (n, D) and (n, E), and their centred
-    and scaled copies are the linear term.
+    and scaled copies are the linear term. A sparse fit (``M`` pseudo-inputs) trains the
+    hyperparameters on ``n_hyp`` points (a subset; None: all n), so its n x n matrices are
+    n_hyp x n_hyp, and then holds :data:`_FITC_NM` n x M and :data:`_FITC_MM` E x M x M
+    arrays of the FITC likelihood, its gradient and the sparse model
+    (:mod:`core.sparse`).
 
     Returns
     -------
     Estimate
     """
-    nn = FLOAT * n * n * max(_FIT_TRAIN_NN, E + _FIT_BUILD_NN)
+    m = n if n_hyp is None else min(n, n_hyp)
+    k = max(_FIT_TRAIN_NN, E + _FIT_BUILD_NN)
+    nn = FLOAT * m * m * k
+    if M is not None:
+        nn += FLOAT * (n * M * (_FITC_NM + D) + E * M * M * _FITC_MM)
     linear = FLOAT * n * (D + E) * 8
+    sparse = f", M = {M} pseudo-inputs (hyperparameters on {m} points)" if M is not None else ""
     return Estimate(
         stage=stage,
         bytes=int(nn + linear + OVERHEAD),
         sizes=f"n = {n} training points (every step of the training trials), D = {D} GP "
-        f"inputs, E = {E} outputs",
-        dominant=f"the {max(_FIT_TRAIN_NN, E + _FIT_BUILD_NN)} n x n matrices of the GP "
-        f"({format_bytes(FLOAT * n * n)} each)",
-        remedy="train on fewer or shorter trials (system.horizon; each step is a training point)",
+        f"inputs, E = {E} outputs{sparse}",
+        dominant=f"the {k} n x n matrices of the GP ({format_bytes(FLOAT * m * m)} each)",
+        remedy="train on fewer or shorter trials (system.horizon; each step is a training point)"
+        + (", or a smaller model.hyp_subset / model.inducing" if M is not None else ""),
     )
 
 

@@ -383,7 +383,7 @@ def optimize(
         typer.echo(f"iteration {it}: optimising {rel} again ({why})")
     # 5) memory; the problems (optimised on, predicted with) and the number of restarts
     estimate = optimize_estimate(
-        n=int(model_doc["n"]),
+        n=int(model_doc.get("M", model_doc["n"])),  # a sparse model's support: M points
         D=len(system.state_names),
         A=len(system.angle_indices),
         F=len(system.control_names),
