@@ -106,6 +106,18 @@ def test_estimates_bound_the_measured_peaks_of_fit_and_optimize(
     assert opt_peak <= opt_est <= 3 * opt_peak, (sizes, opt_peak, opt_est)
 
 
+def test_the_estimate_of_a_sparse_fit_bounds_its_peak(cli, write, tmp_path):
+    """A sparse fit: hyperparameters on a subset of n_hyp points, then FITC on M."""
+    sets = ("model.kind=sparse", "model.inducing=40", "model.hyp_subset=150")
+    run = pendulum_run(cli, write, tmp_path, 30, 15, *sets, "model.inducing_max_iter=5")
+    n = 30 * 15
+    peak = traced_peak(fit, run, iteration=1, max_memory="none")
+    est = fit_estimate(n, D + A + F, D, M=40, n_hyp=150).bytes
+    assert peak <= est <= 3 * peak + resources.OVERHEAD, (peak, est)
+    # far below the full GP's estimate on all n points, which its n x n matrices dominate
+    assert est < fit_estimate(n, D + A + F, D).bytes
+
+
 def test_estimates_grow_with_the_sizes():
     small = fit_estimate(1000, 6, 4).bytes
     assert fit_estimate(2000, 6, 4).bytes > 3.5 * (small - resources.OVERHEAD)
