@@ -10,8 +10,9 @@ For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
 
 * training time: the full GP (:func:`core.gp.fit`, all n points; run in a child process and
   given up after ``--full-limit`` = 300 s) and the sparse GP as ``pilco fit`` trains it: the
-  full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1500 points when n is
-  larger), then the pseudo-inputs by the FITC likelihood (:func:`core.sparse.fit_sparse`,
+  full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1000 points when n is
+  larger), then the pseudo-inputs (first chosen by ``--inducing-init``, farthest-point by
+  default) by the FITC likelihood (:func:`core.sparse.fit_sparse`,
   hyperparameters held; with M >= n the training inputs, untrained); the two phases are
   shown separately;
 * one moment-matching call (:class:`core.gp.GPBlock`, ``moment_matching``) at a Gaussian
@@ -112,7 +113,10 @@ def train_sparse(X, Y, args):
         D = X.shape[1]
         sp, t_u, peak_u = _traced(lambda: SparseGP(X, Y, X, H[:, :D], H[:, D], H[:, D + 1]))
         return sp, 0, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
-    U0 = initial_inducing(X, args.M, rng)
+    D = X.shape[1]
+    U0 = initial_inducing(
+        X, args.M, rng, method=args.inducing_init, scale=np.exp(H[:, :D].min(axis=0))
+    )
     (sp, info), t_u, peak_u = _traced(
         lambda: fit_sparse(X, Y, H, U0, max_iter=args.inducing_max_iter)
     )
@@ -152,8 +156,9 @@ def main() -> None:
     ap.add_argument("--M", type=int, default=300)
     ap.add_argument("--full-limit", type=float, default=300.0, help="seconds")
     ap.add_argument("--max-iter", type=int, default=300)
-    ap.add_argument("--inducing-max-iter", type=int, default=50)
-    ap.add_argument("--hyp-subset", type=int, default=1500)
+    ap.add_argument("--inducing-max-iter", type=int, default=20)
+    ap.add_argument("--inducing-init", choices=("farthest", "random"), default="farthest")
+    ap.add_argument("--hyp-subset", type=int, default=1000)
     ap.add_argument("--restarts", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()

@@ -38,7 +38,7 @@ Contents
 * :func:`fit_sparse` -- training of the pseudo-inputs (hyperparameters held, as the
   reference) or of both jointly, by L-BFGS-B.
 * :func:`initial_inducing` -- the first pseudo-inputs: a seeded random subset of the training
-  inputs, or a warm start completed by one.
+  inputs or a farthest-point selection among them, or a warm start completed by one.
 """
 
 from __future__ import annotations
@@ -371,7 +371,13 @@ class SparseGP(SEModel):
 
 
 def initial_inducing(
-    X: np.ndarray, M: int, rng: np.random.Generator, warm: np.ndarray | None = None
+    X: np.ndarray,
+    M: int,
+    rng: np.random.Generator,
+    warm: np.ndarray | None = None,
+    *,
+    method: str = "random",
+    scale: np.ndarray | None = None,
 ) -> np.ndarray:
     """The first pseudo-inputs of a training, of shape (min(M, n), D).
 
@@ -382,10 +388,21 @@ def initial_inducing(
     M : int
         Number of pseudo-inputs wanted (>= 1); at most n are used.
     rng : numpy.random.Generator
-        Draws the random subset (the stage's seeded generator).
+        Draws the random subset, or the first point of the farthest-point selection (the
+        stage's seeded generator).
     warm : ndarray of shape (M', D), optional
         The previous model's pseudo-inputs: its first min(M', M) rows are kept and the rest
-        are drawn from X.
+        are chosen from X.
+    method : {"random", "farthest"}
+        ``random``: a random subset of the training inputs (the reference's start).
+        ``farthest``: greedy farthest-point selection in the distance
+        ``‖(x - x') / scale‖``: each new pseudo-input is the training input farthest from
+        those chosen so far (from the warm rows, if any, else from one input drawn by
+        ``rng``), which spreads them over the region the data cover instead of
+        concentrating them where the data are dense.
+    scale : ndarray of shape (D,), optional
+        Length scales of the distance for ``farthest`` (e.g. the smallest length scale of
+        each input over the outputs); default: ones.
 
     Returns
     -------
@@ -394,23 +411,44 @@ def initial_inducing(
     Steps
     -----
     1) the rows kept from ``warm``;
-    2) the remaining rows: a random subset of the training inputs, without replacement.
+    2) the remaining rows: a random subset of the training inputs, without replacement, or
+       the farthest-point selection.
     """
     X = np.asarray(X, dtype=float)
     n, D = X.shape
     if M < 1:
         raise ValueError(f"need at least one pseudo-input, got M = {M}")
+    if method not in ("random", "farthest"):
+        raise ValueError(f"method must be 'random' or 'farthest', got {method!r}")
     M = min(M, n)
     # 1) warm rows
     keep = np.zeros((0, D)) if warm is None else np.asarray(warm, dtype=float)[:M]
     if keep.ndim != 2 or keep.shape[1] != D:
         raise ValueError(f"warm pseudo-inputs of shape {keep.shape}, expected (M', {D})")
-    # 2) random subset for the rest
     rest = M - keep.shape[0]
     if rest == 0:
         return keep.copy()
-    idx = np.sort(rng.choice(n, size=rest, replace=False))
-    return np.vstack([keep, X[idx]])
+    # 2) the rest
+    if method == "random":
+        idx = np.sort(rng.choice(n, size=rest, replace=False))
+        return np.vstack([keep, X[idx]])
+    scale = np.ones(D) if scale is None else np.asarray(scale, dtype=float)
+    if scale.shape != (D,) or not np.all(scale > 0):
+        raise ValueError(f"scale must be {D} positive length scales, got {scale}")
+    Z = X / scale
+    chosen: list[int] = []
+    if keep.shape[0]:
+        Zk = keep / scale
+        d2 = np.min(((Z[:, None, :] - Zk[None, :, :]) ** 2).sum(-1), axis=1)
+    else:
+        first = int(rng.integers(n))
+        chosen.append(first)
+        d2 = ((Z - Z[first]) ** 2).sum(-1)
+    while len(chosen) < rest:
+        i = int(np.argmax(d2))
+        chosen.append(i)
+        d2 = np.minimum(d2, ((Z - Z[i]) ** 2).sum(-1))
+    return np.vstack([keep, X[np.sort(chosen)]])
 
 
 @dataclass(frozen=True, eq=False)

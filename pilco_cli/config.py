@@ -384,14 +384,21 @@ class ModelConfig(_Section):
         description="what the FITC likelihood trains: the 'pseudo_inputs' with the full GP's "
         "hyperparameters held (the reference), or both 'joint'ly",
     )
+    inducing_init: Literal["farthest", "random"] = Field(
+        "farthest",
+        description="first pseudo-inputs of the sparse GP: 'farthest'-point selection among "
+        "the training inputs (in units of the shortest length scale of each input; more "
+        "accurate on held-out cart-pole transitions in every case measured, README) or a "
+        "'random' subset (the reference)",
+    )
     inducing_max_iter: int = Field(
-        50,
+        20,
         ge=1,
-        description="L-BFGS-B iterations of the sparse GP's FITC training (50: on held-out "
-        "cart-pole transitions 30 were as accurate as 300, at a tenth of the time)",
+        description="L-BFGS-B iterations of the sparse GP's FITC training (20: on held-out "
+        "cart-pole transitions more were no more accurate, README)",
     )
     hyp_subset: int = Field(
-        1500,
+        1000,
         ge=2,
         description="sparse GP only: when n exceeds it, the full GP's hyperparameters are "
         "trained on a seeded random subset of this many training points",

@@ -524,14 +524,16 @@ def _fit_sparse(
     nll : ndarray of shape (E,)
         FITC NLL per output.
     doc : dict
-        ``init`` ("warm", "random" or "training_inputs"), ``train``, ``max_iter``,
+        ``init`` ("warm", "random", "farthest" or "training_inputs"), ``train``, ``max_iter``,
         ``hyp_subset`` (size or None), ``n_evals``, ``seconds``, ``objective_start``,
         ``objective``, ``nll_full`` (per output, None where K̃ cannot be factorised) and
         ``nll_gap`` (Σ nll - Σ nll_full, or None).
 
     Steps
     -----
-    1) the first pseudo-inputs (:func:`core.sparse.initial_inducing`, warm if given); with
+    1) the first pseudo-inputs (:func:`core.sparse.initial_inducing` by
+       ``model.inducing_init``, in the distance of the shortest length scale of each input
+       over the outputs; warm if given); with
        M = n the training inputs themselves, and no training (step 2 skipped: the sparse
        model is then the full GP up to the ridge);
     2) :func:`core.sparse.fit_sparse`;
@@ -549,8 +551,9 @@ def _fit_sparse(
         init = "training_inputs"
     else:
         # 1) first pseudo-inputs
-        U0 = initial_inducing(X, M, rng, warm=warm_U)
-        init = "warm" if warm_U is not None else "random"
+        scale = np.exp(H[:, :D].min(axis=0))  # the shortest length scale of each input
+        U0 = initial_inducing(X, M, rng, warm=warm_U, method=mc.inducing_init, scale=scale)
+        init = "warm" if warm_U is not None else mc.inducing_init
         # 2) FITC training
         kw = {
             "max_iter": mc.inducing_max_iter,

@@ -76,7 +76,7 @@ def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(auto_run, t
     ]
     np.testing.assert_allclose([d2["nll_full"][o] for o in d2["output_names"]], full, rtol=1e-9)
     assert abs(d2["nll_gap"] - (nll.sum() - sum(full))) < 1e-9
-    assert d2["fit"]["model_kind"] == "sparse" and d2["fit"]["sparse"]["init"] == "random"
+    assert d2["fit"]["model_kind"] == "sparse" and d2["fit"]["sparse"]["init"] == "farthest"
     assert d2["fit"]["sparse"]["hyp_subset"] is None and d2["fit"]["sparse"]["n_evals"] > 1
     figs = RunDir.open(ref).ledger.iterations[2].stages["fit"].figures
     assert figs["model_kind"] == "sparse" and figs["M"] == 15
@@ -193,7 +193,9 @@ def test_benchmark_helpers_on_a_tiny_problem():
     assert X.shape == (50, 6) and Y.shape == (50, 4)
     Xt, Yt = b.transitions(30, seed=1)
     assert not np.isin(Xt[:, 0], X[:, 0]).any()  # other trials
-    args = argparse.Namespace(M=10, hyp_subset=40, max_iter=5, restarts=0, inducing_max_iter=5)
+    args = argparse.Namespace(
+        M=10, hyp_subset=40, max_iter=5, restarts=0, inducing_max_iter=5, inducing_init="farthest"
+    )
     sp, evals, t_hyp, t_u, peak, n_hyp = b.train_sparse(X, Y, args)
     assert isinstance(sp, SparseGP) and sp.M == 10 and n_hyp == 40 and evals >= 1
     mse, nlpd = b.accuracy(sp, Xt, Yt)

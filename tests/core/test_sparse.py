@@ -253,6 +253,43 @@ def test_initial_inducing():
         initial_inducing(X, 0, rng)
 
 
+def _covering_radius(U, X, scale):
+    """The largest distance from a training input to its nearest pseudo-input."""
+    d2 = (((X[:, None, :] - U[None, :, :]) / scale) ** 2).sum(-1)
+    return float(np.sqrt(d2.min(axis=1).max()))
+
+
+def test_farthest_point_inducing_inputs():
+    rng = np.random.default_rng(15)
+    # dense near the origin, a few points far out: a random subset misses the far ones
+    X = np.vstack([0.1 * rng.normal(size=(190, 2)), rng.uniform(-5, 5, size=(10, 2))])
+    scale = np.array([1.0, 2.0])
+    U = initial_inducing(X, 12, np.random.default_rng(1), method="farthest", scale=scale)
+    assert U.shape == (12, 2) and len({tuple(u) for u in U}) == 12
+    assert all(any(np.array_equal(u, x) for x in X) for u in U)  # a subset of the inputs
+    np.testing.assert_array_equal(
+        U, initial_inducing(X, 12, np.random.default_rng(1), method="farthest", scale=scale)
+    )
+    # greedy farthest-point: each chosen point is the farthest from those before it, so the
+    # covering radius is at most that of any random subset here (2-approximation bound)
+    r_far = _covering_radius(U, X, scale)
+    r_rand = [
+        _covering_radius(initial_inducing(X, 12, np.random.default_rng(k)), X, scale)
+        for k in range(20)
+    ]
+    assert r_far <= min(r_rand), (r_far, min(r_rand))
+    # a warm start is kept and completed by the inputs farthest from it
+    warm = X[:3].copy()
+    W = initial_inducing(X, 5, rng, warm=warm, method="farthest", scale=scale)
+    np.testing.assert_array_equal(W[:3], warm)
+    d = (((X - warm[:, None, :]) / scale) ** 2).sum(-1).min(axis=0)
+    assert any(np.array_equal(W[3], x) or np.array_equal(W[4], x) for x in X[[np.argmax(d)]])
+    with pytest.raises(ValueError, match="method"):
+        initial_inducing(X, 5, rng, method="kmeans")
+    with pytest.raises(ValueError, match="positive length scales"):
+        initial_inducing(X, 5, rng, method="farthest", scale=np.array([1.0, 0.0]))
+
+
 @pytest.mark.parametrize("joint", [False, True])
 def test_fit_sparse_lowers_the_fitc_nll(joint):
     rng = np.random.default_rng(14)
