@@ -1,4 +1,6 @@
-"""Composing blocks: the chain rule in one place (MATH.md §5 and §6b "Chaining blocks").
+"""Composing blocks: the chain rule in one place.
+
+See docs/maths.md §long-term-prediction and §chaining-blocks.
 
 One joint Gaussian ``N(m, s)`` is kept over a growing vector ``[x, sin/cos, u, ...]`` of
 length N. A block (contract of :mod:`core.moments`) applied to the entries ``I`` of the joint
@@ -126,7 +128,7 @@ def append(
 ) -> tuple[Joint, Moments]:
     """Apply ``block`` to the entries ``idx`` of the joint and append its outputs.
 
-    MATH.md §6b "Chaining blocks".
+    docs/maths.md §chaining-blocks.
 
     Parameters
     ----------

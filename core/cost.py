@@ -1,4 +1,4 @@
-"""Cost blocks: the immediate cost ``c(v)`` of a Gaussian input, exactly (MATH.md §6).
+"""Cost blocks: the immediate cost ``c(v)`` of a Gaussian input, exactly (docs/maths.md §costs).
 
 A cost block reads the entries ``v`` of the joint Gaussian that the cost depends on (for the
 tip costs: the augmented state entries ``[x, sin theta, cos theta]``), ``v ~ N(m, s)`` of
@@ -17,7 +17,7 @@ For a symmetric positive semi-definite ``B`` and ``d = v - z``, ``dm = m - z``:
     dL/dm = -L T dm,   dL/ds = L (1/2 t t^T - 1/2 T),   t = T dm.
 
 With ``c = 1 - exp(-1/2 d^T W d)``: ``E[c] = 1 - L(W)``, ``var[c] = L(2W) - L(W)^2`` (the
-MATH.md §6 formula ``E[exp(-d^T W d)] = L(2W)``) and ``C = L(W) T dm``. A scale mixture of
+docs/maths.md §costs formula ``E[exp(-d^T W d)] = L(2W)``) and ``C = L(W) T dm``. A scale mixture of
 widths ``sigma_k`` (``W_k = W / sigma_k^2``, costs averaged, as the MATLAB loss allows) uses
 ``L(W_k)`` and ``L(W_k + W_l)``; one width is the mixture with K = 1.
 """
@@ -108,7 +108,7 @@ def _gauss_exp(B: np.ndarray, dm: np.ndarray, s: np.ndarray, grad: bool):
 
 @dataclass(frozen=True, eq=False)
 class SaturatingCost:
-    """Saturating cost ``c(v) = 1 - exp(-1/2 (v - z)^T W (v - z))`` (MATH.md §6).
+    """Saturating cost ``c(v) = 1 - exp(-1/2 (v - z)^T W (v - z))`` (docs/maths.md §costs).
 
     With several ``widths`` sigma_k it is the scale mixture
     ``c(v) = 1 - mean_k exp(-1/2 (v - z)^T (W / sigma_k^2) (v - z))``; ``widths=None`` means
@@ -330,7 +330,7 @@ def _widths(width: float | Sequence[float]) -> np.ndarray:
 def cartpole_tip_cost(length: float, width: float | Sequence[float]) -> SaturatingCost:
     """Saturating tip-distance cost of the cart-pole on ``v = [x, sin theta, cos theta]``.
 
-    MATH.md §6: theta = 0 hangs down, theta = pi is upright; the tip is at
+    docs/maths.md §costs: theta = 0 hangs down, theta = pi is upright; the tip is at
     ``(x + l sin theta, -l cos theta)`` and the target tip at ``(0, l)``, so with
     ``z = [0, 0, -1]`` and ``C = [[1, l, 0], [0, 0, l]]`` the squared tip distance is
     ``|C (v - z)|^2`` and ``c = 1 - exp(-d^2 / (2 width^2))``.
@@ -357,7 +357,7 @@ def pendulum_tip_cost(length: float, width: float | Sequence[float]) -> Saturati
     """Saturating tip-distance cost of the pendulum on ``v = [sin theta, cos theta]``.
 
     Tip ``(l sin theta, -l cos theta)``, target ``(0, l)``: ``z = [0, -1]``,
-    ``C = [[l, 0], [0, l]]``, ``c = 1 - exp(-|C (v - z)|^2 / (2 width^2))`` (MATH.md §6).
+    ``C = [[l, 0], [0, l]]``, ``c = 1 - exp(-|C (v - z)|^2 / (2 width^2))`` (docs/maths.md §costs).
 
     Parameters
     ----------

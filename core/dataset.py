@@ -1,6 +1,7 @@
 """The one definition of "the GP's input": trig augmentation of states and training pairs.
 
-The augmented state (MATH.md §1 and §4) is ``[non-angle states in state order, sin θ_1,
+The augmented state (docs/maths.md §gp-model and §trig-augmentation) is ``[non-angle
+states in state order, sin θ_1,
 cos θ_1, sin θ_2, cos θ_2, ...]`` for the angle states θ_k in state order; the policy sees the
 augmented state and the GP sees ``[augmented state, u]``. For the cart-pole state
 ``[x, ẋ, θ̇, θ]`` that is ``[x, ẋ, θ̇, sin θ, cos θ]`` and, for the GP, ``[..., u]``.
@@ -123,7 +124,9 @@ class InputMap:
 
 
 def augment(x: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
-    """Replace each angle by its (sin, cos) pair, after the non-angle states (MATH.md §4).
+    """Replace each angle by its (sin, cos) pair, after the non-angle states.
+
+    See docs/maths.md §trig-augmentation.
 
     Parameters
     ----------
@@ -152,7 +155,9 @@ def training_data(
     angle_indices: Sequence[int],
     target_indices: Sequence[int],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """GP training pairs from trials (MATH.md §1): inputs ``[augment(x_t), u_t]``, targets Δ.
+    """GP training pairs from trials: inputs ``[augment(x_t), u_t]``, targets Δ.
+
+    See docs/maths.md §gp-model.
 
     Parameters
     ----------

@@ -1,7 +1,7 @@
 """A learned policy as one self-contained JSON file, and its numpy-only evaluator.
 
 ``pilco export RUN --out policy.json`` writes the file; this module reads it and computes the
-control of a measured state, as the rollout of ``pilco rollout`` does (MATH.md §3-4):
+control of a measured state, as the rollout of ``pilco rollout`` does (docs/maths.md §policies):
 
     u = clip(u_max (9 sin y + sin 3y) / 8, u_min, u_max),   y = pi~(z),   z = augment(x),
 
@@ -355,7 +355,7 @@ class ExportedPolicy:
         )
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """The control for the measured state ``x`` (module docstring, MATH.md §3-4).
+        """The control for the measured state ``x`` (module docstring, docs/maths.md §policies).
 
         Parameters
         ----------

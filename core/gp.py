@@ -1,4 +1,6 @@
-"""GP dynamics model: training, deterministic prediction and propagation blocks (MATH.md §1–2).
+"""GP dynamics model: training, deterministic prediction and propagation blocks.
+
+See docs/maths.md §gp-model, §moment-matching, §propagation-modes.
 
 One independent GP per output a = 1..E with the squared-exponential ARD kernel
 
@@ -104,7 +106,9 @@ def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def cholesky_jitter(A: np.ndarray, what: str = "matrix") -> tuple[np.ndarray, float]:
-    """Cholesky factor of a symmetric matrix, adding growing jitter on failure (MATH.md §1).
+    """Cholesky factor of a symmetric matrix, adding growing jitter on failure.
+
+    See docs/maths.md §gp-model.
 
     Parameters
     ----------
@@ -336,7 +340,7 @@ class SEModel:
 
 @dataclass(frozen=True, eq=False)
 class GP(SEModel):
-    """One independent SE-ARD GP per output, with derived K̃⁻¹ and β (MATH.md §1).
+    """One independent SE-ARD GP per output, with derived K̃⁻¹ and β (docs/maths.md §gp-model).
 
     Parameters
     ----------
@@ -460,7 +464,9 @@ class GP(SEModel):
 def neg_log_likelihood(
     hyp_a: np.ndarray, X: np.ndarray, y: np.ndarray, *, grad: bool = True, jitter: float = 0.0
 ) -> tuple[float, np.ndarray | None]:
-    """Negative log marginal likelihood of one output and its gradient (MATH.md §1).
+    """Negative log marginal likelihood of one output and its gradient.
+
+    See docs/maths.md §training-objective.
 
     ``nlml = ½ yᵀ K̃⁻¹ y + ½ log|K̃| + n/2 log 2π``;
     ``∂nlml/∂θ = ½ tr((K̃⁻¹ - ββᵀ) ∂K̃/∂θ)`` with ``β = K̃⁻¹ y``.
@@ -536,7 +542,9 @@ def penalty(
     snr_max: float = 500.0,
     power: int = PENALTY_POWER,
 ) -> tuple[float, np.ndarray]:
-    """Soft penalty on length scales and signal-to-noise ratio (MATH.md §1, MATLAB "hypCurb").
+    """Soft penalty on length scales and signal-to-noise ratio.
+
+    See docs/maths.md §training-objective, MATLAB "hypCurb".
 
     ``P(h) = Σ_d ((log ℓ_d - log std_d) / log ls_max)^p + ((log α - log σ_ε) / log snr_max)^p``
 
@@ -683,7 +691,9 @@ def fit(
     init: GP | np.ndarray | None = None,
     perturbation: float = 0.5,
 ) -> tuple[GP, FitInfo]:
-    """Train the hyperparameters of each output by L-BFGS-B with restarts (MATH.md §1).
+    """Train the hyperparameters of each output by L-BFGS-B with restarts.
+
+    See docs/maths.md §training-objective.
 
     Parameters
     ----------
@@ -891,12 +901,14 @@ class GPBlock:
         (:func:`core.kernels.se_moments` of its pseudo-inputs, β and ``iK``).
     mode : {"moment_matching", "linearization", "mean"}
         * ``moment_matching`` (default): exact moments of the GP prediction at a Gaussian
-          input (MATH.md §2), incl. the model uncertainty δ_ab(α_a² - tr(K̃_a⁻¹ Q^aa));
-        * ``linearization`` (MATH.md §2 "Ablations"): the posterior mean linearised at m,
+          input (docs/maths.md §moment-matching), incl. the model uncertainty
+          δ_ab(α_a² - tr(K̃_a⁻¹ Q^aa));
+        * ``linearization`` (docs/maths.md §propagation-modes): the posterior mean linearised at m,
           ``M = mean(m)``, ``S = J s Jᵀ + diag(var(m))``, ``C = Jᵀ`` with J = ∂mean/∂q at m;
         * ``mean``: a deterministic model without model uncertainty, the exact moments of the
           posterior mean function ``Σ_i β_ai k_a(q_i, ·)`` at N(m, s) (no variance term; this
-          differs from MATH.md's linearised "S = J s Jᵀ" in that the mean function's
+          differs from a linearised model's "S = J s Jᵀ" (docs/maths.md §propagation-modes)
+          in that the mean function's
           nonlinearity is propagated exactly).
 
     Attributes
@@ -946,7 +958,7 @@ class GPBlock:
 
 
 def _linearized(gp: SEModel, m: np.ndarray, s: np.ndarray, grad: bool) -> Moments:
-    """Moments of the GP linearised at m (MATH.md §2 "Ablations").
+    """Moments of the GP linearised at m (docs/maths.md §propagation-modes).
 
     Steps
     -----

@@ -1,4 +1,6 @@
-"""Squared-exponential kernel expectations under a Gaussian input (MATH.md §2, §3, §6b).
+"""Squared-exponential kernel expectations under a Gaussian input.
+
+See docs/maths.md §moment-matching, §rbf-policy, §separable-evaluation.
 
 One implementation serves the GP dynamics model (full moment matching, with the model
 variance term) and the RBF policy (the moments of the deterministic function
@@ -21,7 +23,8 @@ Numerics
   and ``G = R^{-1} s = t^{-1} B_ab^{-1} (t s t) t^{-1}``).
 * ``log Q^{ab}_ij`` is assembled in log space, all exponents combined, and exponentiated once:
   with ``a_i = Lambda_a^{-1} nu_i`` and ``b_j = Lambda_b^{-1} nu_j`` the separable form of
-  MATH.md §6b gives ``log Q_ij = kappa^a_i + kappa^b_j + a_i^T G b_j``, i.e. one matrix product
+  docs/maths.md §separable-evaluation gives
+  ``log Q_ij = kappa^a_i + kappa^b_j + a_i^T G b_j``, i.e. one matrix product
   of the augmented rows ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``.
 
 Cost per output pair: one n x n product and exponential, plus (derivatives only) one or two
@@ -38,7 +41,7 @@ __all__ = ["se_kernel", "se_moments"]
 
 
 def se_kernel(x: np.ndarray, X: np.ndarray, log_ell: np.ndarray, sf2: float = 1.0) -> np.ndarray:
-    """Squared-exponential (ARD) kernel matrix ``k(x_r, X_i)`` (MATH.md §1).
+    """Squared-exponential (ARD) kernel matrix ``k(x_r, X_i)`` (docs/maths.md §gp-model).
 
     Parameters
     ----------
@@ -105,8 +108,9 @@ def se_moments(
 ) -> Moments:
     """Moments of ``f_a(x) = sum_i beta_ai k_a(x_i, x)`` (+ GP variance) at ``x ~ N(m, s)``.
 
-    MATH.md §2 (mean, covariance, input-output covariance), §3 (RBF policy: no ``iK``) and
-    §6b (derivatives and the separable evaluation).
+    docs/maths.md §moment-matching (mean, covariance, input-output covariance),
+    §rbf-policy (no ``iK``)
+    and §separable-evaluation (derivatives, without n x n x D arrays).
 
     * ``M_a = beta_a^T r_a``, ``r_ai = alpha_a^2 |s Lambda_a^{-1} + I|^{-1/2}
       exp(-1/2 nu_i^T (s + Lambda_a)^{-1} nu_i)``, ``nu_i = x_i - m``;
@@ -155,7 +159,8 @@ def se_moments(
        derivatives, the row/column sums ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A``
        of the weight matrix ``W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa}``;
     4) assemble ``S``;
-    5) (grad) input derivatives of M, C (per output) and S (per pair), MATH.md §6b;
+    5) (grad) input derivatives of M, C (per output) and S (per pair),
+       docs/maths.md §moment-matching;
     6) (param_grad) parameter derivatives; ``nu_i = x_i - m`` so ``d/dx_i`` is ``-d/dm``
        restricted to term ``i``, and ``Lambda_a`` enters ``M_a``, ``C_a`` only through
        ``s + Lambda_a`` and ``|Lambda_a|``.
@@ -279,7 +284,7 @@ def se_moments(
     if not grad:
         return Moments(M=M, S=S, C=C)
 
-    # 5) input derivatives (MATH.md §6b)
+    # 5) input derivatives (docs/maths.md §moment-matching)
     # mean: dM/dm = C^T, dM/ds = 1/2 (sum_i w_i (P nu_i)(P nu_i)^T - M P)
     Vw = np.swapaxes(wnuP, 1, 2) @ nuP  # (E, D, D)
     dCdm_e = symmetrize(Vw) - M[:, None, None] * P  # (E, D, D), also 2 dM/ds

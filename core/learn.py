@@ -30,7 +30,9 @@ __all__ = [
 def augmented_gaussian(
     mu: np.ndarray, Sigma: np.ndarray, imap: InputMap
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Moments of the augmented state ``[non-angle states, sin θ, cos θ, ...]`` (MATH.md §4).
+    """Moments of the augmented state ``[non-angle states, sin θ, cos θ, ...]``.
+
+    See docs/maths.md §trig-augmentation.
 
     Parameters
     ----------
@@ -74,7 +76,7 @@ def policy_bounds(policy: Block, lengthscale_range: tuple[float, float] | None) 
 
 @dataclass(frozen=True, slots=True)
 class PolicyProblem:
-    """Everything J(θ) depends on besides θ (MATH.md §5-6).
+    """Everything J(θ) depends on besides θ (docs/maths.md §long-term-prediction).
 
     Attributes
     ----------

@@ -7,7 +7,8 @@ Gaussian):
 * ``M`` -- the output mean, of shape (E,);
 * ``S`` -- the output covariance, of shape (E, E), symmetric positive semi-definite;
 * ``C`` -- the input-output covariance premultiplied by the inverse input covariance,
-  ``C = s^{-1} cov[x, y]``, of shape (D, E) (the MATLAB PILCO convention, MATH.md §2), so that
+  ``C = s^{-1} cov[x, y]``, of shape (D, E) (the MATLAB PILCO convention,
+  docs/maths.md §blocks), so that
   the joint covariance of ``[x; y]`` is ``[[s, s C], [(s C)^T, S]]``.
 
 Derivatives are computed only when asked for (``grad=True``) and returned in a

@@ -1,4 +1,4 @@
-"""Pre-squash policies as uncertainty-propagating blocks (MATH.md §3).
+"""Pre-squash policies as uncertainty-propagating blocks (docs/maths.md §policies).
 
 Two policies ``pi~(x)`` on the augmented state ``x`` (of dimension D) with F outputs, both
 following the block contract of :mod:`core.moments` with parameters:
@@ -54,7 +54,7 @@ def _rows(x: np.ndarray, D: int) -> tuple[np.ndarray, bool]:
 
 @dataclass(frozen=True, eq=False)
 class LinearPolicy:
-    """Linear policy ``pi~(x) = A x + b`` (MATH.md §3).
+    """Linear policy ``pi~(x) = A x + b`` (docs/maths.md §linear-policy).
 
     Parameters
     ----------
@@ -179,7 +179,9 @@ class LinearPolicy:
 
 @dataclass(frozen=True, eq=False)
 class RBFPolicy:
-    """RBF-network policy written as a GP mean with pseudo data (MATH.md §3, MATLAB congp).
+    """RBF-network policy written as a GP mean with pseudo data.
+
+    See docs/maths.md §rbf-policy, MATLAB congp.
 
     ``pi~(x) = k(x, C) beta``, ``beta = (K + sn2 I)^{-1} y``, with the pseudo-inputs (centres)
     ``C = [c_1; ...; c_n_b]``, the pseudo-targets ``y`` (one column per control) and
@@ -395,7 +397,9 @@ class RBFPolicy:
         return np.concatenate([(gX + dXK).reshape(O, nD), dy, gL + dLK], axis=1)
 
     def __call__(self, m: np.ndarray, s: np.ndarray, *, grad: bool = False) -> Moments:
-        """Exact moments of the policy output at ``x ~ N(m, s)`` (MATH.md §2-3, §6b).
+        """Exact moments of the policy output at ``x ~ N(m, s)``.
+
+        See docs/maths.md §rbf-policy, §moment-matching.
 
         Parameters
         ----------
@@ -532,7 +536,7 @@ def init_rbf_policy(
     log_ell: np.ndarray,
     target_std: float = 0.1,
 ) -> RBFPolicy:
-    """PILCO's initial RBF policy (MATH.md "Published settings").
+    """PILCO's initial RBF policy (docs/maths.md §policy-initialisation).
 
     Parameters
     ----------

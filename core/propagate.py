@@ -1,10 +1,11 @@
 """Long-term prediction of the state distribution, the expected cost J(θ) and dJ/dθ.
 
-One step of MATH.md §5, composed from blocks by the chain helper (:mod:`core.chain`): the
+One step of docs/maths.md §long-term-prediction, composed from blocks by the chain helper
+(:mod:`core.chain`): the
 joint Gaussian over ``x_t`` grows by the trig features, the pre-squash policy output, the
 squashed control and the GP's predicted state change, and the next state is the affine map
-``x_{t+1} = x_t + Δ_t``. The policy gradient rides along in forward mode (MATH.md §5,
-"Policy gradient in forward mode") because every block returns its derivatives and
+``x_{t+1} = x_t + Δ_t``. The policy gradient rides along in forward mode (docs/maths.md
+§forward-mode-gradient) because every block returns its derivatives and
 :func:`core.chain.append` applies the chain rule.
 """
 
@@ -38,7 +39,7 @@ class Prediction:
     cost_var : ndarray of shape (H+1,)
         var[c(x_t)].
     J : float
-        Σ_{t=1..H} (E[c(x_t)] + b · std[c(x_t)]) (MATH.md §6, exploration weight b).
+        Σ_{t=1..H} (E[c(x_t)] + b · std[c(x_t)]) (docs/maths.md §costs, exploration weight b).
     dJdp : ndarray of shape (P,) or None
         Analytic gradient of J with respect to the policy parameters (when asked).
     """
@@ -76,14 +77,16 @@ def predict_trajectory(
     exploration: float = 0.0,
     grad: bool = False,
 ) -> Prediction:
-    """Predict ``p(x_1), ..., p(x_H)`` and the expected long-term cost (MATH.md §5–6).
+    """Predict ``p(x_1), ..., p(x_H)`` and the expected long-term cost.
+
+    See docs/maths.md §long-term-prediction.
 
     Parameters
     ----------
     policy : Block
         Pre-squash policy on the augmented state (``n_params`` = P parameters θ).
     u_max : ndarray of shape (F,)
-        Control bounds of the sine squashing (MATH.md §3).
+        Control bounds of the sine squashing (docs/maths.md §sine-squashing).
     dynamics : Block
         GP block on ``[augmented state, u]`` returning the state change Δ of shape (D,)
         (moment matching, linearisation or mean mode, :class:`core.gp.GPBlock`).
@@ -107,10 +110,11 @@ def predict_trajectory(
     Steps
     -----
     For t = 0..H, with the joint over x_t:
-    1) append sin/cos of the angles (MATH.md §4);
+    1) append sin/cos of the angles (docs/maths.md §trig-augmentation);
     2) the cost block on the augmented state: E[c(x_t)], var[c(x_t)] and their derivatives;
-    3) (t < H) the policy on the augmented state, then the sine squashing (MATH.md §3);
-    4) the dynamics block on [augmented state, u] gives Δ_t (MATH.md §2);
+    3) (t < H) the policy on the augmented state, then the sine squashing
+       (docs/maths.md §sine-squashing);
+    4) the dynamics block on [augmented state, u] gives Δ_t (docs/maths.md §propagation-modes);
     5) x_{t+1} = x_t + Δ_t: an affine map of the joint, keeping its first D entries.
     """
     D = imap.D
@@ -157,6 +161,6 @@ def predict_trajectory(
         # 5) x_{t+1} = x_t + Δ_t
         A = np.zeros((D, joint.m.size))
         A[:, :D] = np.eye(D)
-        A[np.arange(D), delta] = 1.0  # one GP output per state (MATH.md §1)
+        A[np.arange(D), delta] = 1.0  # one GP output per state (docs/maths.md §gp-model)
         joint = linear(joint, A)
     return Prediction(mu, Sigma, cost_mean, cost_var, float(J), dJdp)

@@ -1,4 +1,6 @@
-"""Sparse GP dynamics model: FITC pseudo-inputs (Snelson & Ghahramani 2006; MATH.md §1, §2).
+"""Sparse GP dynamics model: FITC pseudo-inputs (Snelson & Ghahramani 2006).
+
+Equations: docs/maths.md §sparse-gp.
 
 The same SE-ARD GPs per output as :mod:`core.gp` (same hyperparameters, same training inputs
 and targets from :func:`core.dataset.training_data`), with the FITC approximation built on M
@@ -15,7 +17,7 @@ the full GP: with ρ → 0 and ``M = n``, ``U = X`` the FITC model is the full G
 (Q = K, Λ = σ_ε² I).
 
 The FITC predictive at a deterministic input x has the full GP's form with the pseudo-inputs
-in place of the training inputs (MATH.md §2 "Sparse variant"):
+in place of the training inputs (docs/maths.md §sparse-gp):
 
     mean(x) = k(x, U)ᵀ β,                 β = B⁻¹ Kmn Λ⁻¹ y,
     var(x)  = α² - k(x, U)ᵀ iK k(x, U),   iK = Kmm⁻¹ - B⁻¹,

@@ -1,4 +1,6 @@
-"""Sine squashing of the policy output to the control bounds (MATH.md §3, the MATLAB gSat).
+"""Sine squashing of the policy output to the control bounds.
+
+See docs/maths.md §sine-squashing, the MATLAB gSat.
 
 ``u = u_max * (9 sin y + sin 3y) / 8`` elementwise, which maps the real line onto
 ``[-u_max, u_max]`` smoothly (it is the third-order Fourier truncation of a square wave). For
@@ -21,7 +23,9 @@ __all__ = ["SinSquash"]
 
 @dataclass(frozen=True, eq=False)
 class SinSquash:
-    """Elementwise sine squashing ``u = u_max * (9 sin y + sin 3y) / 8`` (MATH.md §3).
+    """Elementwise sine squashing ``u = u_max * (9 sin y + sin 3y) / 8``.
+
+    See docs/maths.md §sine-squashing.
 
     Input ``y ~ N(m, s)`` of dimension F (the pre-squash policy output), output ``u`` of
     dimension F with the exact mean, the exact covariance (cross-covariances between control

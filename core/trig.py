@@ -1,4 +1,6 @@
-"""Exact moments of sinusoids of a Gaussian: the trig augmentation of angles (MATH.md §4).
+"""Exact moments of sinusoids of a Gaussian: the trig augmentation of angles.
+
+See docs/maths.md §trig-augmentation.
 
 The one piece of maths here is :func:`sinusoid_moments`: the moments of ``y = A g(x)`` with
 features ``g_r(x) = sin(w_r^T x + phi_r)`` for ``x ~ N(m, s)``. It rests on the characteristic
@@ -6,7 +8,7 @@ function of a Gaussian,
 
     h(w, phi) = E[cos(w^T x + phi)] = exp(-1/2 w^T s w) cos(w^T m + phi),
 
-which gives every moment (MATH.md §3–4):
+which gives every moment (docs/maths.md §sinusoid-moments):
 
 * ``E[g_r] = h(w_r, phi_r - pi/2)``;
 * ``E[g_r g_q] = 1/2 (h(w_r - w_q, phi_r - phi_q) - h(w_r + w_q, phi_r + phi_q))``
@@ -64,7 +66,7 @@ def sinusoid_moments(
 ) -> Moments:
     """Exact moments of ``y = A g(x)``, ``g_r(x) = sin(Wf_r . x + phi_r)``, ``x ~ N(m, s)``.
 
-    MATH.md §3 (sine squashing) and §4 (trig augmentation); formulas in the module docstring.
+    docs/maths.md §sine-squashing and §trig-augmentation; formulas in the module docstring.
 
     Parameters
     ----------
@@ -138,7 +140,7 @@ def sinusoid_moments(
 
 @dataclass(frozen=True)
 class TrigBlock:
-    """Sin and cos of Gaussian angles, exactly (MATH.md §4, the MATLAB gTrig).
+    """Sin and cos of Gaussian angles, exactly (docs/maths.md §trig-augmentation, the MATLAB gTrig).
 
     Input: ``k`` angles ``theta ~ N(m, s)`` (D = k). Output (E = 2k):
     ``[sin theta_1, cos theta_1, sin theta_2, cos theta_2, ...]`` with the exact mean, the

@@ -48,7 +48,7 @@ The prediction, kind ``"pilco.prediction"`` (:data:`PREDICTION_KIND`)
 ``prediction.npz``: ``mu`` (H+1, D) and ``Sigma`` (H+1, D, D), the predicted state
 distribution at t = 0..H under the policy and the model; ``cost_mean`` (H+1,) and
 ``cost_var`` (H+1,), the immediate cost's mean and variance; ``J`` (0-d), their long-term sum
-(MATH.md §5-6).
+(docs/maths.md §long-term-prediction).
 
 The rollout, kind ``"pilco.rollout"`` (:data:`ROLLOUT_KIND`)
 ----------------------------------------------------------

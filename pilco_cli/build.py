@@ -6,7 +6,7 @@ Everything here is a pure function of the config, the system and (for the proble
 * :func:`input_map` -- the :class:`core.dataset.InputMap` of the system (state, angles,
   controls);
 * :func:`build_cost` -- the immediate cost on the augmented state ``[non-angle states, sin θ,
-  cos θ, ...]`` from ``[cost]`` (MATH.md §6);
+  cos θ, ...]`` from ``[cost]`` (docs/maths.md §costs);
 * :func:`initial_policy` -- the first policy from ``[policy]`` (PILCO's initialisation);
 * :func:`policy_problem` -- the :class:`core.learn.PolicyProblem` (horizon ``system.steps``,
   ``x0 ~ N(init_mean, diag(init_std²))``).

@@ -140,7 +140,7 @@ def mc_check(
         The exact function, vectorised: samples of shape (n, D) -> outputs of shape (n, E).
     extra_var : callable, optional
         Per-sample variance of independent output noise, (n, D) -> (n, E) (a GP's posterior
-        variance); added to the diagonal of the sample covariance (MATH.md "How to verify").
+        variance); added to the diagonal of the sample covariance (docs/maths.md §verification).
     """
     x = rng.multivariate_normal(m, s, size=n)
     y = g(x)

@@ -8,7 +8,7 @@ Conventions shared by both models (see the comments in the MJCF files): world x 
 horizontal (the rail), world z is up, the motion is planar in x-z; θ = 0 hangs down, θ = π
 is upright and positive θ swings the tip towards +x, so the ``tip`` site is at
 ``(x + l sin θ, -l cos θ)`` (cart-pole) or ``(l sin θ, -l cos θ)`` (pendulum) in (x, z),
-as the cost of MATH.md §6 assumes.
+as the cost of docs/maths.md §costs assumes.
 """
 
 from __future__ import annotations

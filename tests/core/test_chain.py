@@ -1,4 +1,7 @@
-"""Tests of core.chain: composing blocks and carrying parameter derivatives (MATH.md §6b)."""
+"""Tests of core.chain: composing blocks and carrying parameter derivatives.
+
+See docs/maths.md §chaining-blocks.
+"""
 
 from __future__ import annotations
 
@@ -202,7 +205,10 @@ def test_linear_moments_and_derivatives():
 
 
 def test_next_state_from_joint_like_propagation():
-    """x' = x + Δ read off the joint equals the MATH.md §5 update Σ + S + cov + cov^T."""
+    """x' = x + Δ read off the joint equals the update Σ + S + cov + cov^T.
+
+    See docs/maths.md §long-term-prediction.
+    """
     m0, s0, lin1, _ = _problem(4)
     lin = ParamLinear(np.vstack([lin1.A, lin1.A[:1]]), np.r_[lin1.b, 0.1])  # Δ of dim 3
     joint, mom = append(Joint.start(m0, s0), lin, [0, 1, 2])

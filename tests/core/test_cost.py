@@ -1,4 +1,4 @@
-"""Tests of core.cost: saturating and quadratic costs of a Gaussian input (MATH.md §6)."""
+"""Tests of core.cost: saturating and quadratic costs of a Gaussian input (docs/maths.md §costs)."""
 
 from __future__ import annotations
 
@@ -98,7 +98,7 @@ def test_pendulum_tip_cost_geometry(widths):
 
 
 def test_saturating_mean_and_variance_formulas():
-    """MATH.md §6 written with (I + S W)^{-1} directly, against the block."""
+    """docs/maths.md §costs written with (I + S W)^{-1} directly, against the block."""
     rng = np.random.default_rng(5)
     W = _random_W(rng, 3, 2) / 0.25**2
     z = rng.normal(size=3)

@@ -1,4 +1,7 @@
-"""Tests of core.kernels: SE-kernel expectations under a Gaussian input (MATH.md §2, §6b)."""
+"""Tests of core.kernels: SE-kernel expectations under a Gaussian input.
+
+See docs/maths.md §moment-matching, §separable-evaluation.
+"""
 
 from __future__ import annotations
 
@@ -49,7 +52,10 @@ def _gp_mean_var(x, X, beta, log_ell, sf2, iK):
 
 
 def _reference(X, beta, log_ell, sf2, m, s, iK=None):
-    """M, S, C straight from the MATH.md §2 formulas (n x n x D arrays; small problems only)."""
+    """M, S, C straight from the formulas (n x n x D arrays; small problems only).
+
+    See docs/maths.md §moment-matching.
+    """
     n, D = X.shape
     E = beta.shape[0]
     nu = X - m
@@ -142,7 +148,10 @@ def test_param_derivatives_fd(n, D, E, seed, with_iK):
 @pytest.mark.parametrize("with_iK", [False, True])
 @pytest.mark.parametrize("n, D, E, seed", CASES)
 def test_matches_direct_formulas(n, D, E, seed, with_iK):
-    """The separable log-space evaluation equals MATH.md §2 written out naively."""
+    """The separable log-space evaluation equals the moment-matching formulas written naively.
+
+    See docs/maths.md §moment-matching and §separable-evaluation.
+    """
     rng = np.random.default_rng(200 + seed)
     X, beta, log_ell, sf2, iK, m, s = _problem(rng, n, D, E)
     iK = iK if with_iK else None

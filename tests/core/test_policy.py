@@ -1,4 +1,4 @@
-"""Tests of core.policy: linear and RBF-network policies as blocks (MATH.md §3)."""
+"""Tests of core.policy: linear and RBF-network policies as blocks (docs/maths.md §policies)."""
 
 from __future__ import annotations
 

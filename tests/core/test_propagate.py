@@ -121,7 +121,10 @@ def test_exploration_term_gradient():
 
 
 def test_one_step_equals_blocks_composed_by_hand():
-    """The first predicted step equals MATH.md §5 assembled explicitly from the blocks."""
+    """The first predicted step equals one step of the prediction assembled from the blocks.
+
+    See docs/maths.md §long-term-prediction.
+    """
     system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=2)
     dyn = GPBlock(gp, "moment_matching")
     pred = predict_trajectory(policy, system.u_max, dyn, cost, imap, mu0, S0, 1)

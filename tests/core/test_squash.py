@@ -1,4 +1,4 @@
-"""Tests of core.squash: sine squashing of a Gaussian (MATH.md §3)."""
+"""Tests of core.squash: sine squashing of a Gaussian (docs/maths.md §sine-squashing)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of core.trig: sin/cos of Gaussian angles (MATH.md §4)."""
+"""Tests of core.trig: sin/cos of Gaussian angles (docs/maths.md §trig-augmentation)."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def test_trig_moments_mc(k, seed):
 
 
 def test_trig_matches_closed_forms_one_angle():
-    """The MATH.md §4 formulas for one angle, written out independently."""
+    """The docs/maths.md §trig-augmentation formulas for one angle, written out independently."""
     m, v = 0.7, 0.3
     mom = TrigBlock()(np.array([m]), np.array([[v]]))
     Es, Ec = np.exp(-v / 2) * np.sin(m), np.exp(-v / 2) * np.cos(m)
