@@ -79,6 +79,29 @@ def citations(path: Path) -> list[tuple[int, str, str | None]]:
     return out
 
 
+def test_every_cited_document_and_section_is_in_the_repository():
+    problems = []
+    cache: dict[Path, set[str]] = {}
+    n = 0
+    for path in source_files():
+        for line, name, anchor in citations(path):
+            n += 1
+            where = f"{path.relative_to(REPO)}:{line}"
+            if not name:
+                problems.append(f"{where}: {SECTION}{anchor} names no document before it")
+                continue
+            target = REPO / name
+            if not target.is_file():
+                problems.append(f"{where}: {name} is not a file of the repository")
+                continue
+            if anchor is not None and target.suffix == ".md":
+                found = cache.setdefault(target, anchors(target))
+                if anchor not in found:
+                    problems.append(f"{where}: {name} has no heading {SECTION}{anchor}")
+    assert not problems, "\n".join(problems)
+    assert n > 20  # the source does cite the documents
+
+
 def test_the_citation_scanner_finds_bad_citations(tmp_path):
     """The scanner sees a missing file, a missing section and a section without a file."""
     f = tmp_path / "x.py"
