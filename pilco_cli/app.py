@@ -633,6 +633,92 @@ def report(run: RunArg) -> None:
     write_report(run)
 
 
+@app.command()
+def sweep(
+    target: Annotated[
+        Path,
+        typer.Argument(
+            metavar="CONFIG|DIR",
+            help="A scenario config (a new sweep, with --seeds and --out) or a sweep directory "
+            "(resumed).",
+        ),
+    ],
+    seeds: Annotated[
+        str | None,
+        typer.Option(
+            "--seeds", metavar="SEEDS", help="Seeds of a new sweep: 0-19, 3, 0,2,5 or 0-4,10-12."
+        ),
+    ] = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid",
+            metavar="SECTION.KEY=V1,V2",
+            help="One axis of the grid: a config key and its values (TOML values, else "
+            "strings; commas inside [...] stay); every combination is one grid point; "
+            "repeatable.",
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="SECTION.KEY=VALUE",
+            help="Override one config value of every run (as for `pilco init`); repeatable.",
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", metavar="DIR", help="The sweep directory of a new sweep."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers",
+            min=1,
+            help="Worker processes of the local Dask cluster, one thread each (default: the "
+            "number of cores).",
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            metavar="ADDRESS",
+            help="A running Dask scheduler, e.g. tcp://host:8786, instead of a local cluster "
+            "(DIR must be at the same path on its workers).",
+        ),
+    ] = None,
+    retries: Annotated[
+        int,
+        typer.Option(
+            "--retries", min=0, help="Times a run whose process crashed (a signal) is retried."
+        ),
+    ] = 2,
+) -> None:
+    """Run `pilco run` for every grid point × seed on Dask: DIR/<point>/seed-SSS, DIR/sweep.json.
+
+    Each run is an ordinary run directory (`pilco status/report/view` work on it). Resumable:
+    `pilco sweep DIR` skips the done runs and resumes the others from their own files. One
+    progress line per change on stderr; a table per grid point at the end. `pilco
+    sweep-report DIR` writes the report.
+    """
+    from pilco_cli.stages.sweep import sweep as run_sweep
+
+    if workers is not None and scheduler is not None:
+        raise UserError("--workers and --scheduler exclude each other: give one of them")
+    run_sweep(
+        target,
+        seeds=seeds,
+        grid=grid or [],
+        sets=set_ or [],
+        out=out,
+        workers=workers,
+        scheduler=scheduler,
+        retries=retries,
+    )
+
+
 def main() -> None:
     """Entry point of the ``pilco`` console script."""
     app()
