@@ -463,7 +463,7 @@ def sweep(
                 )
                 fut.add_done_callback(lambda f, rid=r.id: events.put(("ended", (rid, f))))
                 futures[r.id] = fut
-            left = set(futures)
+            left, seen = set(futures), set()
             # 4) events
             try:
                 while left:
@@ -474,6 +474,7 @@ def sweep(
                             continue
                         rec.state, rec.started = "running", payload.get("started", now())
                         rec.attempts += 1
+                        seen.add(rec.id)
                         what = f"{rec.id} started (attempt {rec.attempts})"
                     else:
                         rid, fut = payload
@@ -482,6 +483,9 @@ def sweep(
                         left.discard(rid)
                         rec = by_id[rid]
                         rec.finished = now()
+                        if rid not in seen:  # its start event came late (or never)
+                            rec.attempts += 1
+                            rec.started = rec.started or rec.finished
                         try:
                             res = fut.result()
                         except Exception as e:  # a crash after the retries, a killed worker

@@ -1,0 +1,270 @@
+"""`pilco sweep`: a grid × seeds of tiny pendulum runs on Dask, killed workers, a killed and
+resumed sweep, bad input.
+
+The reference sweep (2 grid points × 2 seeds) runs once per module, in-process, on a Dask
+LocalCluster of 2 worker processes that the test starts on 127.0.0.1 (``--scheduler``). The
+disturbed sweeps run ``pilco sweep --workers 2`` (its own LocalCluster) in a subprocess: one
+has a worker process SIGKILLed while it runs a run, the other has the ``pilco sweep`` process
+itself SIGKILLed and is then resumed. Their run directories must hold the same artifacts as
+the reference's: trial files byte for byte, the npz arrays, the ledgers' figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from pilco_cli.lock import lock_holder
+from pilco_cli.rundir import RunDir
+from pilco_cli.sweep import load_sweep, save_sweep
+from tests.cli.conftest import PENDULUM, user_error
+from tests.cli.test_run import TINY, assert_same_run
+
+GRID = ("--grid", "model.propagation=moment_matching,mean")
+SEEDS = ("--seeds", "0-1")
+POINTS = ("propagation-moment_matching", "propagation-mean")
+RUNS = [f"{p}/seed-{s:03d}" for p in POINTS for s in (0, 1)]
+
+
+def sweep_args(out, *extra):
+    args = ["sweep", str(PENDULUM), *SEEDS, *GRID, "--out", str(out), *extra]
+    for item in TINY:
+        args += ["--set", item]
+    return args
+
+
+def ok(result):
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The undisturbed sweep, through ``--scheduler`` on a LocalCluster of the test's."""
+    from distributed import LocalCluster
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    out = tmp_path_factory.mktemp("sweep") / "ref"
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:
+        result = CliRunner().invoke(app, sweep_args(out, "--scheduler", cluster.scheduler_address))
+    ok(result)
+    return out, result
+
+
+def same_runs(sweep, ref):
+    """Every run of ``sweep`` holds the artifacts of the same run of ``ref``."""
+    for rid in RUNS:
+        run, other = sweep / rid, ref / rid
+        for f in sorted((other / "trials").iterdir()):
+            assert (run / "trials" / f.name).read_bytes() == f.read_bytes(), (rid, f.name)
+        for f in sorted(other.glob("iter-*/*.npz")):
+            assert (run / f.relative_to(other)).read_bytes() == f.read_bytes(), (rid, f)
+        assert_same_run(run, other, (1, 2))
+
+
+def test_the_reference_sweep(reference):
+    out, result = reference
+    ledger = load_sweep(out)
+    assert [r.id for r in ledger.runs] == RUNS
+    assert all(r.state == "done" and r.attempts == 1 and r.error is None for r in ledger.runs)
+    assert ledger.seeds == [0, 1] and ledger.grid[0].key == "model.propagation"
+    for r in ledger.runs:
+        rd = RunDir.open(out / r.id)
+        config = rd.load_config()
+        assert config.model.propagation == r.point["model.propagation"]
+        assert config.run.seed == r.seed and config.system.horizon == 1.0
+        assert r.figures["trials"] == len(rd.ledger.trials) == 3
+        assert (out / f"{r.id}.log").read_text().startswith("--- ")
+    # progress: one line per start and per end, then the table and the last line on stdout
+    started = [x for x in result.stderr.splitlines() if " started (attempt 1); " in x]
+    assert len(started) == 4 and all(" running, " in x for x in started)
+    lines = result.stdout.splitlines()
+    assert lines[0].split()[:2] == ["grid", "point"]
+    assert [x.split()[0] for x in lines[1:3]] == list(POINTS)
+    assert lines[-1] == f"{out}: all 4 run(s) done; `pilco sweep-report {out}`"
+
+
+def test_each_run_is_an_ordinary_run(cli, reference):
+    out, _ = reference
+    result = cli("status", out / RUNS[0])
+    assert result.exit_code == 0, result.output
+
+
+def test_the_same_sweep_again_does_nothing(cli, reference, tmp_path):
+    out, _ = reference
+    result = ok(cli(*sweep_args(out)))
+    assert "4 run(s), 4 done already, 0 to run" in result.stderr
+    assert "started" not in result.stderr
+    result = ok(cli("sweep", out))
+    assert "4 done already" in result.stderr
+
+
+def _popen(args, tmp_path, name):
+    err = open(tmp_path / f"{name}.stderr", "w")
+    return subprocess.Popen(
+        [sys.executable, "-m", "pilco_cli.app", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=err,
+        env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+    )
+
+
+def _running_run(out, proc, timeout=120.0):
+    """A run of the sweep in ``out`` whose process is mid-run: (run id, its pid)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the sweep ended before a run could be caught"
+        for rid in RUNS:
+            run = out / rid
+            if not (run / "trials" / "trial-001.mcap").exists():
+                continue  # not yet past its first learned trial
+            pid = lock_holder(run)
+            if pid is not None and not (run / "iter-002" / "rollout.npz").exists():
+                return rid, pid
+        time.sleep(0.02)
+    pytest.fail("no run was caught mid-run")
+
+
+def test_a_worker_killed_mid_run_is_retried_to_the_same_result(reference, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "K"
+    proc = _popen(sweep_args(out, "--workers", "2"), tmp_path, "kill")
+    rid, pid = _running_run(out, proc)
+    worker = psutil.Process(pid).ppid()
+    assert worker != proc.pid  # the run's parent is a worker process, not the sweep itself
+    assert psutil.Process(worker).ppid() == proc.pid  # ... of the sweep's LocalCluster
+    os.kill(worker, signal.SIGKILL)
+    assert proc.wait(timeout=240) == 0, (tmp_path / "kill.stderr").read_text()
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    ledger = load_sweep(out)
+    attempts = {r.id: r.attempts for r in ledger.runs}
+    assert attempts[rid] == 2 and all(r.state == "done" for r in ledger.runs), attempts
+    assert (out / f"{rid}.log").read_text().count("--- ") == 2  # the killed attempt's, the retry's
+    same_runs(out, ref)
+
+
+def test_a_killed_sweep_resumes_to_the_same_result(cli, reference, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "R"
+    proc = _popen(sweep_args(out, "--workers", "2"), tmp_path, "resume")
+    # 1) kill the sweep once a run is done and another is mid-run
+    deadline = time.monotonic() + 120
+    while not (out / "sweep.json").exists() or all(r.state != "done" for r in load_sweep(out).runs):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    rid, pid = _running_run(out, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    # 2) its workers and their runs end with it: no process holds a run's lock
+    deadline = time.monotonic() + 30
+    while any(lock_holder(out / r) is not None for r in RUNS if (out / r).is_dir()):
+        assert time.monotonic() < deadline, "a run outlived the killed sweep"
+        time.sleep(0.1)
+    ledger = load_sweep(out)
+    states = {r.id: r.state for r in ledger.runs}
+    assert states[rid] == "running" and "done" in states.values(), states
+    done_before = {r.id for r in ledger.runs if r.state == "done"}
+    # 3) resume
+    result = cli("sweep", out, "--workers", 2)
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert f"{len(done_before)} done already, {4 - len(done_before)} to run" in result.stderr
+    ledger = load_sweep(out)
+    assert all(r.state == "done" for r in ledger.runs)
+    assert all(r.attempts == 1 for r in ledger.runs if r.id in done_before)
+    same_runs(out, ref)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("--seeds", "0-"), "--seeds '0-': expected seeds as N, A-B"),
+        (("--seeds", "3-1"), "the range 3-1 is reversed"),
+        (("--seeds", "1,1"), "seed(s) [1] appear more than once"),
+        (("--seeds", "0", "--grid", "model.propagation"), "expected section.key=v1,v2"),
+        (("--seeds", "0", "--grid", "model.propagation=mean,"), "no empty value"),
+        (("--seeds", "0", "--grid", "model.nope=1,2"), "model.nope"),
+        (("--seeds", "0", "--grid", "model.propagation=mean,bogus"), "propagation-bogus"),
+        (("--seeds", "0", "--grid", "run.seed=1,2"), "the seeds are given by --seeds"),
+        (("--seeds", "0", "--grid", "model.restarts=1,1"), "a value appears more than once"),
+        (("--seeds", "0", "--grid", "model.restarts=1,2", "--set", "model.restarts=0"), "also"),
+        (("--grid", "model.restarts=1,2"), "--seeds is needed"),
+    ],
+)
+def test_bad_options_are_one_error_line(cli, tmp_path, args, needle):
+    err = user_error(cli("sweep", PENDULUM, "--out", tmp_path / "S", *args), needle)
+    assert err.count("\n") == 1
+    assert not (tmp_path / "S").exists()  # nothing written
+
+
+def test_a_mismatched_or_damaged_sweep_directory_is_refused(cli, reference, tmp_path):
+    ref, _ = reference
+    before = (ref / "sweep.json").read_bytes()
+    err = user_error(cli(*sweep_args(ref), "--set", "model.max_iter=21"), "holds another sweep")
+    assert "config (with --set) differ" in err
+    args = ["sweep", PENDULUM, "--seeds", "0-2", *GRID, "--out", ref]
+    for item in TINY:
+        args += ["--set", item]
+    assert "its seeds differ" in user_error(cli(*args), "holds another sweep")
+    user_error(cli("sweep", ref, "--seeds", "0-1"), "only apply to a new sweep")
+    user_error(cli("sweep", PENDULUM, "--seeds", "0"), "--out DIR is needed")
+    user_error(cli("sweep", ref, "--workers", 1, "--scheduler", "tcp://127.0.0.1:1"), "exclude")
+    assert (ref / "sweep.json").read_bytes() == before
+    # an --out that holds other files; a sweep directory whose ledger is damaged
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    user_error(cli("sweep", PENDULUM, "--seeds", "0", "--out", other), "is not a sweep directory")
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "sweep.json").write_text(json.dumps({"format_version": 1, "seeds": "x"}))
+    err = user_error(cli("sweep", damaged), "is not a valid sweep ledger")
+    assert "seeds" in err and "created: required field missing" in err
+    (damaged / "sweep.json").write_text("{")
+    user_error(cli("sweep", damaged), "is damaged (not JSON")
+    user_error(cli("sweep", tmp_path / "nowhere"), "not found")
+
+
+def test_a_run_that_fails_with_a_user_error_is_failed_with_its_message(cli, reference, tmp_path):
+    """A run directory taken by other files: `pilco init` refuses, the run is ``failed`` with
+    that message (not retried), the sweep ends with one error line; the other runs stay done."""
+    ref, _ = reference
+    out = tmp_path / "F"
+    shutil.copytree(ref, out)
+    ledger = load_sweep(out)
+    ledger.runs[1].state = "pending"
+    save_sweep(out, ledger)
+    shutil.rmtree(out / RUNS[1])
+    (out / RUNS[1]).mkdir()
+    (out / RUNS[1] / "mine.txt").write_text("not a run")
+    result = cli("sweep", out, "--workers", 1)
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    # the progress lines, then one error line
+    lines = result.stderr.splitlines()
+    assert all(x.startswith(f"{x[:20]} sweep {out}: ") for x in lines[:-1])
+    err = lines[-1]
+    assert err.startswith(f"error: 1 of 4 run(s) failed, the first {RUNS[1]}: ")
+    assert "exists and is not a pilco run directory" in err
+    run = load_sweep(out).runs[1]
+    assert run.state == "failed" and run.attempts == 2  # the reference's attempt, this one
+    assert run.error.startswith(f"{out / RUNS[1]} exists and is not a pilco run directory")
+    assert [r.state for r in load_sweep(out).runs] == ["done", "failed", "done", "done"]
+    assert (out / RUNS[1] / "mine.txt").read_text() == "not a run"
