@@ -719,6 +719,37 @@ def sweep(
     )
 
 
+@app.command("sweep-report")
+def sweep_report(
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="The sweep directory.")],
+    long_s: Annotated[
+        float,
+        typer.Option(
+            "--long-s",
+            metavar="S",
+            min=0.0,
+            help="Also run each successful run's final policy for a trial of S seconds on the "
+            "system (0: off; the report then only reads files).",
+        ),
+    ] = 0.0,
+    long_draws: Annotated[
+        int,
+        typer.Option(
+            "--long-draws", min=0, help="With --long-s: more such trials from fresh initial states."
+        ),
+    ] = 0,
+) -> None:
+    """Write the sweep's report: DIR/report.html, DIR/summary.json, DIR/solved_curve.png.
+
+    Per grid point the success rate, the interaction time to the first success (median,
+    quartiles, worst), the runs solved by the stopping rule and the wall time; the fraction
+    of runs solved against interaction time, one line per grid point; a table per seed.
+    """
+    from pilco_cli.stages.sweep_report import sweep_report as write
+
+    write(directory, long_s=long_s, draws=long_draws)
+
+
 def main() -> None:
     """Entry point of the ``pilco`` console script."""
     app()

@@ -11,6 +11,8 @@ the reference's: trial files byte for byte, the npz arrays, the ledgers' figures
 
 from __future__ import annotations
 
+import base64
+import io
 import json
 import os
 import shutil
@@ -18,7 +20,9 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
+import numpy as np
 import psutil
 import pytest
 
@@ -28,9 +32,9 @@ from pilco_cli.sweep import load_sweep, save_sweep
 from tests.cli.conftest import PENDULUM, user_error
 from tests.cli.test_run import TINY, assert_same_run
 
-GRID = ("--grid", "model.propagation=moment_matching,mean")
+GRID = ("--grid", "loop.success.threshold=2.0,1e-9")
 SEEDS = ("--seeds", "0-1")
-POINTS = ("propagation-moment_matching", "propagation-mean")
+POINTS = ("threshold-2.0", "threshold-1e-09")
 RUNS = [f"{p}/seed-{s:03d}" for p in POINTS for s in (0, 1)]
 
 
@@ -83,13 +87,19 @@ def test_the_reference_sweep(reference):
     ledger = load_sweep(out)
     assert [r.id for r in ledger.runs] == RUNS
     assert all(r.state == "done" and r.attempts == 1 and r.error is None for r in ledger.runs)
-    assert ledger.seeds == [0, 1] and ledger.grid[0].key == "model.propagation"
+    assert ledger.seeds == [0, 1] and ledger.grid[0].key == "loop.success.threshold"
     for r in ledger.runs:
         rd = RunDir.open(out / r.id)
         config = rd.load_config()
-        assert config.model.propagation == r.point["model.propagation"]
+        assert config.loop.success.threshold == r.point["loop.success.threshold"]
         assert config.run.seed == r.seed and config.system.horizon == 1.0
         assert r.figures["trials"] == len(rd.ledger.trials) == 3
+        # threshold 2.0: every judged trial succeeds, the first after 2 s (2 of 3 in a row:
+        # not solved); 1e-9: none does
+        ok = r.point["loop.success.threshold"] == 2.0
+        want = (2, 2.0) if ok else (None, None)
+        assert (r.figures["first_success"], r.figures["interaction_s"]) == want
+        assert r.figures["solved"] is False
         assert (out / f"{r.id}.log").read_text().startswith("--- ")
     # progress: one line per start and per end, then the table and the last line on stdout
     started = [x for x in result.stderr.splitlines() if " started (attempt 1); " in x]
@@ -98,6 +108,10 @@ def test_the_reference_sweep(reference):
     assert lines[0].split()[:2] == ["grid", "point"]
     assert [x.split()[0] for x in lines[1:3]] == list(POINTS)
     assert lines[-1] == f"{out}: all 4 run(s) done; `pilco sweep-report {out}`"
+    assert result.stderr.splitlines()[-1].endswith(
+        "4/4 done, 0 running, 0 failed, 0 pending; interaction time to the first success: best "
+        "2.0 s, median 2.0 s (2 of 4 done run(s) succeeded)"
+    )
 
 
 def test_each_run_is_an_ordinary_run(cli, reference):
@@ -268,3 +282,146 @@ def test_a_run_that_fails_with_a_user_error_is_failed_with_its_message(cli, refe
     assert run.error.startswith(f"{out / RUNS[1]} exists and is not a pilco run directory")
     assert [r.state for r in load_sweep(out).runs] == ["done", "failed", "done", "done"]
     assert (out / RUNS[1] / "mine.txt").read_text() == "not a run"
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+@pytest.fixture(scope="module")
+def report(reference, tmp_path_factory):
+    """``pilco sweep-report`` of a copy of the reference sweep: (click result, directory)."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    ref, _ = reference
+    out = tmp_path_factory.mktemp("sweep-report") / "ref"
+    shutil.copytree(ref, out)
+    result = CliRunner().invoke(
+        app, ["sweep-report", str(out), "--long-s", "2", "--long-draws", "3"]
+    )
+    ok(result)
+    return result, out
+
+
+def test_report_figures(report):
+    result, out = report
+    assert result.stdout.splitlines()[:2] == [
+        "threshold-2.0: 2/2 run(s) with a successful trial, median 2.0 s of interaction to the "
+        "first; solved 0/2",
+        "threshold-1e-09: 0/2 run(s) with a successful trial; solved 0/2",
+    ]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["format_version"] == 1 and s["sweep"]["seeds"] == [0, 1]
+    assert s["sweep"]["counts"] == {"pending": 0, "running": 0, "done": 4, "failed": 0}
+    good, bad = s["points"]
+    assert (good["slug"], good["successes"], good["success_rate"], good["solved"]) == (
+        "threshold-2.0",
+        2,
+        1.0,
+        0,
+    )
+    assert good["interaction_s"] == dict.fromkeys(("median", "q1", "q3", "best", "worst"), 2.0)
+    assert good["curve"] == {"interaction_s": [2.0, 2.0], "fraction_solved": [0.5, 1.0]}
+    assert (bad["successes"], bad["success_rate"], bad["interaction_s"]["median"]) == (0, 0.0, None)
+    assert bad["curve"] == {"interaction_s": [], "fraction_solved": []}
+    ledger = load_sweep(out)
+    for row, r in zip(s["runs"], ledger.runs, strict=True):
+        assert (row["id"], row["seed"], row["state"], row["wall_s"]) == (
+            r.id,
+            r.seed,
+            r.state,
+            r.wall_s,
+        )
+        assert row["trials"] == 3 and row["first_success"] == r.figures["first_success"]
+        # the longer trials ran for the successful runs only (judged by their own threshold)
+        assert (row["long_success"], row["long_robust"]) == (
+            (True, 3) if r.point["loop.success.threshold"] == 2.0 else (None, None)
+        )
+    for name in ("report.html", "summary.json", "solved_curve.png"):
+        assert (out / name).is_file()
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_report_page_has_the_curve_and_the_tables(report):
+    from PIL import Image
+
+    from tests.cli.test_report import _parse
+
+    _, out = report
+    page = _parse(out / "report.html")
+    assert page.errors == [] and page.stack == [] and page.scripts == 0 and page.links == []
+    (img,) = page.images
+    prefix = "data:image/png;base64,"
+    data = base64.b64decode(img["src"][len(prefix) :], validate=True)
+    assert data == (out / "solved_curve.png").read_bytes()
+    with Image.open(io.BytesIO(data)) as im:
+        assert im.format == "PNG" and im.size[0] > 500
+        assert np.unique(np.asarray(im.convert("L"))).size > 10
+    rows = page.rows
+    point_rows = [r for r in rows if r and r[0] in POINTS]
+    assert [r[:5] for r in point_rows] == [
+        ["threshold-2.0", "2", "2", "0", "2/2"],
+        ["threshold-1e-09", "2", "2", "0", "0/2"],
+    ]
+    assert point_rows[0][5:10] == ["2", "2", "2", "2", "2"] and point_rows[0][10] == "0/2"
+    seed_rows = [r for r in rows if r and r[0] in ("0", "1") and r[1] == "done"]
+    assert len(seed_rows) == 4  # one table per grid point, a row per seed
+    assert [r[3] for r in seed_rows] == ["2", "2", "", ""]  # the first successful trial
+
+
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    from PIL import Image
+
+    from tests.cli.test_report import REQUIRE_CHROMIUM, _chromium
+
+    _, out = report
+    browser = _chromium()
+    if browser is None:
+        assert not REQUIRE_CHROMIUM, "PILCO_REQUIRE_CHROMIUM=1 but no chromium on PATH"
+        warnings.warn(
+            "no Chromium on PATH: the sweep report was only validated as HTML "
+            "(test_report_page_has_the_curve_and_the_tables); install it to render it",
+            stacklevel=1,
+        )
+        return
+    shot, home = tmp_path / "report.png", tmp_path / "home"
+    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / "config")}
+    env["XDG_CACHE_HOME"] = str(home / "cache")
+    result = subprocess.run(
+        [
+            browser,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--no-first-run",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--window-size=1280,1600",
+            f"--screenshot={shot}",
+            (out / "report.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    with Image.open(shot) as im:
+        assert im.size == (1280, 1600)
+        grey = np.asarray(im.convert("L"), dtype=float)
+    assert grey.std() > 10 and (grey < 128).mean() > 0.01
+
+
+def test_report_errors(cli, tmp_path, reference):
+    user_error(cli("sweep-report", tmp_path), "is not a sweep directory")
+    ref, _ = reference
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    ledger = load_sweep(ref)
+    for r in ledger.runs:
+        r.state = "pending"
+    save_sweep(fresh, ledger)
+    user_error(cli("sweep-report", fresh), "no run of the sweep has started yet")

@@ -1,0 +1,51 @@
+"""``pilco sweep-report``: the sweep's report, DIR/report.html, DIR/summary.json, the curve.
+
+``pilco sweep-report DIR`` reads the sweep directory (sweep.json and each run's run.json,
+config.toml and rollouts) and writes what :mod:`pilco_cli.sweepreport` describes. It changes
+nothing else, so it can run while ``pilco sweep DIR`` is working: runs not yet done are
+shown with their state. ``--long-s S`` also runs each successful run's final policy for
+trials of S seconds on the system (``--long-draws`` of them from fresh initial states).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from pilco_cli.sweepreport import SweepReport, write_sweep_report
+
+__all__ = ["sweep_report"]
+
+
+def sweep_report(directory: Path, *, long_s: float = 0.0, draws: int = 0) -> SweepReport:
+    """Write the sweep's report and say where it is and what it found.
+
+    Steps
+    -----
+    1. Write the report (:func:`pilco_cli.sweepreport.write_sweep_report`).
+    2. Print one line per grid point (success rate, median interaction to the first success)
+       and the files.
+
+    Raises
+    ------
+    UserError
+        Not a sweep directory, a damaged sweep.json or run, or no run started yet.
+    """
+    # 1) the report
+    t0 = time.perf_counter()
+    rep = write_sweep_report(directory, long_s=long_s, draws=draws)
+    # 2) say so
+    for p in rep.summary["points"]:
+        med = p["interaction_s"]["median"]
+        typer.echo(
+            f"{p['slug']}: {p['successes']}/{p['runs']} run(s) with a successful trial"
+            + (f", median {med:.1f} s of interaction to the first" if med is not None else "")
+            + f"; solved {p['solved']}/{p['runs']}"
+        )
+    typer.echo(
+        f"wrote {rep.files[-1]} (and {', '.join(f.name for f in rep.files[:-1])}) in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return rep

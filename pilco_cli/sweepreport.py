@@ -1,0 +1,272 @@
+"""The sweep report: ``DIR/report.html``, ``DIR/solved_curve.png`` and ``DIR/summary.json``.
+
+Built from the sweep directory alone (sweep.json and the runs' directories), in the style of
+the run report (:mod:`pilco_cli.report`: matplotlib's Agg renderer through
+:class:`~matplotlib.figure.Figure`, one self-contained page with the PNG embedded, inline CSS,
+no scripts).
+
+Contents
+--------
+Per grid point: the runs done and failed, the success rate (runs with a successful trial),
+the interaction time to the first success over the successful runs (median, quartiles,
+best, worst), how many runs met the stopping rule (``solved``: the last
+``loop.success.consecutive`` trials succeeded), the wall time (median per run, and to the
+first success). The curve the PILCO papers show: the fraction of a grid point's runs that
+had a successful trial against the total interaction time, one line per grid point. A table
+per grid point with one row per seed (:func:`pilco_cli.runsummary.summarise_run`). With
+``long_s`` > 0 the final policies also run longer trials on the system (off by default: the
+report then only reads files).
+
+summary.json (:data:`SUMMARY_VERSION`): ``sweep`` (path, config source and hash, ``--set``
+items, grid, seeds, runs per state), ``points`` (the figures above and the curve's steps),
+``runs`` (one row per run), ``images``. NaN is written as null.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from pilco_cli.errors import UserError
+from pilco_cli.report import _CSS, _num, _png, _table
+from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
+from pilco_cli.runsummary import summarise_run
+from pilco_cli.sweep import load_sweep, point_items
+
+__all__ = [
+    "CURVE_PNG",
+    "SUMMARY_VERSION",
+    "SweepReport",
+    "render_html",
+    "solved_curve_png",
+    "summarize_sweep",
+    "write_sweep_report",
+]
+
+#: Format version of the sweep's summary.json.
+SUMMARY_VERSION = 1
+#: The curve's file in the sweep directory.
+CURVE_PNG = "solved_curve.png"
+
+
+@dataclass(frozen=True)
+class SweepReport:
+    """What :func:`write_sweep_report` wrote: the files (report.html last) and the summary."""
+
+    files: list[Path]
+    summary: dict[str, Any]
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    """Median, quartiles (linear interpolation), best and worst; None without values."""
+    if not values:
+        return {k: None for k in ("median", "q1", "q3", "best", "worst")}
+    q1, med, q3 = np.percentile(values, [25, 50, 75])
+    return {
+        "median": float(med),
+        "q1": float(q1),
+        "q3": float(q3),
+        "best": float(min(values)),
+        "worst": float(max(values)),
+    }
+
+
+def summarize_sweep(directory: str | Path, *, long_s: float = 0.0, draws: int = 0) -> dict:
+    """Every figure of the sweep report, as the summary.json document (module docstring).
+
+    Steps
+    -----
+    1. Read sweep.json; every run with a run.json is summarised
+       (:func:`pilco_cli.runsummary.summarise_run`), the others keep their state alone.
+    2. Per grid point: counts, success rate, interaction and wall-time statistics, the curve.
+
+    Raises
+    ------
+    UserError
+        Not a sweep directory, a damaged sweep.json, or no run has started yet.
+    """
+    path = Path(directory)
+    # 1) runs
+    ledger = load_sweep(path)
+    rows = []
+    for r in ledger.runs:
+        row: dict[str, Any] = {
+            "id": r.id,
+            "point": point_items(r.point),
+            "slug": r.id.split("/")[0],
+            "seed": r.seed,
+            "state": r.state,
+            "error": r.error,
+            "attempts": r.attempts,
+            "wall_s": _num(r.wall_s),
+        }
+        if (path / r.id / "run.json").is_file():
+            figures = summarise_run(path / r.id, r.seed, long_s, draws)
+            row.update({k: _num(v) if isinstance(v, float) else v for k, v in figures.items()})
+        rows.append(row)
+    if not any("trials" in row for row in rows):
+        raise UserError(
+            f"{path}: no run of the sweep has started yet; run `pilco sweep {path}` first"
+        )
+    # 2) grid points
+    points = []
+    for slug in dict.fromkeys(row["slug"] for row in rows):
+        mine = [row for row in rows if row["slug"] == slug]
+        done = [row for row in mine if row["state"] == "done"]
+        inter = sorted(row["interaction_s"] for row in done if row.get("interaction_s") is not None)
+        n = len(mine)
+        points.append(
+            {
+                "slug": slug,
+                "point": mine[0]["point"],
+                "runs": n,
+                "done": len(done),
+                "failed": sum(row["state"] == "failed" for row in mine),
+                "successes": len(inter),
+                "success_rate": len(inter) / n if n else None,
+                "interaction_s": _stats(inter),
+                "solved": sum(bool(row.get("solved")) for row in done),
+                "wall_s_median": _stats([row["wall_s"] for row in done if row["wall_s"]])["median"],
+                "wall_first_s_median": _stats(
+                    [row["wall_first_s"] for row in done if row.get("wall_first_s") is not None]
+                )["median"],
+                "curve": {
+                    "interaction_s": inter,
+                    "fraction_solved": [(k + 1) / n for k in range(len(inter))],
+                },
+            }
+        )
+    return {
+        "format_version": SUMMARY_VERSION,
+        "generated": now(),
+        "sweep": {
+            "path": str(path),
+            "config_source": ledger.config_source,
+            "config_hash": ledger.config_hash,
+            "sets": ledger.sets,
+            "grid": [a.model_dump() for a in ledger.grid],
+            "seeds": ledger.seeds,
+            "counts": ledger.counts(),
+            "long_s": long_s,
+            "long_draws": draws,
+        },
+        "points": points,
+        "runs": rows,
+        "images": {"solved_curve": CURVE_PNG},
+    }
+
+
+def solved_curve_png(summary: dict[str, Any]) -> bytes:
+    """Fraction of each grid point's runs with a successful trial against interaction time."""
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    totals = [r.get("total_interaction_s") or 0.0 for r in summary["runs"]]
+    x_end = max([*totals, 1.0])
+    for p in summary["points"]:
+        xs = [0.0, *p["curve"]["interaction_s"], x_end]
+        ys = [0.0, *p["curve"]["fraction_solved"]]
+        ys.append(ys[-1])
+        ax.step(xs, ys, where="post", lw=2, label=f"{p['slug']} ({p['successes']}/{p['runs']})")
+    ax.set_xlim(0, x_end)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("total interaction time, s (random trials included)")
+    ax.set_ylabel("fraction of runs with a successful trial")
+    ax.set_title("runs solved against interaction time")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    return _png(fig)
+
+
+def _seconds(v: Any) -> Any:
+    return None if v is None else float(v)
+
+
+def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
+    """The self-contained report page (the PNGs by name, every name in ``summary["images"]``)."""
+    s, e = summary["sweep"], html.escape
+    c = s["counts"]
+    grid = "; ".join(f"{a['key']} ∈ {a['values']}" for a in s["grid"]) or "none"
+    parts = [
+        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n',
+        f"<title>pilco sweep report: {e(Path(s['path']).name)}</title>\n",
+        f"<style>{_CSS}</style>\n</head>\n<body>\n",
+        f"<h1>pilco sweep report: {e(s['path'])}</h1>\n",
+        f"<p>config <code>{e(s['config_source'])}</code> (sha256 <code>"
+        f"{e(s['config_hash'][:12])}</code>), --set {e(', '.join(s['sets']) or 'none')}<br>",
+        f"grid: {e(grid)}; seeds {e(', '.join(map(str, s['seeds'])))}<br>",
+        f"runs: {c['done']} done, {c['failed']} failed, {c['running']} running, "
+        f"{c['pending']} pending; report generated {e(summary['generated'])}</p>\n",
+        "<h2>Grid points</h2>\n",
+    ]
+    header = ["grid point", "runs", "done", "failed", "success rate", "median s", "q1 s", "q3 s"]
+    header += ["best s", "worst s", "solved", "median wall s", "median wall to success s"]
+    rows = []
+    for p in summary["points"]:
+        st = p["interaction_s"]
+        rate = None if p["success_rate"] is None else f"{p['successes']}/{p['runs']}"
+        rows.append(
+            [p["slug"], p["runs"], p["done"], p["failed"], rate]
+            + [_seconds(st[k]) for k in ("median", "q1", "q3", "best", "worst")]
+            + [f"{p['solved']}/{p['runs']}", p["wall_s_median"], p["wall_first_s_median"]]
+        )
+    parts.append(_table(header, rows))
+    parts.append(
+        "<p>Interaction time to the first successful trial, over the runs that had one (random "
+        "trials included); solved: the run met its stopping rule (its last trials in a row "
+        "succeeded).</p>\n"
+    )
+    parts.append("<h2>Runs solved against interaction time</h2>\n")
+    data = base64.b64encode(images[summary["images"]["solved_curve"]]).decode("ascii")
+    parts.append(
+        '<p><img alt="fraction of runs solved against interaction time" '
+        f'src="data:image/png;base64,{data}"></p>\n'
+    )
+    long_s = s["long_s"]
+    header = ["seed", "state", "trials", "1st success", "interaction s", "last ok", "solved"]
+    keys = ["seed", "state", "trials", "first_success", "interaction_s", "last_success", "solved"]
+    if long_s:
+        header += [f"{long_s:g} s ok", f"{long_s:g} s robust"]
+        keys += ["long_success", "long_robust"]
+    header += ["J/cost", "failed trials", "predicted ok", "wall s", "wall to success s"]
+    header += ["attempts", "error"]
+    keys += ["bias", "failed", "false_ok", "wall_s", "wall_first_s", "attempts", "error"]
+    for p in summary["points"]:
+        parts.append(f"<h2>Per seed: {e(p['slug'])}</h2>\n")
+        parts.append(f"<p>{e(', '.join(p['point']) or 'the base config')}</p>\n")
+        mine = [r for r in summary["runs"] if r["slug"] == p["slug"]]
+        parts.append(_table(header, [[r.get(k) for k in keys] for r in mine]))
+    parts.append("</body>\n</html>\n")
+    return "".join(parts)
+
+
+def write_sweep_report(
+    directory: str | Path, *, long_s: float = 0.0, draws: int = 0
+) -> SweepReport:
+    """Write the sweep's report into the sweep directory (module docstring).
+
+    Steps
+    -----
+    1. Summarize the sweep (:func:`summarize_sweep`).
+    2. Draw the curve; render the page.
+    3. Write the PNG, summary.json, then report.html, each atomically.
+    """
+    path = Path(directory)
+    # 1) summary
+    summary = summarize_sweep(path, long_s=long_s, draws=draws)
+    # 2) figure and page
+    images = {CURVE_PNG: solved_curve_png(summary)}
+    page = render_html(summary, images)
+    # 3) files
+    atomic_write_bytes(path / CURVE_PNG, images[CURVE_PNG])
+    text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+    atomic_write_text(path / "summary.json", text)
+    atomic_write_text(path / "report.html", page)
+    files = [path / CURVE_PNG, path / "summary.json", path / "report.html"]
+    return SweepReport(files, summary)
