@@ -1,9 +1,12 @@
-"""Data-efficiency benchmark: `pilco run` over many seeds, and how much interaction it took.
+"""Data-efficiency benchmark: `pilco sweep` over many seeds, and how much interaction it took.
 
-For each seed it runs the whole learning loop (`pilco run configs/NAME.toml --seed S`) in its
-own process and run directory, then reads the ledger and reports: the first successful
-trial, the interaction time until then (counting the random trials), whether the last trial
-still succeeded, whether the final policy also balances for a longer trial (--long-s, 5 s by
+A thin wrapper over the sweep (:mod:`pilco_cli.stages.sweep`): it runs the whole learning
+loop for each seed (`pilco sweep configs/NAME.toml --seeds A-B --out DIR`: one run directory
+``DIR/<grid point>/seed-SSS`` each, on a Dask LocalCluster of --workers single-threaded
+workers; resumable: the same command again skips the finished runs), then summarises each
+run (:func:`pilco_cli.runsummary.summarise_run`) and reports: the first successful trial,
+the interaction time until then (counting the random trials), whether the last trial still
+succeeded, whether the final policy also balances for a longer trial (--long-s, 5 s by
 default, judged by the same success criterion), in how many of --long-draws such longer
 trials from fresh draws of the initial state it does (its robustness over p(x0)), the median
 ratio of predicted J to the actual cost of the learned trials until the first success (below
@@ -11,154 +14,59 @@ ratio of predicted J to the actual cost of the learned trials until the first su
 learned trials failed although the model predicted them to succeed, how many runs met the
 stopping rule (the last K trials in a row succeeded), the median and worst interaction time
 and wall time (ledger timestamps) to the first success and the median wall time of a whole
-run. Ablations of the seed: `--set model.propagation=linearization` or `=mean`.
+run. Ablations of the seed: `--set model.propagation=linearization` or `=mean`, or all of
+them at once with `--grid model.propagation=moment_matching,linearization,mean` (one table
+per grid point).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/data_efficiency.py \
-        --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--out DIR]
+    .venv/bin/python benchmarks/data_efficiency.py \
+        --scenario cartpole --seeds 20 --workers 2 [--set k=v ...] [--grid k=v1,v2] [--out DIR]
     .venv/bin/python benchmarks/data_efficiency.py --config examples/gym_pendulum.toml --seeds 5
     .venv/bin/python benchmarks/data_efficiency.py --seeds 20 --out DIR --no-run  # re-report
 
-Each seed's process uses one BLAS thread, so W workers use about W cores.
+Each run uses one BLAS thread, so W workers use about W cores. `pilco sweep-report DIR`
+writes the same sweep's HTML report.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-PILCO = Path(sys.executable).with_name("pilco")
-
-
-def _run_seed(config: Path, seed: int, out: Path, overrides: list[str]) -> dict:
-    """One `pilco run` in a subprocess; returns its wall time and exit status."""
-    scenario = config.stem
-    run_dir = out / f"{scenario}-seed{seed:03d}"
-    cmd = [str(PILCO), "run", str(config), "--run", str(run_dir)]
-    cmd += ["--seed", str(seed)]
-    for item in overrides:
-        cmd += ["--set", item]
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    # configs outside the package (examples/) may name systems importable from the repo root
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    t0 = time.perf_counter()
-    with open(out / f"{scenario}-seed{seed:03d}.log", "w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-    return {"seed": seed, "run": run_dir, "rc": proc.returncode, "wall_s": time.perf_counter() - t0}
-
-
-def _long_trials(run_dir: Path, long_s: float, seed: int, draws: int) -> tuple[bool, int] | None:
-    """Run the final policy for ``long_s`` seconds on the system; judge the success criterion.
-
-    Returns whether the one longer trial (generator ``[seed, 5005]``) succeeded and in how
-    many of ``draws`` further trials (generators ``[seed, 5005, k]``: fresh initial states and
-    noise) it did; None when the run has no optimised policy.
-    """
-    from core.rollout import policy_controller, run_trial
-    from pilco_cli.artifacts import load_policy
-    from pilco_cli.build import build_cost
-    from pilco_cli.rundir import RunDir
-    from pilco_cli.stages.optimize import done
-    from pilco_cli.stages.rollout import judge_trial
-    from pilco_cli.systems import build_system
-
-    rd = RunDir.open(run_dir)
-    config = rd.load_config()
-    optimized = [i for i in rd.ledger.iterations if done(rd.ledger, "optimize", i)]
-    if not optimized:
-        return None
-    policy, _ = load_policy(rd.iter_dir(max(optimized)) / "policy.npz")
-    system = build_system(config, str(rd.config_path))
-    controller = policy_controller(policy, system.u_max, system.angle_indices)
-    cost = build_cost(config, system)
-    T = int(round(long_s / config.system.dt))
-
-    def trial_ok(rng: np.random.Generator) -> bool:
-        states, _ = run_trial(system, controller, T, rng)
-        outcome = judge_trial(
-            cost, states, config.system.dt, system.angle_indices, config.loop.success
-        )
-        return bool(outcome.success)
-
-    first = trial_ok(np.random.default_rng([seed, 5005]))
-    robust = sum(trial_ok(np.random.default_rng([seed, 5005, k])) for k in range(draws))
-    return first, robust
 
 
 def _summarise_seed(res: dict, long_s: float, draws: int) -> dict:
-    ledger = json.loads((res["run"] / "run.json").read_text())
-    trials = ledger["trials"]
-    first = next((k for k, t in enumerate(trials) if t["figures"].get("success") is True), None)
-    row = dict(res)
-    row["trials"] = len(trials)
-    row["first_success"] = None if first is None else first + 1  # 1-based, random trials count
-    row["interaction_s"] = None if first is None else trials[first]["figures"]["interaction_s"]
-    row["last_success"] = bool(trials and trials[-1]["figures"].get("success") is True)
-    # solved: the loop's own stopping rule, the last K trials in a row succeeded
-    from pilco_cli.config import load_config
+    """One row of the table: ``res`` (seed, run, rc, wall_s) with the run's figures."""
+    from pilco_cli.runsummary import summarise_run
 
-    K = load_config(res["run"] / "config.toml").loop.success.consecutive
-    row["solved"] = len(trials) >= K and all(
-        t["figures"].get("success") is True for t in trials[-K:]
-    )
-    long = _long_trials(res["run"], long_s, res["seed"], draws) if first is not None else None
-    row["long_success"], row["long_robust"] = (None, None) if long is None else long
-    # model bias: predicted J over the actual cost of each learned trial up to the first
-    # successful one (all learned trials when none succeeded)
-    last = len(trials) if first is None else first + 1
-    ratios = [
-        it["stages"]["rollout"]["figures"]["predicted_J"]
-        / it["stages"]["rollout"]["figures"]["cost_sum"]
-        for it in ledger["iterations"].values()
-        if it["stages"].get("rollout", {}).get("state") == "done"
-        and it["stages"]["rollout"]["figures"]["trial"] < last
-    ]
-    row["bias"] = statistics.median(ratios) if ratios else None
-    row["failed"], row["false_ok"] = _predicted_successes(res["run"], ledger)
-    # wall time from `pilco init` to the end of the first successful trial's rollout
-    row["wall_first_s"] = None
-    for it in ledger["iterations"].values():
-        rollout = it["stages"].get("rollout", {})
-        if first is not None and rollout.get("figures", {}).get("trial") == first:
-            created = datetime.fromisoformat(ledger["created"])
-            row["wall_first_s"] = (
-                datetime.fromisoformat(rollout["finished"]) - created
-            ).total_seconds()
-    return row
+    return {**res, **summarise_run(res["run"], res["seed"], long_s, draws)}
 
 
-def _predicted_successes(run_dir: Path, ledger: dict) -> tuple[int, int]:
-    """Failed learned trials, and how many of them the model predicted to succeed.
+def _rows(out: Path, long_s: float, draws: int) -> dict[str, list[dict]]:
+    """The table rows of every run of the sweep in ``out`` that has a run.json, per grid point."""
+    from pilco_cli.sweep import load_sweep
 
-    A predicted success: the predicted expected immediate cost (rollout.npz) is below the
-    success threshold at every step of the success window, the criterion the trial failed.
-    """
-    from pilco_cli.artifacts import load_rollout
-    from pilco_cli.config import load_config
-    from pilco_cli.stages.rollout import success_window
-
-    success = load_config(run_dir / "config.toml").loop.success
-    failed = false_ok = 0
-    for i, it in ledger["iterations"].items():
-        rollout = it["stages"].get("rollout", {})
-        if rollout.get("state") != "done" or rollout["figures"]["success"]:
-            continue
-        arrays, _ = load_rollout(run_dir / f"iter-{int(i):03d}" / "rollout.npz")
-        window = success_window(arrays["t"], success)
-        failed += 1
-        false_ok += bool(np.all(arrays["predicted_cost_mean"][window] < success.threshold))
-    return failed, false_ok
+    rows: dict[str, list[dict]] = {}
+    for r in load_sweep(out).runs:
+        slug = r.id.split("/")[0]
+        res = {
+            "seed": r.seed,
+            "run": out / r.id,
+            "rc": r.rc if r.rc is not None else "-",
+            "wall_s": r.wall_s if r.wall_s is not None else float("nan"),
+        }
+        if (out / r.id / "run.json").is_file():
+            rows.setdefault(slug, []).append(_summarise_seed(res, long_s, draws))
+        else:
+            print(f"{r.id}: {r.state}, no run directory ({r.error or 'not started'})")
+    return rows
 
 
 def main() -> None:
@@ -171,41 +79,65 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V")
+    ap.add_argument("--grid", action="append", default=[], metavar="K=V1,V2")
     ap.add_argument("--long-s", type=float, default=5.0, help="duration of the longer trial, s")
     ap.add_argument(
         "--long-draws", type=int, default=20, help="longer trials from fresh initial states"
     )
-    ap.add_argument("--out", type=Path, default=None, help="where the run directories go")
+    ap.add_argument("--out", type=Path, default=None, help="the sweep directory")
     ap.add_argument(
         "--no-run",
         action="store_true",
-        help="only report the run directories already in --out (wall time: -)",
+        help="only report the sweep already in --out",
     )
     args = ap.parse_args()
+
+    from pilco_cli.errors import UserError
+    from pilco_cli.stages.sweep import sweep
 
     config = (args.config or REPO / "configs" / f"{args.scenario}.toml").resolve()
     name = config.stem
     out = args.out or Path(tempfile.mkdtemp(prefix=f"pilco-bench-{name}-"))
-    out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     print(
         f"{name}: seeds {seeds[0]}..{seeds[-1]}, {args.workers} worker(s), "
-        f"overrides {args.overrides or 'none'}, run directories in {out}",
+        f"overrides {args.overrides or 'none'}, grid {args.grid or 'none'}, sweep in {out}",
         flush=True,
+    )
+    # configs outside the package (examples/) may name systems importable from the repo root
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        filter(None, [str(REPO), os.environ.get("PYTHONPATH")])
     )
     t0 = time.perf_counter()
     if args.no_run:
         if args.out is None:
             ap.error("--no-run needs --out, the directory of an earlier benchmark")
-        results = [
-            {"seed": s, "run": out / f"{name}-seed{s:03d}", "rc": 0, "wall_s": float("nan")}
-            for s in seeds
-        ]
     else:
-        with ThreadPoolExecutor(max_workers=args.workers) as pool:
-            results = list(pool.map(lambda s: _run_seed(config, s, out, args.overrides), seeds))
-    rows = [_summarise_seed(r, args.long_s, args.long_draws) for r in results]
+        try:
+            sweep(
+                config,
+                seeds=f"{seeds[0]}-{seeds[-1]}",
+                grid=args.grid,
+                sets=args.overrides,
+                out=out,
+                workers=args.workers,
+            )
+        except UserError as e:  # failed runs: reported in the table below
+            print(f"error: {e}", file=sys.stderr)
+            if not (out / "sweep.json").is_file():
+                sys.exit(2)
+    try:
+        points = _rows(out, args.long_s, args.long_draws)
+    except UserError as e:
+        sys.exit(f"error: {e}")
+    for slug, rows in points.items():
+        if len(points) > 1:
+            print(f"\n== {slug}")
+        _table(rows, args, t0)
 
+
+def _table(rows: list[dict], args: argparse.Namespace, t0: float) -> None:
+    """The per-seed table and the summary lines of one grid point."""
     L = f"{args.long_s:g} s"
     print(
         f"\n{'seed':>4}  {'rc':>2}  {'trials':>6}  {'1st success':>11}  {'interaction s':>13}  "
@@ -258,9 +190,10 @@ def main() -> None:
             f"wall time to the first success (ledger timestamps): median "
             f"{statistics.median(firsts):.0f} s, worst {max(firsts):.0f} s"
         )
-    if not args.no_run:
+    walls = [r["wall_s"] for r in rows if not np.isnan(r["wall_s"])]
+    if walls:
         print(
-            f"wall time per run: median {statistics.median(r['wall_s'] for r in rows):.1f} s; "
+            f"wall time per run: median {statistics.median(walls):.1f} s; "
             f"whole benchmark {time.perf_counter() - t0:.1f} s"
         )
 

@@ -91,6 +91,8 @@ class SweepRun(_Record):
         UTC times of the last start and of the end.
     wall_s : float or None
         Wall time of the attempt that ended it, s.
+    rc : int or None
+        Exit status of that attempt's ``pilco run`` (None: it did not end with one).
     figures : dict
         Key figures of a done run (:func:`pilco_cli.stages.sweep.run_figures`): trials,
         first_success, interaction_s, solved.
@@ -105,6 +107,7 @@ class SweepRun(_Record):
     started: str | None = None
     finished: str | None = None
     wall_s: float | None = None
+    rc: int | None = None
     figures: dict[str, Any] = {}
 
 

@@ -432,7 +432,7 @@ def sweep(
     # 2) what is left
     todo = [r for r in ledger.runs if r.state != "done"]
     for r in todo:
-        r.state, r.error = "pending", None
+        r.state, r.error, r.rc = "pending", None, None
     save_sweep(path, ledger)
     by_id = {r.id: r for r in ledger.runs}
 
@@ -493,6 +493,7 @@ def sweep(
                         else:
                             rec.state, rec.error = res["state"], res["error"]
                             rec.wall_s, rec.figures = res["wall_s"], res["figures"]
+                            rec.rc = res["rc"]
                         what = f"{rid} {rec.state}" + (f": {rec.error}" if rec.error else "")
                     save_sweep(path, ledger)
                     line(f"{what}; {progress_text(ledger)}")

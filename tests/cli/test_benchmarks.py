@@ -115,3 +115,31 @@ def test_gp_mean_states_retrace_a_training_trial(runs):
     # and the whole 1 s trial stays close, far closer than the motion itself
     err = np.abs(states - trial.states).max()
     assert err < 0.2 * np.abs(trial.states - trial.states[0]).max()
+
+
+def test_the_benchmark_reads_its_rows_from_the_sweep_ledger(runs, tmp_path):
+    """The wrapper over `pilco sweep`: one row per run of sweep.json that has a run.json."""
+    import shutil
+
+    from pilco_cli.sweep import SweepLedger, SweepRun, save_sweep
+
+    de = bench("data_efficiency")
+    out = tmp_path / "S"
+    shutil.copytree(runs["ok"], out / "base" / "seed-003")
+    ledger = SweepLedger(
+        created="2026-01-01T00:00:00+00:00",
+        config_source="configs/pendulum.toml",
+        config_hash="0" * 64,
+        seeds=[3, 4],
+        runs=[
+            SweepRun(id="base/seed-003", seed=3, state="done", rc=0, wall_s=1.5),
+            SweepRun(id="base/seed-004", seed=4, state="failed", error="boom"),
+        ],
+    )
+    save_sweep(out, ledger)
+    rows = de._rows(out, 2.0, 4)
+    assert list(rows) == ["base"] and len(rows["base"]) == 1
+    want = de._summarise_seed(
+        {"seed": 3, "run": out / "base" / "seed-003", "rc": 0, "wall_s": 1.5}, 2.0, 4
+    )
+    assert rows["base"][0] == want and want["first_success"] == 2
