@@ -425,3 +425,29 @@ def test_report_errors(cli, tmp_path, reference):
         r.state = "pending"
     save_sweep(fresh, ledger)
     user_error(cli("sweep-report", fresh), "no run of the sweep has started yet")
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+def test_seeds_grid_values_and_slugs():
+    from pilco_cli.sweep import grid_points, parse_grid, parse_seeds, point_items, point_slug
+
+    assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("5") == [5]
+    assert parse_seeds("0-1, 7 ,10-11") == [0, 1, 7, 10, 11]
+    grid = parse_grid(["system.init_std=[0.1, 0.1],[0.2,0.2]", "model.propagation=mean,'a,b'"], [])
+    assert grid[0].values == [[0.1, 0.1], [0.2, 0.2]] and grid[1].values == ["mean", "a,b"]
+    points = grid_points(grid)
+    assert len(points) == 4 and points[1] == {
+        "system.init_std": [0.1, 0.1],
+        "model.propagation": "a,b",
+    }
+    assert point_items(points[0]) == ["system.init_std=[0.1, 0.1]", 'model.propagation="mean"']
+    assert point_slug(points[0]) == "init_std-0.1-0.1_propagation-mean"
+    # a value whose characters are replaced gets a hash, so distinct points stay distinct
+    odd = [point_slug({"k.v": "a/b"}), point_slug({"k.v": "a b"})]
+    assert odd[0].startswith("v-a-b-") and odd[0] != odd[1]
+    assert point_slug({}) == "base"
+    assert parse_grid(["model.propagation=mean"], []) == [
+        grid[1].__class__(key="model.propagation", values=["mean"])
+    ]
