@@ -50,6 +50,7 @@ from rich.console import Console
 from pilco_cli.config import config_hash, load_config, to_toml
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
+from pilco_cli.lock import RunLock, lock_holder
 from pilco_cli.progress import progress_console, timestamp
 from pilco_cli.rundir import RunDir, atomic_write_text, now
 from pilco_cli.sweep import (
@@ -133,8 +134,6 @@ def _error_line(log: Path, start: int) -> str:
 
 def _wait_for_lock(run_path: Path) -> None:
     """Wait until no other live process holds the run's lock (at most :data:`LOCK_WAIT_S`)."""
-    from pilco_cli.lock import lock_holder
-
     deadline = time.monotonic() + LOCK_WAIT_S
     while run_path.is_dir() and lock_holder(run_path) is not None:
         if time.monotonic() > deadline:
@@ -407,7 +406,8 @@ def sweep(
     -----
     1. Resolve the sweep: an existing sweep directory, or a new one from a config
        (:func:`_resolve`: seeds, grid, every point's config checked; DIR/config.toml and
-       sweep.json written).
+       sweep.json written). Take the directory's lock (:class:`pilco_cli.lock.RunLock`: a
+       second ``pilco sweep`` on it is refused) and read sweep.json again under it.
     2. Mark the runs that are not done ``pending`` (a killed call's ``running`` ones, and
        the failed ones, are tried again); save.
     3. Connect to the cluster (:func:`_client`), subscribe to the tasks' start events,
@@ -420,14 +420,38 @@ def sweep(
     Raises
     ------
     UserError
-        Bad options (step 1), an unreachable scheduler, or failed runs (step 5).
+        Bad options or a sweep in use (step 1), an unreachable scheduler, or failed runs
+        (step 5).
     KeyboardInterrupt
         Ctrl-C: the running runs are marked ``pending`` (their stages are left incomplete,
         redone by the next call).
     """
     progress = progress_console(console)
-    # 1) the sweep
-    path, ledger = _resolve(Path(target), out, seeds, list(grid), list(sets))
+    # 1) the sweep, then its lock (one `pilco sweep` at a time per directory)
+    path, _ = _resolve(Path(target), out, seeds, list(grid), list(sets))
+    lock = RunLock(path)
+    try:
+        lock.acquire()
+    except UserError:
+        raise UserError(
+            f"{path} is in use by another `pilco sweep` (process {lock_holder(path)}); wait for "
+            f"it to finish or stop it, then `pilco sweep {arg(path)}` resumes"
+        ) from None
+    try:
+        return _sweep(path, load_sweep(path), workers, scheduler, retries, progress)
+    finally:
+        lock.release()
+
+
+def _sweep(
+    path: Path,
+    ledger: SweepLedger,
+    workers: int | None,
+    scheduler: str | None,
+    retries: int,
+    progress: Console,
+) -> SweepLedger:
+    """Steps 2-5 of :func:`sweep`, holding the sweep directory's lock."""
     base = path.resolve()
     # 2) what is left
     todo = [r for r in ledger.runs if r.state != "done"]

@@ -26,7 +26,7 @@ import numpy as np
 import psutil
 import pytest
 
-from pilco_cli.lock import lock_holder
+from pilco_cli.lock import RunLock, lock_holder
 from pilco_cli.rundir import RunDir
 from pilco_cli.sweep import load_sweep, save_sweep
 from tests.cli.conftest import PENDULUM, user_error
@@ -241,6 +241,10 @@ def test_a_mismatched_or_damaged_sweep_directory_is_refused(cli, reference, tmp_
     user_error(cli("sweep", ref, "--seeds", "0-1"), "only apply to a new sweep")
     user_error(cli("sweep", PENDULUM, "--seeds", "0"), "--out DIR is needed")
     user_error(cli("sweep", ref, "--workers", 1, "--scheduler", "tcp://127.0.0.1:1"), "exclude")
+    # one `pilco sweep` at a time per sweep directory
+    with RunLock(ref):
+        err = user_error(cli("sweep", ref), "is in use by another `pilco sweep`")
+        assert f"(process {os.getpid()})" in err
     assert (ref / "sweep.json").read_bytes() == before
     # an --out that holds other files; a sweep directory whose ledger is damaged
     other = tmp_path / "other"
