@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import statistics
+import warnings
 
 import numpy as np
 import pytest
@@ -143,3 +144,34 @@ def test_the_benchmark_reads_its_rows_from_the_sweep_ledger(runs, tmp_path):
         {"seed": 3, "run": out / "base" / "seed-003", "rc": 0, "wall_s": 1.5}, 2.0, 4
     )
     assert rows["base"][0] == want and want["first_success"] == 2
+
+
+def test_the_model_free_baselines_environment_is_a_pilco_trial():
+    """benchmarks/model_free.py's environment: a Gymnasium env whose episode is the pilco
+    trial of the same generator and controls, judged by pilco's success criterion."""
+    from gymnasium.utils.env_checker import check_env
+
+    from core.rollout import run_trial
+    from pilco_cli.stages.rollout import judge_trial
+
+    mf = bench("model_free")
+    env = mf.PilcoEnv(PENDULUM, ("system.horizon=1.0",))
+    with warnings.catch_warnings():  # unbounded observations (velocities) are intended
+        warnings.filterwarnings("ignore", message=".*Box observation space m")
+        check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=7)
+    assert obs.shape == (3,)  # theta_dot, sin theta, cos theta
+    steps, rewards, truncated = 0, [], False
+    while not truncated:
+        obs, reward, terminated, truncated, _ = env.step(np.array([0.5], dtype=np.float32))
+        assert not terminated
+        rewards.append(reward)
+        steps += 1
+    assert steps == env.T == 10
+    # the same trial through pilco's own rollout: the generator of reset(seed=7)
+    rng = np.random.default_rng(7)
+    states, controls = run_trial(env.system, lambda x: 0.5 * env.u_max, env.T, rng)
+    assert np.array_equal(np.asarray(env.states), states)
+    outcome = judge_trial(env.cost, states, 0.1, env.angles, env.config.loop.success)
+    assert env.episode_success() == outcome.success
+    assert np.allclose(rewards, -outcome.cost[1:])
