@@ -1,0 +1,457 @@
+"""`pilco sweep`: a grid × seeds of tiny pendulum runs on Dask, killed workers, a killed and
+resumed sweep, bad input.
+
+The reference sweep (2 grid points × 2 seeds) runs once per module, in-process, on a Dask
+LocalCluster of 2 worker processes that the test starts on 127.0.0.1 (``--scheduler``). The
+disturbed sweeps run ``pilco sweep --workers 2`` (its own LocalCluster) in a subprocess: one
+has a worker process SIGKILLed while it runs a run, the other has the ``pilco sweep`` process
+itself SIGKILLed and is then resumed. Their run directories must hold the same artifacts as
+the reference's: trial files byte for byte, the npz arrays, the ledgers' figures.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import psutil
+import pytest
+
+from pilco_cli.lock import RunLock, lock_holder
+from pilco_cli.rundir import RunDir
+from pilco_cli.sweep import load_sweep, save_sweep
+from tests.cli.conftest import PENDULUM, user_error
+from tests.cli.test_run import TINY, assert_same_run
+
+GRID = ("--grid", "loop.success.threshold=2.0,1e-9")
+SEEDS = ("--seeds", "0-1")
+POINTS = ("threshold-2.0", "threshold-1e-09")
+RUNS = [f"{p}/seed-{s:03d}" for p in POINTS for s in (0, 1)]
+
+
+def sweep_args(out, *extra):
+    args = ["sweep", str(PENDULUM), *SEEDS, *GRID, "--out", str(out), *extra]
+    for item in TINY:
+        args += ["--set", item]
+    return args
+
+
+def ok(result):
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The undisturbed sweep, through ``--scheduler`` on a LocalCluster of the test's."""
+    from distributed import LocalCluster
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    out = tmp_path_factory.mktemp("sweep") / "ref"
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:
+        result = CliRunner().invoke(app, sweep_args(out, "--scheduler", cluster.scheduler_address))
+    ok(result)
+    return out, result
+
+
+def same_runs(sweep, ref):
+    """Every run of ``sweep`` holds the artifacts of the same run of ``ref``."""
+    for rid in RUNS:
+        run, other = sweep / rid, ref / rid
+        for f in sorted((other / "trials").iterdir()):
+            assert (run / "trials" / f.name).read_bytes() == f.read_bytes(), (rid, f.name)
+        for f in sorted(other.glob("iter-*/*.npz")):
+            assert (run / f.relative_to(other)).read_bytes() == f.read_bytes(), (rid, f)
+        assert_same_run(run, other, (1, 2))
+
+
+def test_the_reference_sweep(reference):
+    out, result = reference
+    ledger = load_sweep(out)
+    assert [r.id for r in ledger.runs] == RUNS
+    assert all(r.state == "done" and r.attempts == 1 and r.error is None for r in ledger.runs)
+    assert ledger.seeds == [0, 1] and ledger.grid[0].key == "loop.success.threshold"
+    for r in ledger.runs:
+        rd = RunDir.open(out / r.id)
+        config = rd.load_config()
+        assert config.loop.success.threshold == r.point["loop.success.threshold"]
+        assert config.run.seed == r.seed and config.system.horizon == 1.0
+        assert r.figures["trials"] == len(rd.ledger.trials) == 3
+        # threshold 2.0: every judged trial succeeds, the first after 2 s (2 of 3 in a row:
+        # not solved); 1e-9: none does
+        ok = r.point["loop.success.threshold"] == 2.0
+        want = (2, 2.0) if ok else (None, None)
+        assert (r.figures["first_success"], r.figures["interaction_s"]) == want
+        assert r.figures["solved"] is False
+        assert (out / f"{r.id}.log").read_text().startswith("--- ")
+    # progress: one line per start and per end, then the table and the last line on stdout
+    started = [x for x in result.stderr.splitlines() if " started (attempt 1); " in x]
+    assert len(started) == 4 and all(" running, " in x for x in started)
+    lines = result.stdout.splitlines()
+    assert lines[0].split()[:2] == ["grid", "point"]
+    assert [x.split()[0] for x in lines[1:3]] == list(POINTS)
+    assert lines[-1] == f"{out}: all 4 run(s) done; `pilco sweep-report {out}`"
+    assert result.stderr.splitlines()[-1].endswith(
+        "4/4 done, 0 running, 0 failed, 0 pending; interaction time to the first success: best "
+        "2.0 s, median 2.0 s (2 of 4 done run(s) succeeded)"
+    )
+
+
+def test_each_run_is_an_ordinary_run(cli, reference):
+    out, _ = reference
+    result = cli("status", out / RUNS[0])
+    assert result.exit_code == 0, result.output
+
+
+def test_the_same_sweep_again_does_nothing(cli, reference, tmp_path):
+    out, _ = reference
+    result = ok(cli(*sweep_args(out)))
+    assert "4 run(s), 4 done already, 0 to run" in result.stderr
+    assert "started" not in result.stderr
+    result = ok(cli("sweep", out))
+    assert "4 done already" in result.stderr
+
+
+def _popen(args, tmp_path, name):
+    err = open(tmp_path / f"{name}.stderr", "w")
+    return subprocess.Popen(
+        [sys.executable, "-m", "pilco_cli.app", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=err,
+        env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+    )
+
+
+def _running_run(out, proc, timeout=120.0):
+    """A run of the sweep in ``out`` whose process is mid-run: (run id, its pid)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the sweep ended before a run could be caught"
+        for rid in RUNS:
+            run = out / rid
+            if not (run / "trials" / "trial-001.mcap").exists():
+                continue  # not yet past its first learned trial
+            pid = lock_holder(run)
+            if pid is not None and not (run / "iter-002" / "rollout.npz").exists():
+                return rid, pid
+        time.sleep(0.02)
+    pytest.fail("no run was caught mid-run")
+
+
+def test_a_worker_killed_mid_run_is_retried_to_the_same_result(reference, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "K"
+    proc = _popen(sweep_args(out, "--workers", "2"), tmp_path, "kill")
+    rid, pid = _running_run(out, proc)
+    worker = psutil.Process(pid).ppid()
+    assert worker != proc.pid  # the run's parent is a worker process, not the sweep itself
+    assert psutil.Process(worker).ppid() == proc.pid  # ... of the sweep's LocalCluster
+    os.kill(worker, signal.SIGKILL)
+    assert proc.wait(timeout=240) == 0, (tmp_path / "kill.stderr").read_text()
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    ledger = load_sweep(out)
+    attempts = {r.id: r.attempts for r in ledger.runs}
+    assert attempts[rid] == 2 and all(r.state == "done" for r in ledger.runs), attempts
+    assert (out / f"{rid}.log").read_text().count("--- ") == 2  # the killed attempt's, the retry's
+    same_runs(out, ref)
+
+
+def test_a_killed_sweep_resumes_to_the_same_result(cli, reference, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "R"
+    proc = _popen(sweep_args(out, "--workers", "2"), tmp_path, "resume")
+    # 1) kill the sweep once a run is done and another is mid-run
+    deadline = time.monotonic() + 120
+    while not (out / "sweep.json").exists() or all(r.state != "done" for r in load_sweep(out).runs):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    rid, pid = _running_run(out, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    # 2) its workers and their runs end with it: no process holds a run's lock
+    deadline = time.monotonic() + 30
+    while any(lock_holder(out / r) is not None for r in RUNS if (out / r).is_dir()):
+        assert time.monotonic() < deadline, "a run outlived the killed sweep"
+        time.sleep(0.1)
+    ledger = load_sweep(out)
+    states = {r.id: r.state for r in ledger.runs}
+    assert states[rid] == "running" and "done" in states.values(), states
+    done_before = {r.id for r in ledger.runs if r.state == "done"}
+    # 3) resume
+    result = cli("sweep", out, "--workers", 2)
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert f"{len(done_before)} done already, {4 - len(done_before)} to run" in result.stderr
+    ledger = load_sweep(out)
+    assert all(r.state == "done" for r in ledger.runs)
+    assert all(r.attempts == 1 for r in ledger.runs if r.id in done_before)
+    same_runs(out, ref)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("--seeds", "0-"), "--seeds '0-': expected seeds as N, A-B"),
+        (("--seeds", "3-1"), "the range 3-1 is reversed"),
+        (("--seeds", "1,1"), "seed(s) [1] appear more than once"),
+        (("--seeds", "0", "--grid", "model.propagation"), "expected section.key=v1,v2"),
+        (("--seeds", "0", "--grid", "model.propagation=mean,"), "no empty value"),
+        (("--seeds", "0", "--grid", "model.nope=1,2"), "model.nope"),
+        (("--seeds", "0", "--grid", "model.propagation=mean,bogus"), "propagation-bogus"),
+        (("--seeds", "0", "--grid", "run.seed=1,2"), "the seeds are given by --seeds"),
+        (("--seeds", "0", "--grid", "model.restarts=1,1"), "a value appears more than once"),
+        (("--seeds", "0", "--grid", "model.restarts=1,2", "--set", "model.restarts=0"), "also"),
+        (("--grid", "model.restarts=1,2"), "--seeds is needed"),
+    ],
+)
+def test_bad_options_are_one_error_line(cli, tmp_path, args, needle):
+    err = user_error(cli("sweep", PENDULUM, "--out", tmp_path / "S", *args), needle)
+    assert err.count("\n") == 1
+    assert not (tmp_path / "S").exists()  # nothing written
+
+
+def test_a_mismatched_or_damaged_sweep_directory_is_refused(cli, reference, tmp_path):
+    ref, _ = reference
+    before = (ref / "sweep.json").read_bytes()
+    err = user_error(cli(*sweep_args(ref), "--set", "model.max_iter=21"), "holds another sweep")
+    assert "config (with --set) differ" in err
+    args = ["sweep", PENDULUM, "--seeds", "0-2", *GRID, "--out", ref]
+    for item in TINY:
+        args += ["--set", item]
+    assert "its seeds differ" in user_error(cli(*args), "holds another sweep")
+    user_error(cli("sweep", ref, "--seeds", "0-1"), "only apply to a new sweep")
+    user_error(cli("sweep", PENDULUM, "--seeds", "0"), "--out DIR is needed")
+    user_error(cli("sweep", ref, "--workers", 1, "--scheduler", "tcp://127.0.0.1:1"), "exclude")
+    # one `pilco sweep` at a time per sweep directory
+    with RunLock(ref):
+        err = user_error(cli("sweep", ref), "is in use by another `pilco sweep`")
+        assert f"(process {os.getpid()})" in err
+    assert (ref / "sweep.json").read_bytes() == before
+    # an --out that holds other files; a sweep directory whose ledger is damaged
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    user_error(cli("sweep", PENDULUM, "--seeds", "0", "--out", other), "is not a sweep directory")
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "sweep.json").write_text(json.dumps({"format_version": 1, "seeds": "x"}))
+    err = user_error(cli("sweep", damaged), "is not a valid sweep ledger")
+    assert "seeds" in err and "created: required field missing" in err
+    (damaged / "sweep.json").write_text("{")
+    user_error(cli("sweep", damaged), "is damaged (not JSON")
+    user_error(cli("sweep", tmp_path / "nowhere"), "not found")
+
+
+def test_a_run_that_fails_with_a_user_error_is_failed_with_its_message(cli, reference, tmp_path):
+    """A run directory taken by other files: `pilco init` refuses, the run is ``failed`` with
+    that message (not retried), the sweep ends with one error line; the other runs stay done."""
+    ref, _ = reference
+    out = tmp_path / "F"
+    shutil.copytree(ref, out)
+    ledger = load_sweep(out)
+    ledger.runs[1].state = "pending"
+    save_sweep(out, ledger)
+    shutil.rmtree(out / RUNS[1])
+    (out / RUNS[1]).mkdir()
+    (out / RUNS[1] / "mine.txt").write_text("not a run")
+    result = cli("sweep", out, "--workers", 1)
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    # the progress lines, then one error line
+    lines = result.stderr.splitlines()
+    assert all(x.startswith(f"{x[:20]} sweep {out}: ") for x in lines[:-1])
+    err = lines[-1]
+    assert err.startswith(f"error: 1 of 4 run(s) failed, the first {RUNS[1]}: ")
+    assert "exists and is not a pilco run directory" in err
+    run = load_sweep(out).runs[1]
+    assert run.state == "failed" and run.attempts == 2  # the reference's attempt, this one
+    assert run.error.startswith(f"{out / RUNS[1]} exists and is not a pilco run directory")
+    assert [r.state for r in load_sweep(out).runs] == ["done", "failed", "done", "done"]
+    assert (out / RUNS[1] / "mine.txt").read_text() == "not a run"
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+@pytest.fixture(scope="module")
+def report(reference, tmp_path_factory):
+    """``pilco sweep-report`` of a copy of the reference sweep: (click result, directory)."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    ref, _ = reference
+    out = tmp_path_factory.mktemp("sweep-report") / "ref"
+    shutil.copytree(ref, out)
+    result = CliRunner().invoke(
+        app, ["sweep-report", str(out), "--long-s", "2", "--long-draws", "3"]
+    )
+    ok(result)
+    return result, out
+
+
+def test_report_figures(report):
+    result, out = report
+    assert result.stdout.splitlines()[:2] == [
+        "threshold-2.0: 2/2 run(s) with a successful trial, median 2.0 s of interaction to the "
+        "first; solved 0/2",
+        "threshold-1e-09: 0/2 run(s) with a successful trial; solved 0/2",
+    ]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["format_version"] == 1 and s["sweep"]["seeds"] == [0, 1]
+    assert s["sweep"]["counts"] == {"pending": 0, "running": 0, "done": 4, "failed": 0}
+    good, bad = s["points"]
+    assert (good["slug"], good["successes"], good["success_rate"], good["solved"]) == (
+        "threshold-2.0",
+        2,
+        1.0,
+        0,
+    )
+    assert good["interaction_s"] == dict.fromkeys(("median", "q1", "q3", "best", "worst"), 2.0)
+    assert good["curve"] == {"interaction_s": [2.0, 2.0], "fraction_solved": [0.5, 1.0]}
+    assert (bad["successes"], bad["success_rate"], bad["interaction_s"]["median"]) == (0, 0.0, None)
+    assert bad["curve"] == {"interaction_s": [], "fraction_solved": []}
+    ledger = load_sweep(out)
+    for row, r in zip(s["runs"], ledger.runs, strict=True):
+        assert (row["id"], row["seed"], row["state"], row["wall_s"]) == (
+            r.id,
+            r.seed,
+            r.state,
+            r.wall_s,
+        )
+        assert row["trials"] == 3 and row["first_success"] == r.figures["first_success"]
+        # the longer trials ran for the successful runs only (judged by their own threshold)
+        assert (row["long_success"], row["long_robust"]) == (
+            (True, 3) if r.point["loop.success.threshold"] == 2.0 else (None, None)
+        )
+    for name in ("report.html", "summary.json", "solved_curve.png"):
+        assert (out / name).is_file()
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_report_page_has_the_curve_and_the_tables(report):
+    from PIL import Image
+
+    from tests.cli.test_report import _parse
+
+    _, out = report
+    page = _parse(out / "report.html")
+    assert page.errors == [] and page.stack == [] and page.scripts == 0 and page.links == []
+    (img,) = page.images
+    prefix = "data:image/png;base64,"
+    data = base64.b64decode(img["src"][len(prefix) :], validate=True)
+    assert data == (out / "solved_curve.png").read_bytes()
+    with Image.open(io.BytesIO(data)) as im:
+        assert im.format == "PNG" and im.size[0] > 500
+        assert np.unique(np.asarray(im.convert("L"))).size > 10
+    rows = page.rows
+    point_rows = [r for r in rows if r and r[0] in POINTS]
+    assert [r[:5] for r in point_rows] == [
+        ["threshold-2.0", "2", "2", "0", "2/2"],
+        ["threshold-1e-09", "2", "2", "0", "0/2"],
+    ]
+    assert point_rows[0][5:10] == ["2", "2", "2", "2", "2"] and point_rows[0][10] == "0/2"
+    seed_rows = [r for r in rows if r and r[0] in ("0", "1") and r[1] == "done"]
+    assert len(seed_rows) == 4  # one table per grid point, a row per seed
+    assert [r[3] for r in seed_rows] == ["2", "2", "", ""]  # the first successful trial
+
+
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    from PIL import Image
+
+    from tests.cli.test_report import REQUIRE_CHROMIUM, _chromium
+
+    _, out = report
+    browser = _chromium()
+    if browser is None:
+        assert not REQUIRE_CHROMIUM, "PILCO_REQUIRE_CHROMIUM=1 but no chromium on PATH"
+        warnings.warn(
+            "no Chromium on PATH: the sweep report was only validated as HTML "
+            "(test_report_page_has_the_curve_and_the_tables); install it to render it",
+            stacklevel=1,
+        )
+        return
+    shot, home = tmp_path / "report.png", tmp_path / "home"
+    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / "config")}
+    env["XDG_CACHE_HOME"] = str(home / "cache")
+    result = subprocess.run(
+        [
+            browser,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--no-first-run",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--window-size=1280,1600",
+            f"--screenshot={shot}",
+            (out / "report.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    with Image.open(shot) as im:
+        assert im.size == (1280, 1600)
+        grey = np.asarray(im.convert("L"), dtype=float)
+    assert grey.std() > 10 and (grey < 128).mean() > 0.01
+
+
+def test_report_errors(cli, tmp_path, reference):
+    user_error(cli("sweep-report", tmp_path), "is not a sweep directory")
+    ref, _ = reference
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    ledger = load_sweep(ref)
+    for r in ledger.runs:
+        r.state = "pending"
+    save_sweep(fresh, ledger)
+    user_error(cli("sweep-report", fresh), "no run of the sweep has started yet")
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+def test_seeds_grid_values_and_slugs():
+    from pilco_cli.sweep import grid_points, parse_grid, parse_seeds, point_items, point_slug
+
+    assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("5") == [5]
+    assert parse_seeds("0-1, 7 ,10-11") == [0, 1, 7, 10, 11]
+    grid = parse_grid(["system.init_std=[0.1, 0.1],[0.2,0.2]", "model.propagation=mean,'a,b'"], [])
+    assert grid[0].values == [[0.1, 0.1], [0.2, 0.2]] and grid[1].values == ["mean", "a,b"]
+    points = grid_points(grid)
+    assert len(points) == 4 and points[1] == {
+        "system.init_std": [0.1, 0.1],
+        "model.propagation": "a,b",
+    }
+    assert point_items(points[0]) == ["system.init_std=[0.1, 0.1]", 'model.propagation="mean"']
+    assert point_slug(points[0]) == "init_std-0.1-0.1_propagation-mean"
+    # a value whose characters are replaced gets a hash, so distinct points stay distinct
+    odd = [point_slug({"k.v": "a/b"}), point_slug({"k.v": "a b"})]
+    assert odd[0].startswith("v-a-b-") and odd[0] != odd[1]
+    assert point_slug({}) == "base"
+    assert parse_grid(["model.propagation=mean"], []) == [
+        grid[1].__class__(key="model.propagation", values=["mean"])
+    ]
