@@ -37,7 +37,7 @@ import numpy as np
 
 from core.moments import Block, Moments
 
-__all__ = ["Joint", "append", "linear"]
+__all__ = ["Joint", "append", "linear", "scalar_grad"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,3 +249,32 @@ def linear(joint: Joint, A: np.ndarray, b: np.ndarray | None = None) -> Joint:
     ds_new = np.matmul(AdS.transpose(0, 2, 1), A.T).transpose(0, 2, 1)  # (K, K, P)
     ds_new = 0.5 * (ds_new + ds_new.transpose(1, 0, 2))
     return Joint(m_new, s_new, A @ joint.dm, ds_new)
+
+
+def scalar_grad(joint: Joint, idx, g_m: np.ndarray, g_s: np.ndarray) -> np.ndarray:
+    """Chain a scalar function of the marginal moments ``F(m_I, s_II)`` to the parameters.
+
+    For a quantity that is a function of the moments of the entries ``idx`` rather than a
+    random output (the risk of :mod:`core.safety`), the chain rule of :func:`append` reduces
+    to ``dF/dp = g_m^T dm_I + g_s : ds_II`` with ``g_s`` in the symmetric convention of
+    :mod:`core.moments`.
+
+    Parameters
+    ----------
+    joint : Joint
+        Carrying derivatives (P parameters).
+    idx : array_like of int, of shape (D,)
+    g_m : ndarray of shape (D,)
+        ``dF/dm_I``.
+    g_s : ndarray of shape (D, D)
+        ``dF/ds_II``, symmetric.
+
+    Returns
+    -------
+    ndarray of shape (P,)
+    """
+    idx = np.asarray(idx, dtype=int).reshape(-1)
+    if joint.dm is None:
+        raise ValueError("scalar_grad needs a Joint that carries derivatives (Joint.start P)")
+    ds_II = joint.ds[np.ix_(idx, idx)]
+    return np.asarray(g_m, float) @ joint.dm[idx] + _contract(np.asarray(g_s, float), ds_II, 2)

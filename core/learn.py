@@ -17,6 +17,7 @@ from core.moments import Block
 from core.optimize import Evaluation, OptimizeResult, minimize_policy
 from core.policy import RBFPolicy, VarianceJitter
 from core.propagate import Prediction, predict_trajectory
+from core.safety import BoxConstraints
 from core.trig import TrigBlock
 
 __all__ = [
@@ -24,6 +25,7 @@ __all__ = [
     "augmented_gaussian",
     "improve_policy",
     "policy_bounds",
+    "safe_objective",
 ]
 
 
@@ -93,6 +95,10 @@ class PolicyProblem:
     variance_jitter : float
         Constant added to the diagonal of the pre-squash policy output covariance
         (:class:`core.policy.VarianceJitter`; the MATLAB reference's 1e-6); 0 adds nothing.
+    risk : BoxConstraints or None
+        State constraints (SafePILCO, :mod:`core.safety`); None: none.
+    xi : float
+        Trade-off ξ of the safe objective ``J + ξ (1 - Q)`` (:func:`safe_objective`).
     """
 
     u_max: np.ndarray
@@ -104,6 +110,8 @@ class PolicyProblem:
     H: int
     exploration: float = 0.0
     variance_jitter: float = 0.0
+    risk: BoxConstraints | None = None
+    xi: float = 0.0
 
     def predict(self, policy: Block, *, grad: bool = False) -> Prediction:
         """The predicted trajectory, J and (when asked) dJ/dθ under ``policy``.
@@ -124,7 +132,37 @@ class PolicyProblem:
             self.H,
             exploration=self.exploration,
             grad=grad,
+            risk=self.risk,
         )
+
+
+def safe_objective(pred: Prediction, xi: float) -> tuple[float, np.ndarray | None]:
+    """The SafePILCO objective ``J + ξ (1 - Q)`` and its gradient.
+
+    The seed's form ``ξ Q + Σ E[c]`` (its eq. 24) is the reference's reward-side form with the
+    sign of the safety term as written there; minimised, it would reward violations. Ours,
+    ``J + ξ (1 - Q)``, equals ``J - ξ Q`` up to the constant ξ (same minimiser, same
+    gradient) and is ``J`` itself for a policy with ``Q = 1``.
+
+    Parameters
+    ----------
+    pred : Prediction
+        With ``log_q`` (and ``dlogq_dp`` for a gradient) when ``xi`` is not 0.
+    xi : float
+
+    Returns
+    -------
+    value : float
+    grad : ndarray of shape (P,) or None
+        ``dJ/dθ - ξ Q d log Q/dθ``; None when ``pred`` carries no gradient.
+    """
+    if not xi or pred.log_q is None:
+        return pred.J, pred.dJdp
+    Q = float(np.exp(pred.log_q))
+    value = pred.J + xi * (1.0 - Q)
+    if pred.dJdp is None:
+        return value, None
+    return value, pred.dJdp - xi * Q * pred.dlogq_dp
 
 
 def improve_policy(
@@ -138,7 +176,7 @@ def improve_policy(
     lengthscale_range: tuple[float, float] | None = None,
     callback: Callable[[Evaluation], None] | None = None,
 ) -> tuple[Block, OptimizeResult]:
-    """Minimise J(θ) from ``policy`` (a warm start) with the analytic gradient.
+    """Minimise J(θ) (or ``J + ξ (1 - Q)`` with constraints) from ``policy`` (a warm start).
 
     Parameters
     ----------
@@ -161,7 +199,7 @@ def improve_policy(
 
     def objective(p: np.ndarray) -> tuple[float, np.ndarray]:
         pred = problem.predict(policy.with_params(p), grad=True)
-        return pred.J, pred.dJdp
+        return safe_objective(pred, problem.xi if problem.risk is not None else 0.0)
 
     bounds = None
     if lengthscale_range is not None:

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.chain import Joint, append, linear
+from core.chain import Joint, append, linear, scalar_grad
 from core.dataset import InputMap
 from core.moments import Block
+from core.safety import BoxConstraints
 from core.squash import SinSquash
 from core.trig import TrigBlock
 
@@ -41,6 +42,13 @@ class Prediction:
         Σ_{t=1..H} (E[c(x_t)] + b · std[c(x_t)]) (MATH.md §6, exploration weight b).
     dJdp : ndarray of shape (P,) or None
         Analytic gradient of J with respect to the policy parameters (when asked).
+    log_p_safe : ndarray of shape (H+1,) or None
+        With box constraints: ``log P_t``, the log-probability that ``x_t`` lies in the box
+        (:mod:`core.safety`; the entry at t = 0 is reported but not part of Q).
+    log_q : float or None
+        ``log Q = Σ_{t=1..H} log P_t`` (docs/maths.md §state-constraints-safepilco).
+    dlogq_dp : ndarray of shape (P,) or None
+        ``d log Q / dθ`` (with constraints and ``grad``).
     """
 
     mu: np.ndarray
@@ -49,6 +57,14 @@ class Prediction:
     cost_var: np.ndarray
     J: float
     dJdp: np.ndarray | None = None
+    log_p_safe: np.ndarray | None = None
+    log_q: float | None = None
+    dlogq_dp: np.ndarray | None = None
+
+    @property
+    def Q(self) -> float | None:
+        """``Q = exp(log Q)``, the predicted probability of staying in the box (or None)."""
+        return None if self.log_q is None else float(np.exp(self.log_q))
 
 
 def _features(joint: Joint, imap: InputMap, grad: bool) -> tuple[Joint, np.ndarray]:
@@ -75,6 +91,7 @@ def predict_trajectory(
     *,
     exploration: float = 0.0,
     grad: bool = False,
+    risk: BoxConstraints | None = None,
 ) -> Prediction:
     """Predict ``p(x_1), ..., p(x_H)`` and the expected long-term cost (MATH.md §5–6).
 
@@ -99,6 +116,10 @@ def predict_trajectory(
         Weight b of the exploration term b · std[c] (0 for none).
     grad : bool
         Also compute dJ/dθ in forward mode.
+    risk : BoxConstraints, optional
+        Box constraints on the extended state ``[x, sin/cos of the angles]``
+        (:mod:`core.safety`); with them the prediction carries ``log P_t``, ``log Q`` and
+        (with ``grad``) ``d log Q / dθ``.
 
     Returns
     -------
@@ -107,7 +128,8 @@ def predict_trajectory(
     Steps
     -----
     For t = 0..H, with the joint over x_t:
-    1) append sin/cos of the angles (MATH.md §4);
+    1) append sin/cos of the angles (MATH.md §4); (risk) ``log P_t`` on ``[x_t, sin/cos]``
+       and its chain to θ (:func:`core.chain.scalar_grad`);
     2) the cost block on the augmented state: E[c(x_t)], var[c(x_t)] and their derivatives;
     3) (t < H) the policy on the augmented state, then the sine squashing (MATH.md §3);
     4) the dynamics block on [augmented state, u] gives Δ_t (MATH.md §2);
@@ -124,10 +146,21 @@ def predict_trajectory(
     cost_var = np.empty(H + 1)
     J = 0.0
     dJdp = np.zeros(P) if grad else None
+    log_p_safe = None if risk is None else np.empty(H + 1)
+    log_q = None if risk is None else 0.0
+    dlogq = np.zeros(P) if (grad and risk is not None) else None
     for t in range(H + 1):
         mu[t], Sigma[t] = joint.m[:D], joint.s[:D, :D]
-        # 1) trig features of the angles
+        # 1) trig features of the angles; the risk on [x_t, sin/cos]
         joint, aug = _features(joint, imap, grad)
+        if risk is not None:
+            ext = np.arange(joint.N)
+            rv = risk(joint.m, joint.s, grad=grad)
+            log_p_safe[t] = rv.log_p
+            if t > 0:
+                log_q += rv.log_p
+                if grad:
+                    dlogq += scalar_grad(joint, ext, rv.dm, rv.ds)
         # 2) immediate cost at x_t
         joint, _ = append(joint, cost, aug, grad=grad)
         c = joint.m.size - 1
@@ -159,4 +192,14 @@ def predict_trajectory(
         A[:, :D] = np.eye(D)
         A[np.arange(D), delta] = 1.0  # one GP output per state (MATH.md §1)
         joint = linear(joint, A)
-    return Prediction(mu, Sigma, cost_mean, cost_var, float(J), dJdp)
+    return Prediction(
+        mu,
+        Sigma,
+        cost_mean,
+        cost_var,
+        float(J),
+        dJdp,
+        log_p_safe,
+        None if log_q is None else float(log_q),
+        dlogq,
+    )

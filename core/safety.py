@@ -1,0 +1,229 @@
+"""The risk block: P(Gaussian state in a box) (docs/maths.md §state-constraints-safepilco).
+
+SafePILCO (seed, "Safety and Safe Exploration") scores a policy by ``Q``, the probability that
+every predicted state stays in a safe region. Here the safe region is a box on *linear
+functionals* of the extended state ``e = [x, sin θ_1, cos θ_1, ...]`` (the state followed by
+the trig features the long-term prediction appends anyway): constraint ``k`` reads
+``y_k = a_k^T e`` and asks ``low_k <= y_k <= high_k`` (either bound may be infinite). A named
+state is ``a_k`` = a unit vector; the cart-pole tip height ``-l cos θ`` and the tip's
+horizontal position ``x + l sin θ`` (the tip of :func:`core.cost.cartpole_tip_cost`) are
+linear functionals of ``e`` too.
+
+What is computed, exactly
+-------------------------
+Under ``e ~ N(m, s)`` each ``y_k`` is Gaussian with ``μ_k = a_k^T m`` and
+``σ_k^2 = a_k^T s a_k``, so the per-constraint probability
+
+    P_k = Φ(β_k) - Φ(α_k),   α_k = (low_k - μ_k) / σ_k,   β_k = (high_k - μ_k) / σ_k,
+
+is exact (given the Gaussian ``N(m, s)``; with trig features that Gaussian is itself the
+moment-matched one). For several constraints this module returns the **product of the
+marginals** ``P = Π_k P_k``: exact when the ``y_k`` are independent (one constraint, or a
+diagonal covariance over the constrained entries); for boxes centred on the mean it is a lower
+bound of the true joint probability (Šidák's inequality); in general it is neither a bound
+nor exact. Everything is computed in log space (``scipy.special.log_ndtr``) so a box many
+standard deviations from the mean gives a large negative ``log P`` and finite derivatives,
+never an underflow to 0 followed by NaN.
+
+Derivatives are with respect to ``(m, s)`` in the symmetric convention of
+:mod:`core.moments`; :func:`core.chain.scalar_grad` carries them to the policy parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import log_ndtr
+
+__all__ = ["BoxConstraints", "RiskValue", "log_box_probability"]
+
+_LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
+
+
+def _log1mexp(x: np.ndarray) -> np.ndarray:
+    """``log(1 - exp(x))`` for ``x <= 0``, accurate near 0 and for very negative ``x``."""
+    x = np.asarray(x, dtype=float)
+    with np.errstate(divide="ignore"):
+        return np.where(x > -np.log(2.0), np.log(-np.expm1(x)), np.log1p(-np.exp(x)))
+
+
+def log_box_probability(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """``log(Φ(β) - Φ(α))`` element-wise for ``α < β`` (either may be infinite), stably.
+
+    Parameters
+    ----------
+    alpha, beta : ndarray
+        Standardised lower and upper bounds.
+
+    Returns
+    -------
+    ndarray
+        The log-probability; ``-inf`` only where ``α >= β``.
+
+    Steps
+    -----
+    1) mirror a box above the mean (``α > 0``) to ``[-β, -α]``, so the upper end of the
+       interval evaluated is at most where ``Φ`` is not close to 1 in both ends;
+    2) ``log Φ(hi) + log(1 - exp(log Φ(lo) - log Φ(hi)))``.
+    """
+    alpha = np.asarray(alpha, dtype=float)
+    beta = np.asarray(beta, dtype=float)
+    # 1) mirror
+    flip = alpha > 0
+    lo = np.where(flip, -beta, alpha)
+    hi = np.where(flip, -alpha, beta)
+    # 2) difference of CDFs in log space
+    lhi = log_ndtr(hi)
+    llo = log_ndtr(lo)
+    with np.errstate(invalid="ignore"):
+        diff = np.where(np.isneginf(llo), -np.inf, llo - lhi)
+    out = lhi + _log1mexp(np.minimum(diff, 0.0))
+    return np.where(alpha < beta, out, -np.inf)
+
+
+def _log_phi(x: np.ndarray) -> np.ndarray:
+    """Log of the standard normal density (``-inf`` at infinite ``x``)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.where(np.isfinite(x), -0.5 * np.square(x) - _LOG_SQRT_2PI, -np.inf)
+
+
+@dataclass(frozen=True, slots=True)
+class RiskValue:
+    """``log P`` of a Gaussian lying in the box, per constraint and in total, with derivatives.
+
+    Attributes
+    ----------
+    log_p : float
+        ``log P = Σ_k log P_k`` (product of the marginals).
+    log_pk : ndarray of shape (K,)
+        ``log P_k`` per constraint.
+    dm : ndarray of shape (N,) or None
+        ``d log P / d m``.
+    ds : ndarray of shape (N, N) or None
+        ``d log P / d s``, symmetric (convention of :mod:`core.moments`).
+    """
+
+    log_p: float
+    log_pk: np.ndarray
+    dm: np.ndarray | None = None
+    ds: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class BoxConstraints:
+    """Box constraints ``low_k <= a_k^T e <= high_k`` on a Gaussian vector ``e`` (module doc).
+
+    Attributes
+    ----------
+    A : ndarray of shape (K, N)
+        One row ``a_k`` per constraint.
+    low, high : ndarray of shape (K,)
+        Bounds (``-inf`` / ``inf`` for a one-sided constraint); ``low < high``.
+    names : tuple of str
+        A label per constraint (for reports).
+    """
+
+    A: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        A = np.atleast_2d(np.asarray(self.A, dtype=float))
+        low = np.asarray(self.low, dtype=float).reshape(-1)
+        high = np.asarray(self.high, dtype=float).reshape(-1)
+        K = A.shape[0]
+        if low.shape != (K,) or high.shape != (K,):
+            raise ValueError(f"BoxConstraints: low and high must have {K} entries")
+        if not np.all(low < high):
+            raise ValueError("BoxConstraints: every low must be below its high")
+        if not np.all(np.isfinite(A)) or np.any(np.all(A == 0, axis=1)):
+            raise ValueError("BoxConstraints: every row of A must be finite and non-zero")
+        names = tuple(self.names) or tuple(f"c{k}" for k in range(K))
+        if len(names) != K:
+            raise ValueError(f"BoxConstraints: {K} names needed, got {len(names)}")
+        for name, val in (("A", A), ("low", low), ("high", high)):
+            val.flags.writeable = False
+            object.__setattr__(self, name, val)
+        object.__setattr__(self, "names", names)
+
+    @property
+    def K(self) -> int:
+        """Number of constraints."""
+        return self.A.shape[0]
+
+    @property
+    def N(self) -> int:
+        """Length of the vector the constraints read."""
+        return self.A.shape[1]
+
+    def marginals(self, m: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean ``μ_k`` and standard deviation ``σ_k`` of each ``y_k = a_k^T e``."""
+        mu = self.A @ np.asarray(m, dtype=float)
+        var = np.einsum("ki,ij,kj->k", self.A, np.asarray(s, dtype=float), self.A)
+        return mu, np.sqrt(np.maximum(var, 0.0))
+
+    def inside(self, e: np.ndarray) -> np.ndarray:
+        """Deterministic check: for ``e`` of shape (n, N), a (n, K) boolean array."""
+        y = np.atleast_2d(np.asarray(e, dtype=float)) @ self.A.T
+        return (y >= self.low) & (y <= self.high)
+
+    def __call__(self, m: np.ndarray, s: np.ndarray, *, grad: bool = False) -> RiskValue:
+        """``log P(e in box)`` under ``e ~ N(m, s)`` (product of marginals), derivatives on request.
+
+        Parameters
+        ----------
+        m : ndarray of shape (N,)
+        s : ndarray of shape (N, N)
+        grad : bool
+
+        Returns
+        -------
+        RiskValue
+
+        Steps
+        -----
+        1) marginal moments μ_k, σ_k and standardised bounds α_k, β_k;
+        2) ``log P_k`` by :func:`log_box_probability` (a zero-variance marginal gives 0 or
+           ``-inf``, with zero derivatives);
+        3) (grad) with ``r_a = φ(α)/P_k``, ``r_b = φ(β)/P_k`` (in log space):
+           ``d log P_k/dμ = (r_a - r_b)/σ``, ``d log P_k/dσ = (α r_a - β r_b)/σ``,
+           ``dσ/d(σ²) = 1/(2σ)``, ``dμ/dm = a_k``, ``dσ²/ds = a_k a_k^T``.
+        """
+        m = np.asarray(m, dtype=float)
+        s = np.asarray(s, dtype=float)
+        if m.shape != (self.N,) or s.shape != (self.N, self.N):
+            raise ValueError(
+                f"BoxConstraints expects m ({self.N},), s ({self.N}, {self.N}); "
+                f"got {m.shape}, {s.shape}"
+            )
+        # 1) marginals
+        mu, sd = self.marginals(m, s)
+        pos = sd > 0
+        sd_safe = np.where(pos, sd, 1.0)
+        alpha = np.where(pos, (self.low - mu) / sd_safe, -1.0)
+        beta = np.where(pos, (self.high - mu) / sd_safe, 1.0)
+        # 2) log-probabilities
+        log_pk = np.where(
+            pos,
+            log_box_probability(alpha, beta),
+            np.where((self.low <= mu) & (mu <= self.high), 0.0, -np.inf),
+        )
+        log_p = float(np.sum(log_pk))
+        if not grad:
+            return RiskValue(log_p, log_pk)
+        # 3) derivatives
+        finite = pos & np.isfinite(log_pk)
+        lp = np.where(finite, log_pk, 0.0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            r_a = np.where(finite, np.exp(_log_phi(alpha) - lp), 0.0)
+            r_b = np.where(finite, np.exp(_log_phi(beta) - lp), 0.0)
+            a_ra = np.where(np.isfinite(alpha), alpha * r_a, 0.0)
+            b_rb = np.where(np.isfinite(beta), beta * r_b, 0.0)
+        g_mu = np.where(finite, (r_a - r_b) / sd_safe, 0.0)
+        g_sd = np.where(finite, (a_ra - b_rb) / sd_safe, 0.0)
+        g_var = g_sd / (2.0 * sd_safe)
+        dm = self.A.T @ g_mu
+        ds = (self.A.T * g_var) @ self.A
+        return RiskValue(log_p, log_pk, dm, 0.5 * (ds + ds.T))

@@ -1,0 +1,191 @@
+"""The risk block (core.safety): log P(state in box), its derivatives, MC, and log Q over a horizon.
+
+Derivatives are compared component-wise with central finite differences (the relative
+tolerance 1e-6 of every block, absolute floor relative to the array's scale, tests.blockcheck);
+the probabilities with Monte Carlo (within 3 standard errors); ``d log Q/dθ`` and the safe
+objective's gradient over a horizon with the norm-wise check of tests/core/test_propagate.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from core.gp import GPBlock
+from core.learn import safe_objective
+from core.propagate import predict_trajectory
+from core.safety import BoxConstraints, log_box_probability
+from tests.blockcheck import max_rel_err, random_gaussian, sym_directions
+from tests.core.test_propagate import _check_gradient, _fd5, _problem
+
+
+def _fd_risk(box: BoxConstraints, m: np.ndarray, s: np.ndarray, h: float):
+    """Central differences of log P along each mean entry and symmetric covariance direction."""
+    N = m.size
+    gm = np.zeros(N)
+    gs = np.zeros((N, N))
+    for k in range(N):
+        e = np.zeros(N)
+        e[k] = h
+        gm[k] = (box(m + e, s).log_p - box(m - e, s).log_p) / (2 * h)
+    for i, j, E in sym_directions(N):
+        g = (box(m, s + h * E).log_p - box(m, s - h * E).log_p) / (2 * h)
+        gs[i, j] = gs[j, i] = g
+    return gm, gs
+
+
+def _boxes(N: int):
+    """One-dimensional, one-sided, several-dimensional and linear-functional boxes."""
+    e0 = np.eye(N)[0]
+    return [
+        BoxConstraints(e0[None], [-0.4], [0.4]),
+        BoxConstraints(e0[None], [0.0], [np.inf]),
+        BoxConstraints(np.eye(N)[:2], [-1.0, -np.inf], [0.5, 0.8]),
+        BoxConstraints(np.array([[1.0, 0.5, 0.0], [0.0, 0.0, -0.5]]), [-0.6, -0.2], [0.6, 1.0]),
+    ]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("shift", [0.0, 1.5, 12.0, -40.0])
+@pytest.mark.parametrize("k", range(4))
+def test_derivatives_match_finite_differences(seed, shift, k):
+    """Near and far boxes (shift moves the mean up to 40 units, ~100 std, from the box)."""
+    rng = np.random.default_rng(seed)
+    m, s = random_gaussian(rng, 3, scale=0.4)
+    m = m + shift
+    box = _boxes(3)[k]
+    rv = box(m, s, grad=True)
+    assert np.isfinite(rv.log_p) and np.all(np.isfinite(rv.dm)) and np.all(np.isfinite(rv.ds))
+    assert np.allclose(rv.ds, rv.ds.T)
+    # the step scales with the size of the derivatives so far boxes stay in the linear regime
+    h = 1e-6 / max(1.0, np.abs(rv.dm).max() / 10)
+    gm, gs = _fd_risk(box, m, s, h)
+    assert max_rel_err(rv.dm, gm) <= 1e-6, (rv.dm, gm)
+    assert max_rel_err(rv.ds, gs) <= 1e-6, (rv.ds, gs)
+    no_grad = box(m, s)
+    assert no_grad.log_p == rv.log_p and no_grad.dm is None
+
+
+def test_one_dimension_is_the_difference_of_normal_cdfs_with_the_standard_deviation():
+    """Exact: Φ((b−μ)/σ) − Φ((a−μ)/σ) with σ the standard deviation (not the variance)."""
+    box = BoxConstraints([[1.0, 0.0]], [-0.4], [0.4])
+    m = np.array([0.1, 3.0])
+    s = np.array([[0.09, 0.02], [0.02, 0.5]])
+    expected = norm.cdf((0.4 - 0.1) / 0.3) - norm.cdf((-0.4 - 0.1) / 0.3)
+    assert np.exp(box(m, s).log_p) == pytest.approx(expected, rel=1e-13)
+
+
+def test_far_boxes_give_finite_logs_and_no_nan():
+    """A box 100 standard deviations away: log P ≈ log Φ(-100) (about -5005), no NaN."""
+    box = BoxConstraints([[1.0]], [-0.4], [0.4])
+    rv = box(np.array([10.4]), np.array([[0.01]]), grad=True)
+    assert rv.log_p == pytest.approx(float(norm.logcdf(-100.0)), rel=1e-10)
+    assert np.isfinite(rv.dm).all() and np.isfinite(rv.ds).all()
+    # and a box far above and far below the mean, both two-sided and one-sided
+    for lo, hi in [(50.0, 60.0), (-60.0, -50.0), (50.0, np.inf), (-np.inf, -50.0)]:
+        v = log_box_probability(np.array([lo]), np.array([hi]))
+        assert np.isfinite(v).all() and v[0] < -1000
+    # a box containing nearly all mass: log P ≈ 0 without cancellation to exactly 0 too early
+    v = log_box_probability(np.array([-10.0]), np.array([10.0]))
+    assert v[0] == pytest.approx(np.log(norm.cdf(10) - norm.cdf(-10)), rel=1e-6)
+    assert v[0] < 0
+
+
+def test_zero_variance_marginal_is_an_indicator():
+    box = BoxConstraints([[1.0, 0.0]], [-0.4], [0.4])
+    s = np.diag([0.0, 1.0])
+    assert box(np.array([0.0, 0.0]), s).log_p == 0.0
+    assert box(np.array([0.5, 0.0]), s).log_p == -np.inf
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_per_constraint_probability_matches_monte_carlo(seed):
+    """Each marginal P_k within 3 standard errors of the sampled fraction inside."""
+    rng = np.random.default_rng(seed)
+    m, s = random_gaussian(rng, 3, scale=0.5)
+    box = _boxes(3)[3]
+    n = 200_000
+    x = rng.multivariate_normal(m, s, size=n)
+    inside = box.inside(x)
+    pk = np.exp(box(m, s).log_pk)
+    frac = inside.mean(0)
+    se = np.sqrt(pk * (1 - pk) / n)
+    assert np.all(np.abs(frac - pk) <= 3 * se + 1e-12), (frac, pk, se)
+
+
+def test_product_of_marginals_is_exact_for_independent_marginals():
+    rng = np.random.default_rng(7)
+    m = np.array([0.2, -0.3, 0.0])
+    s = np.diag([0.3, 0.5, 0.2]) ** 2
+    box = BoxConstraints(np.eye(3), [-0.4, -0.6, -0.1], [0.4, 0.6, np.inf])
+    n = 400_000
+    inside = box.inside(rng.multivariate_normal(m, s, size=n)).all(1)
+    P = np.exp(box(m, s).log_p)
+    assert abs(inside.mean() - P) <= 3 * np.sqrt(P * (1 - P) / n)
+
+
+def test_product_of_marginals_is_a_lower_bound_for_a_centred_box():
+    """Šidák: for a box centred on the mean of a correlated Gaussian, Π P_k <= P(all)."""
+    rng = np.random.default_rng(8)
+    m = np.array([0.1, -0.2])
+    s = np.array([[0.25, 0.2], [0.2, 0.25]])
+    box = BoxConstraints(np.eye(2), m - 0.4, m + 0.4)
+    n = 400_000
+    frac = box.inside(rng.multivariate_normal(m, s, size=n)).all(1).mean()
+    P = np.exp(box(m, s).log_p)
+    assert P < frac - 3 * np.sqrt(frac * (1 - frac) / n)
+
+
+def test_invalid_boxes_are_refused():
+    with pytest.raises(ValueError, match="low"):
+        BoxConstraints([[1.0]], [0.5], [0.4])
+    with pytest.raises(ValueError, match="non-zero"):
+        BoxConstraints([[0.0]], [0.0], [1.0])
+
+
+def _cartpole_box(imap, low=-0.3, high=0.3):
+    """|x| bound on the cart position plus the tip height -l cos θ >= -0.45 (ext. state)."""
+    N = imap.D + 2 * len(imap.angle_indices)
+    A = np.zeros((2, N))
+    A[0, 0] = 1.0
+    A[1, imap.D + 1] = -0.5  # cos θ is the second trig entry
+    return BoxConstraints(A, [low, -0.45], [high, np.inf], ("x", "tip_y"))
+
+
+@pytest.mark.parametrize("mode", ["moment_matching", "linearization"])
+def test_dlogQ_and_safe_objective_gradients_over_a_horizon(mode):
+    system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=3)
+    dyn = GPBlock(gp, mode)
+    box = _cartpole_box(imap)
+    T, xi = 15, 3.0
+
+    def pred(p, grad=False):
+        return predict_trajectory(
+            policy.with_params(p), system.u_max, dyn, cost, imap, mu0, S0, T, risk=box, grad=grad
+        )
+
+    p = policy.params
+    full = pred(p, grad=True)
+    assert full.log_q == pytest.approx(full.log_p_safe[1:].sum(), rel=1e-14)
+    assert 0 < full.Q < 1
+    _check_gradient(full.dlogq_dp, _fd5(lambda q: pred(q).log_q, p))
+    value, g = safe_objective(full, xi)
+    assert value == pytest.approx(full.J + xi * (1 - full.Q), rel=1e-14)
+    _check_gradient(g, _fd5(lambda q: safe_objective(pred(q), xi)[0], p))
+    # the risk leaves J and dJ/dθ untouched
+    plain = predict_trajectory(policy, system.u_max, dyn, cost, imap, mu0, S0, T, grad=True)
+    assert plain.J == full.J and np.array_equal(plain.dJdp, full.dJdp)
+    assert plain.log_q is None and safe_objective(plain, xi) == (plain.J, plain.dJdp)
+
+
+def test_per_step_probability_uses_the_predicted_marginals():
+    """log P_t equals the box probability of N(μ_t, Σ_t) on the cart position."""
+    system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "linear", seed=4)
+    dyn = GPBlock(gp, "moment_matching")
+    N = imap.D + 2
+    box = BoxConstraints(np.eye(N)[:1], [-0.3], [0.3])
+    pr = predict_trajectory(policy, system.u_max, dyn, cost, imap, mu0, S0, 8, risk=box)
+    sd = np.sqrt(pr.Sigma[:, 0, 0])
+    expected = norm.cdf((0.3 - pr.mu[:, 0]) / sd) - norm.cdf((-0.3 - pr.mu[:, 0]) / sd)
+    assert np.allclose(np.exp(pr.log_p_safe), expected, rtol=1e-10)
