@@ -36,7 +36,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import log_ndtr
 
-__all__ = ["BoxConstraints", "RiskValue", "log_box_probability"]
+from core.chain import Joint, append
+from core.dataset import InputMap, augment
+from core.gp import GP, predict
+from core.trig import TrigBlock
+
+__all__ = [
+    "BoxConstraints",
+    "OnlineGuard",
+    "RiskValue",
+    "extended_state",
+    "log_box_probability",
+]
 
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 
@@ -227,3 +238,73 @@ class BoxConstraints:
         dm = self.A.T @ g_mu
         ds = (self.A.T * g_var) @ self.A
         return RiskValue(log_p, log_pk, dm, 0.5 * (ds + ds.T))
+
+
+def extended_state(x: np.ndarray, angle_indices) -> np.ndarray:
+    """The extended state ``[x, sin θ_1, cos θ_1, ...]`` of deterministic states.
+
+    Parameters
+    ----------
+    x : ndarray of shape (D,) or (n, D)
+    angle_indices : sequence of int
+
+    Returns
+    -------
+    ndarray of shape (D + 2 A,) or (n, D + 2 A)
+    """
+    x = np.asarray(x, dtype=float)
+    xb = np.atleast_2d(x)
+    angles = list(angle_indices)
+    trig = np.stack([np.sin(xb[:, angles]), np.cos(xb[:, angles])], axis=2).reshape(len(xb), -1)
+    out = np.concatenate([xb, trig], axis=1)
+    return out[0] if x.ndim == 1 else out
+
+
+@dataclass(frozen=True, eq=False)
+class OnlineGuard:
+    """One-step risk of a control from a measured state, under the GP model (README "Safety").
+
+    Attributes
+    ----------
+    gp : GP
+        The dynamics model: inputs ``[augmented state, u]``, one output (the change) per state.
+    imap : InputMap
+    box : BoxConstraints
+        On the extended state ``[x, sin/cos]`` (N = D + 2 A).
+    threshold : float
+        Violation probability above which :meth:`unsafe` says so.
+    """
+
+    gp: GP
+    imap: InputMap
+    box: BoxConstraints
+    threshold: float
+
+    def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
+        """``1 - P(x_{t+1} in box)`` for the control ``u`` applied at the measured state ``x``.
+
+        Steps
+        -----
+        1) the GP at the deterministic input ``[augment(x), u]``: the change Δ has mean
+           ``μ_a`` and variance ``var_a + σ²_ε,a`` per state, independent across states
+           (independent GPs at a deterministic input);
+        2) ``x_{t+1} ~ N(x + μ, diag(var))``; its trig features by exact moments
+           (:class:`core.trig.TrigBlock`);
+        3) ``log P`` of the box (:class:`BoxConstraints`) and ``1 - P = -expm1(log P)``.
+        """
+        x = np.asarray(x, dtype=float)
+        # 1) the model at a point
+        q = np.concatenate([augment(x, self.imap.angle_indices), np.asarray(u, float)])
+        pr = predict(self.gp, q)
+        var = pr.var + self.gp.sn2
+        # 2) the next state and its features
+        joint = Joint.start(x + pr.mean, np.diag(var))
+        if self.imap.angle_indices:
+            joint, _ = append(joint, TrigBlock(), np.asarray(self.imap.angle_indices))
+        # 3) the box
+        return float(-np.expm1(self.box(joint.m, joint.s).log_p))
+
+    def unsafe(self, x: np.ndarray, u: np.ndarray) -> tuple[bool, float]:
+        """Whether the violation probability exceeds the threshold, and that probability."""
+        p = self.violation_probability(x, u)
+        return p > self.threshold, p

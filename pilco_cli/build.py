@@ -8,8 +8,9 @@ Everything here is a pure function of the config, the system and (for the proble
 * :func:`build_cost` -- the immediate cost on the augmented state ``[non-angle states, sin θ,
   cos θ, ...]`` from ``[cost]`` (MATH.md §6);
 * :func:`initial_policy` -- the first policy from ``[policy]`` (PILCO's initialisation);
+* :func:`safety_constraints` -- the safe box of ``[safety]`` (:mod:`core.safety`);
 * :func:`policy_problem` -- the :class:`core.learn.PolicyProblem` (horizon ``system.steps``,
-  ``x0 ~ N(init_mean, diag(init_std²))``).
+  ``x0 ~ N(init_mean, diag(init_std²))``, the safe box and ξ when ``safety.enabled``).
 
 Cost forms (``cost.form``)
 --------------------------
@@ -36,6 +37,7 @@ from core.dataset import InputMap
 from core.gp import GP, GPBlock
 from core.learn import PolicyProblem, augmented_gaussian
 from core.policy import LinearPolicy, RBFPolicy, init_rbf_policy
+from core.safety import BoxConstraints
 from core.systems.base import System
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
@@ -48,6 +50,7 @@ __all__ = [
     "initial_state",
     "input_map",
     "policy_problem",
+    "safety_constraints",
 ]
 
 #: Stage name of the initial policy's generator: ``RunDir.rng("policy-init", 1)``.
@@ -236,6 +239,64 @@ def initial_policy(
     return LinearPolicy(A, np.zeros(imap.F))
 
 
+def safety_constraints(config: Config, system: System) -> BoxConstraints | None:
+    """The safe box of ``[safety]`` on the extended state ``[x, sin/cos of the angles]``.
+
+    A ``state`` constraint reads that state (an angle state reads the angle itself, which the
+    extended state holds as one of its first D entries); a ``tip`` constraint reads the pole
+    tip of the cost's tip form: ``x + l sin θ`` ('x'; ``l sin θ`` for the pendulum) or
+    ``-l cos θ`` ('y'), ``l = cost.length``. A missing bound is infinite.
+
+    Returns
+    -------
+    core.safety.BoxConstraints or None
+        None when ``safety.enabled`` is false.
+
+    Raises
+    ------
+    UserError
+        An unknown state name, or a tip constraint without a tip form of the cost.
+    """
+    sc = config.safety
+    if not sc.enabled:
+        return None
+    names = tuple(system.state_names)
+    D = len(names)
+    N = D + 2 * len(system.angle_indices)
+    rows, low, high, labels = [], [], [], []
+    for k, c in enumerate(sc.constraints):
+        a = np.zeros(N)
+        if c.state is not None:
+            if c.state not in names:
+                raise UserError(
+                    f"safety.constraints[{k}].state = {c.state!r} is not a state of the system "
+                    f"[{', '.join(names)}]"
+                )
+            a[names.index(c.state)] = 1.0
+            labels.append(c.state)
+        else:
+            form = config.cost.form
+            if form not in ("cartpole_tip", "pendulum_tip"):
+                raise UserError(
+                    f"safety.constraints[{k}].tip = {c.tip!r} needs cost.form 'cartpole_tip' or "
+                    f"'pendulum_tip' (the tip is the cost's), not {form!r}; constrain a state"
+                )
+            _one_angle(system, form)
+            sin_i, cos_i = D, D + 1  # the one angle's sin and cos in the extended state
+            length = float(config.cost.length)
+            if c.tip == "x":
+                a[sin_i] = length
+                if form == "cartpole_tip":
+                    a[names.index("x")] = 1.0
+            else:
+                a[cos_i] = -length
+            labels.append(f"tip_{c.tip}")
+        rows.append(a)
+        low.append(-np.inf if c.low is None else c.low)
+        high.append(np.inf if c.high is None else c.high)
+    return BoxConstraints(np.array(rows), low, high, tuple(labels))
+
+
 def policy_problem(
     config: Config, system: System, gp: GP, *, std_scale: float = 1.0
 ) -> PolicyProblem:
@@ -280,4 +341,6 @@ def policy_problem(
         H=config.system.steps,
         exploration=config.cost.exploration,
         variance_jitter=config.policy.variance_jitter,
+        risk=safety_constraints(config, system),
+        xi=config.safety.xi,
     )

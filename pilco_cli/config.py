@@ -49,6 +49,9 @@ __all__ = [
     "OptimizerConfig",
     "PolicyConfig",
     "RunConfig",
+    "SafetyConfig",
+    "SafetyConstraint",
+    "GuardConfig",
     "SuccessConfig",
     "SystemConfig",
     "apply_overrides",
@@ -565,6 +568,120 @@ class RunConfig(_Section):
     )
 
 
+class SafetyConstraint(_Section):
+    """One entry of safety.constraints: a bound on a named state or on the pole tip."""
+
+    state: str | None = Field(None, description="name of the constrained state")
+    tip: Literal["x", "y"] | None = Field(
+        None,
+        description="constrain the pole tip of the cost's tip form instead: 'x' (horizontal, "
+        "cart position + l sin theta) or 'y' (height -l cos theta, 0 = pivot level); needs "
+        "cost.form 'cartpole_tip' or 'pendulum_tip'",
+    )
+    low: float | None = Field(None, description="lower bound, state units or m (not set: none)")
+    high: float | None = Field(None, description="upper bound, state units or m (not set: none)")
+
+    @model_validator(mode="after")
+    def _one_target(self) -> SafetyConstraint:
+        if (self.state is None) == (self.tip is None):
+            raise ValueError("a constraint names either state = '...' or tip = 'x' / 'y'")
+        if self.low is None and self.high is None:
+            raise ValueError("a constraint needs low, high or both")
+        if self.low is not None and self.high is not None and not self.low < self.high:
+            raise ValueError(f"low = {self.low} must be below high = {self.high}")
+        return self
+
+
+class DampingTerm(_Section):
+    """One term of safety.guard.damping: u -= gain * x[state] on every control."""
+
+    state: str = Field(description="name of the state fed back")
+    gain: float = Field(description="feedback gain, control units per state unit")
+
+
+class GuardConfig(_Section):
+    """[safety.guard]: the online guard of a trial (host-side, README "Safety")."""
+
+    enabled: bool = Field(
+        False,
+        description="before each control, predict the next state from the measured state with "
+        "the model; if its probability of leaving the safe box exceeds threshold, the backup "
+        "controller takes over for the rest of the trial (true/false)",
+    )
+    threshold: float = Field(
+        0.05,
+        gt=0,
+        lt=1,
+        description="violation probability of the next predicted state at which the backup "
+        "takes over (dimensionless, in (0, 1))",
+    )
+    backup: Literal["zero", "damping"] = Field(
+        "zero",
+        description="the backup controller: 'zero' (no force) or 'damping' (u = -sum gain * "
+        "state over safety.guard.damping, clipped to the control bounds)",
+    )
+    damping: list[DampingTerm] = Field(
+        [],
+        description="the feedback terms of backup = 'damping', e.g. "
+        "[{state = 'x_dot', gain = 5.0}]",
+    )
+
+    @model_validator(mode="after")
+    def _backup_terms(self) -> GuardConfig:
+        if self.backup == "damping" and not self.damping:
+            raise ValueError("backup = 'damping' needs safety.guard.damping terms")
+        if self.backup == "zero" and self.damping:
+            raise ValueError("safety.guard.damping only applies to backup = 'damping'")
+        return self
+
+
+class SafetyConfig(_Section):
+    """[safety]: state constraints (SafePILCO), the pre-trial risk check, the online guard."""
+
+    enabled: bool = Field(
+        False, description="use the state constraints below (true/false; false: plain PILCO)"
+    )
+    constraints: list[SafetyConstraint] = Field(
+        [],
+        description="the safe box: bounds on named states or on the pole tip, e.g. "
+        "[{state = 'x', low = -0.4, high = 0.4}]; the policy's Q is the product over steps "
+        "and constraints of the predicted probability of each bound holding",
+    )
+    xi: NonNegFloat = Field(
+        1.0, description="trade-off xi of the objective J + xi (1 - Q) (dimensionless)"
+    )
+    epsilon: float = Field(
+        0.9,
+        gt=0,
+        lt=1,
+        description="a policy is safe when its predicted Q exceeds epsilon (dimensionless)",
+    )
+    xi_factor: float = Field(
+        2.0, gt=1, description="xi is multiplied by this when the optimised policy is unsafe"
+    )
+    xi_raises: int = Field(
+        3,
+        ge=0,
+        le=20,
+        description="how many times xi is raised and the policy re-optimised before the "
+        "policy is declared unsafe and not applied (count, at most 20)",
+    )
+    on_violation: Literal["stop", "flag"] = Field(
+        "stop",
+        description="what leaving the box means for a trial: 'stop' ends it at the first state "
+        "outside (as a real end-stop would) and flags it, 'flag' only flags it",
+    )
+    guard: GuardConfig = GuardConfig()
+
+    @model_validator(mode="after")
+    def _constraints_when_enabled(self) -> SafetyConfig:
+        if self.enabled and not self.constraints:
+            raise ValueError("enabled = true needs safety.constraints (at least one)")
+        if self.guard.enabled and not self.enabled:
+            raise ValueError("safety.guard.enabled needs safety.enabled = true")
+        return self
+
+
 class Config(_Section):
     """A whole run configuration."""
 
@@ -575,6 +692,7 @@ class Config(_Section):
     optimizer: OptimizerConfig = OptimizerConfig()
     loop: LoopConfig = LoopConfig()
     run: RunConfig = RunConfig()
+    safety: SafetyConfig = SafetyConfig()
 
 
 # ----------------------------------------------------------------------------- loading

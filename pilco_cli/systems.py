@@ -272,6 +272,17 @@ def check_config_against_system(config: Config, system: System, source: str) -> 
         problems.append(
             f"cost.target has {len(config.cost.target)} entries but the system has {D} states"
         )
+    for k, c in enumerate(config.safety.constraints):
+        if c.state is not None and c.state not in names:
+            problems.append(
+                f"safety.constraints[{k}].state = {c.state!r} is not a state [{', '.join(names)}]"
+            )
+    for k, term in enumerate(config.safety.guard.damping):
+        if term.state not in names:
+            problems.append(
+                f"safety.guard.damping[{k}].state = {term.state!r} is not a state "
+                f"[{', '.join(names)}]"
+            )
     if problems:
         raise UserError(f"{source}: the config does not fit the system: " + "; ".join(problems))
 

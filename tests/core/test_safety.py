@@ -189,3 +189,95 @@ def test_per_step_probability_uses_the_predicted_marginals():
     sd = np.sqrt(pr.Sigma[:, 0, 0])
     expected = norm.cdf((0.3 - pr.mu[:, 0]) / sd) - norm.cdf((-0.3 - pr.mu[:, 0]) / sd)
     assert np.allclose(np.exp(pr.log_p_safe), expected, rtol=1e-10)
+
+
+def test_guard_probability_matches_monte_carlo_of_the_model():
+    """1 - P(x_{t+1} in box) against samples of the GP's one-step prediction at a point."""
+    from core.dataset import augment
+    from core.gp import predict
+    from core.safety import OnlineGuard, extended_state
+
+    system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=5)
+    # on the states (x and θ themselves): exact; a tip constraint reads the moment-matched
+    # Gaussian of cos θ instead, an approximation (docs/maths.md)
+    A = np.zeros((2, imap.D + 2))
+    A[0, 0] = A[1, 3] = 1.0
+    box = BoxConstraints(A, [-0.05, -np.inf], [0.05, 0.45])
+    guard = OnlineGuard(gp, imap, box, 0.5)
+    x, u = np.array([0.02, 0.3, 0.5, 0.4]), np.array([3.0])
+    p = guard.violation_probability(x, u)
+    pr = predict(gp, np.concatenate([augment(x, imap.angle_indices), u]))
+    rng = np.random.default_rng(0)
+    n = 200_000
+    nxt = x + pr.mean + rng.standard_normal((n, 4)) * np.sqrt(pr.var + gp.sn2)
+    frac = 1 - box.inside(extended_state(nxt, imap.angle_indices)).all(1).mean()
+    # the two constraints read x and θ, independent given the point input: the product of
+    # the marginals is exact here
+    assert 0.01 < p < 0.99
+    assert abs(frac - p) <= 3 * np.sqrt(p * (1 - p) / n), (frac, p)
+    assert guard.unsafe(x, u) == (p > 0.5, p)
+
+
+class _Line:
+    """A 1-D point mass: x_{t+1} = x_t + u dt, exactly (no noise)."""
+
+    state_names = ("x",)
+    control_names = ("u",)
+    angle_indices = ()
+    u_max = np.array([1.0])
+    dt = 0.1
+
+    def reset(self, rng):
+        self.x = np.zeros(1)
+        return self.x.copy()
+
+    def step(self, u):
+        self.x = self.x + 0.1 * np.asarray(u)
+        return self.x.copy()
+
+
+def test_safe_trial_stops_at_the_first_state_outside():
+    from core.rollout import run_safe_trial
+
+    trial = run_safe_trial(
+        _Line(),
+        lambda x: np.array([1.0]),
+        20,
+        np.random.default_rng(0),
+        inside=lambda x: abs(x[0]) <= 0.35,
+        stop=True,
+    )
+    assert trial.violation_step == 4 and trial.stopped and trial.guard_step is None
+    assert trial.states.shape == (5, 1) and trial.controls.shape == (4, 1)
+    flagged = run_safe_trial(
+        _Line(),
+        lambda x: np.array([1.0]),
+        20,
+        np.random.default_rng(0),
+        inside=lambda x: abs(x[0]) <= 0.35,
+        stop=False,
+    )
+    assert flagged.violation_step == 4 and not flagged.stopped
+    assert flagged.states.shape == (21, 1)
+
+
+def test_guard_takeover_hands_the_rest_of_the_trial_to_the_backup():
+    from core.rollout import run_safe_trial
+
+    def guard(x, u):  # "unsafe" once the next state would pass 0.25
+        return bool(x[0] + 0.1 * u[0] > 0.25), 0.9
+
+    trial = run_safe_trial(
+        _Line(),
+        lambda x: np.array([1.0]),
+        20,
+        np.random.default_rng(0),
+        inside=lambda x: abs(x[0]) <= 0.35,
+        stop=True,
+        guard=guard,
+        backup=lambda x: np.array([0.0]),
+    )
+    assert trial.guard_step == 2 and trial.guard_probability == 0.9
+    assert trial.violation_step is None and not trial.stopped
+    assert np.all(trial.controls[:2] == 1.0) and np.all(trial.controls[2:] == 0.0)
+    assert trial.states.shape == (21, 1) and np.allclose(trial.states[2:, 0], 0.2)
