@@ -423,6 +423,14 @@ def rollout(
             "along its mean; the system and the run directory are not touched.",
         ),
     ] = False,
+    accept_risk: Annotated[
+        bool,
+        typer.Option(
+            "--accept-risk",
+            help="With [safety] on: run a policy whose predicted probability Q of staying in "
+            "the safe box is at most safety.epsilon (refused without it).",
+        ),
+    ] = False,
 ) -> None:
     """Run the iteration's policy on the system for one trial and judge it.
 
@@ -433,7 +441,14 @@ def rollout(
     from pilco_cli.stages.rollout import rollout as run_rollout
 
     with nullcontext() if dry_run else run_lock(run):
-        run_rollout(run, iteration=iteration, force=force, confirm=confirm, dry_run=dry_run)
+        run_rollout(
+            run,
+            iteration=iteration,
+            force=force,
+            confirm=confirm,
+            dry_run=dry_run,
+            accept_risk=accept_risk,
+        )
 
 
 @app.command()

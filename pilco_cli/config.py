@@ -666,6 +666,13 @@ class SafetyConfig(_Section):
         description="how many times xi is raised and the policy re-optimised before the "
         "policy is declared unsafe and not applied (count, at most 20)",
     )
+    fallback: Literal["last_safe", "none"] = Field(
+        "last_safe",
+        description="what an iteration applies when its policy is still unsafe after the xi "
+        "raises: 'last_safe' the latest earlier policy that is safe under the current model, "
+        "else random controls (the trial still end-stopped and guarded); 'none' keeps the "
+        "unsafe policy, which `pilco rollout` then refuses without --accept-risk",
+    )
     on_violation: Literal["stop", "flag"] = Field(
         "stop",
         description="what leaving the box means for a trial: 'stop' ends it at the first state "

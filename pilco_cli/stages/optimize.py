@@ -439,6 +439,23 @@ def optimize(
                     result = replace(res_r, J0=result.J0, n_evals=result.n_evals + res_r.n_evals)
                 else:
                     result = replace(result, n_evals=result.n_evals + res_r.n_evals)
+            safety = None
+            if problem.risk is not None:
+                policy, result, safety = _safe_loop(
+                    rd,
+                    it,
+                    system,
+                    console,
+                    trace,
+                    plan,
+                    problem,
+                    policy,
+                    result,
+                    config,
+                    budget,
+                    lengthscale_range,
+                    n_restarts,
+                )
         except KeyboardInterrupt:
             trace.discard()
             typer.echo(
@@ -478,6 +495,16 @@ def optimize(
                 "H": problem.H,
                 "seconds": seconds,
             }
+            pred_extra = {}
+            if safety is not None:
+                summary["safety"] = safety
+                pred_extra["safety"] = {
+                    "Q": pred.Q,
+                    "log_q": pred.log_q,
+                    "epsilon": config.safety.epsilon,
+                    "constraints": list(problem.risk.names),
+                    "p_inside": [float(v) for v in np.exp(pred.log_p_safe)],
+                }
             save_policy(
                 path,
                 policy,
@@ -499,6 +526,7 @@ def optimize(
                     "state_names": list(system.state_names),
                     "policy": {"file": rel},
                     "propagation": config.model.propagation,
+                    **pred_extra,
                 },
             )
             trace.commit()
@@ -524,10 +552,31 @@ def optimize(
             "restarts_run": n_restarts,
             "restart_J": restart_J,
         }
+        if safety is not None:
+            rec.figures.update(
+                {
+                    "Q": safety["Q"],
+                    "xi": safety["xi"],
+                    "xi_raises": safety["xi_raises"],
+                    "safe": safety["safe"],
+                    "applied": safety["applied"],
+                    "safety_reason": safety["reason"],
+                }
+            )
         ledger.iterations[it].figures.update(
             {"J0": result.J0, "J": result.J, "predicted_J": pred.J}
         )
+        if safety is not None:
+            ledger.iterations[it].figures.update(
+                {"Q": safety["Q"], "xi": safety["xi"], "applied": safety["applied"]}
+            )
     log.end(f"J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations")
+    if safety is not None:
+        typer.echo(
+            f"iteration {it}: safety: Q = {safety['Q']:.4g} (epsilon {config.safety.epsilon:g}), "
+            f"xi = {safety['xi']:g} after {safety['xi_raises']} raise(s); applies "
+            f"{safety['applied_text']}: {safety['reason']}"
+        )
     typer.echo(
         f"iteration {it}: J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations "
         f"({seconds:.1f} s; {result.message}); wrote {rel}, "
@@ -535,6 +584,141 @@ def optimize(
         f"{rd.relative(rd.iter_dir(it) / TRACE_FILE)}"
     )
     return OptimizeOutcome(it, path, False, result.J0, result.J, result.n_evals)
+
+
+def _last_safe_policy(rd: RunDir, it: int) -> tuple[int, Path] | None:
+    """The latest earlier iteration whose optimize applied a safe policy, and its file."""
+    for j in range(it - 1, 0, -1):
+        if not done(rd.ledger, STAGE, j):
+            continue
+        figs = rd.ledger.iterations[j].stages[STAGE].figures
+        if figs.get("safe") and figs.get("applied") in ("optimised", "fallback"):
+            return j, rd.iter_dir(j) / POLICY_FILE
+    return None
+
+
+def _safe_loop(
+    rd,
+    it,
+    system,
+    console,
+    trace,
+    plan,
+    problem,
+    policy,
+    result,
+    config,
+    budget,
+    lengthscale_range,
+    n_restarts,
+):
+    """The SafePILCO loop after the optimisation (README "Safety").
+
+    Steps
+    -----
+    1. Q of the optimised policy (the trials' own start distribution, as the prediction).
+    2. While Q <= epsilon and fewer than ``safety.xi_raises`` raises: xi *= xi_factor and
+       re-optimise from the current policy (trace ``start`` continues after the restarts).
+    3. Safe: apply it. Unsafe with fallback 'last_safe': the latest earlier applied safe
+       policy if it is safe under this model (it becomes this iteration's policy), else
+       random controls ('random': the optimised policy is still written, as the next warm
+       start). Unsafe with fallback 'none': keep it (the rollout refuses it without
+       --accept-risk).
+
+    Returns
+    -------
+    policy, result, safety
+        ``safety``: Q, xi, xi_raises, history, safe, applied ('optimised', 'fallback',
+        'random' or 'unsafe'), fallback_iteration, reason, applied_text.
+    """
+    sc = config.safety
+    # 1) Q of the optimised policy
+    Q = problem.predict(policy).Q
+    xi = sc.xi
+    history = [{"xi": xi, "Q": Q, "J": result.J}]
+    raises = 0
+    # 2) raise xi
+    while Q <= sc.epsilon and raises < sc.xi_raises:
+        raises += 1
+        xi *= sc.xi_factor
+        trace.start = n_restarts + raises
+        cand, res = _run_optimizer(
+            console, trace, replace(plan, xi=xi), policy, config, budget, lengthscale_range
+        )
+        policy = cand
+        result = replace(res, J0=result.J0, n_evals=result.n_evals + res.n_evals)
+        Q = problem.predict(policy).Q
+        history.append({"xi": xi, "Q": Q, "J": res.J})
+    safety = {"Q": Q, "xi": xi, "xi_raises": raises, "history": history, "safe": Q > sc.epsilon}
+    # 3) apply, fall back
+    if Q > sc.epsilon:
+        reason = f"Q = {Q:.4g} > epsilon = {sc.epsilon:g}"
+        if raises:
+            reason += f" after raising xi {raises} time(s) to {xi:g}"
+        return (
+            policy,
+            result,
+            {
+                **safety,
+                "applied": "optimised",
+                "fallback_iteration": None,
+                "reason": reason,
+                "applied_text": "the optimised policy",
+            },
+        )
+    unsafe = (
+        f"the optimised policy has Q = {Q:.4g} <= epsilon = {sc.epsilon:g} after "
+        f"{raises} raise(s) of xi (to {xi:g})"
+    )
+    if sc.fallback == "none":
+        return (
+            policy,
+            result,
+            {
+                **safety,
+                "applied": "unsafe",
+                "fallback_iteration": None,
+                "reason": unsafe
+                + "; safety.fallback = 'none' keeps it (rollout needs --accept-risk)",
+                "applied_text": "the unsafe optimised policy",
+            },
+        )
+    last = _last_safe_policy(rd, it)
+    if last is not None:
+        j, path = last
+        old, _ = load_policy(path)
+        Q_old = problem.predict(old).Q
+        if Q_old > sc.epsilon:
+            return (
+                old,
+                result,
+                {
+                    **safety,
+                    "Q": Q_old,
+                    "safe": True,
+                    "applied": "fallback",
+                    "fallback_iteration": j,
+                    "optimised_Q": Q,
+                    "reason": unsafe + f"; not applied: the policy of iteration {j} is applied "
+                    f"instead (Q = {Q_old:.4g} under this model)",
+                    "applied_text": f"the policy of iteration {j}",
+                },
+            )
+        unsafe += f"; the last safe policy (iteration {j}) has Q = {Q_old:.4g} under this model"
+    else:
+        unsafe += "; no earlier safe policy"
+    return (
+        policy,
+        result,
+        {
+            **safety,
+            "applied": "random",
+            "fallback_iteration": None,
+            "reason": unsafe + "; not applied: the rollout explores with random controls "
+            "(end-stopped at the box, guarded when the guard is on)",
+            "applied_text": "random controls",
+        },
+    )
 
 
 def _run_optimizer(console, trace, problem, policy0, config, budget, lengthscale_range):

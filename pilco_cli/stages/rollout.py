@@ -46,7 +46,7 @@ trial (same index, same generator): with an unchanged policy the new trial is id
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -57,10 +57,23 @@ from rich.console import Console
 from core.cost import QuadraticCost, SaturatingCost
 from core.dataset import augment
 from core.policy import LinearPolicy, RBFPolicy
-from core.rollout import policy_controller, run_trial
+from core.rollout import (
+    SafeTrial,
+    policy_controller,
+    random_controller,
+    run_safe_trial,
+    run_trial,
+)
+from core.safety import OnlineGuard, extended_state
 from core.systems.base import System
-from pilco_cli.artifacts import load_policy, load_prediction, load_rollout, save_rollout
-from pilco_cli.build import build_cost
+from pilco_cli.artifacts import (
+    load_model,
+    load_policy,
+    load_prediction,
+    load_rollout,
+    save_rollout,
+)
+from pilco_cli.build import build_cost, input_map, safety_constraints
 from pilco_cli.config import Config, SuccessConfig
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
@@ -215,12 +228,14 @@ def _figures(outcome: TrialOutcome, interaction: float) -> dict[str, Any]:
     }
 
 
-def _trial_info(config: Config, system: System, rd: RunDir, iteration: int) -> TrialInfo:
+def _trial_info(
+    config: Config, system: System, rd: RunDir, iteration: int, source: str = "policy"
+) -> TrialInfo:
     return TrialInfo(
         scenario=scenario_name(config),
         dt=system.dt,
         seed=rd.ledger.seed,
-        source="policy",
+        source=source,
         state_names=tuple(system.state_names),
         control_names=tuple(system.control_names),
         u_max=tuple(float(u) for u in np.asarray(system.u_max)),
@@ -380,6 +395,130 @@ def prediction_table(
     return ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
 
 
+#: Generator of the random controls of a rollout whose policy was not applied (SafePILCO).
+RANDOM_FALLBACK_STAGE = "rollout-random"
+
+
+def safety_check(
+    rd: RunDir, config: Config, it: int, pred_doc: dict[str, Any], policy_doc: dict[str, Any]
+) -> dict[str, Any] | None:
+    """The recorded risk of the iteration's policy, or None without ``safety.enabled``.
+
+    Returns
+    -------
+    dict or None
+        ``Q``, ``epsilon``, ``applied`` ('optimised', 'fallback', 'random', 'unsafe'),
+        ``p_inside`` (per step t = 0..T) and ``constraints``.
+
+    Raises
+    ------
+    UserError
+        Safety on but the policy was optimised without it (its prediction has no Q).
+    """
+    if not config.safety.enabled:
+        return None
+    risk = pred_doc.get("safety")
+    applied = policy_doc.get("safety", {}).get("applied")
+    if risk is None or applied is None:
+        raise UserError(
+            f"{rd.iter_dir(it) / PREDICTION_FILE}: safety is enabled but the policy of "
+            f"iteration {it} was optimised without it (no predicted Q); remake it with "
+            f"`pilco optimize {arg(rd.path)} --iteration {it} --force`"
+        )
+    return {**risk, "epsilon": config.safety.epsilon, "applied": applied}
+
+
+def _risk_lines(risk: dict[str, Any], dt: float, top: int = 3) -> list[str]:
+    """Q and the ``top`` steps with the highest predicted violation probability."""
+    p_out = 1.0 - np.asarray(risk["p_inside"], dtype=float)
+    order = np.argsort(-p_out[1:], kind="stable")[:top] + 1
+    steps = ", ".join(f"t = {k * dt:.4g} s ({p_out[k]:.3g})" for k in order)
+    verdict = "safe" if risk["Q"] > risk["epsilon"] else "UNSAFE"
+    return [
+        f"safety: predicted Q = {risk['Q']:.4g} that every state stays inside "
+        f"[{', '.join(risk['constraints'])}] (epsilon = {risk['epsilon']:g}: {verdict}; "
+        f"applied: {risk['applied']}); highest violation probabilities: {steps}"
+    ]
+
+
+def _refuse_unsafe(rd: RunDir, it: int, risk: dict[str, Any] | None, accept_risk: bool) -> None:
+    """The pre-trial check: refuse a policy whose predicted Q <= epsilon unless accepted."""
+    if risk is None or risk["applied"] == "random" or accept_risk:
+        return
+    if risk["Q"] <= risk["epsilon"]:
+        raise UserError(
+            f"{rd.path}: the policy of iteration {it} is predicted unsafe: Q = {risk['Q']:.4g} "
+            f"<= safety.epsilon = {risk['epsilon']:g} (the probability that every state stays "
+            f"inside the safe box); not run. `pilco rollout {arg(rd.path)} --iteration {it} "
+            "--confirm` shows where the risk lies; --accept-risk runs it anyway"
+        )
+
+
+def _safe_trial(
+    rd: RunDir,
+    config: Config,
+    system: System,
+    it: int,
+    policy: RBFPolicy | LinearPolicy,
+    u_max: np.ndarray,
+    risk: dict[str, Any],
+    rng: np.random.Generator,
+) -> SafeTrial:
+    """A rollout with safety on: end-stop at the box, the guard, random controls if asked.
+
+    Steps
+    -----
+    1. The box on the extended state (:func:`pilco_cli.build.safety_constraints`).
+    2. The controller: the policy's, or random controls from ``rng("rollout-random", III)``
+       when the optimize stage did not apply its policy.
+    3. With ``safety.guard.enabled``: the guard on the iteration's model, the backup law.
+    4. :func:`core.rollout.run_safe_trial`.
+    """
+    sc = config.safety
+    # 1) the box
+    box = safety_constraints(config, system)
+    angles = tuple(system.angle_indices)
+
+    def inside(x: np.ndarray) -> bool:
+        return bool(box.inside(extended_state(x, angles)).all())
+
+    # 2) controller
+    if risk["applied"] == "random":
+        controller = random_controller(rd.rng(RANDOM_FALLBACK_STAGE, it), u_max)
+    else:
+        controller = policy_controller(policy, u_max, angles)
+    # 3) guard
+    guard = backup = None
+    if sc.guard.enabled:
+        from pilco_cli.stages.fit import MODEL_FILE
+
+        gp = load_model(rd.iter_dir(it) / MODEL_FILE)
+        guard = OnlineGuard(gp, input_map(system), box, sc.guard.threshold).unsafe
+        backup = backup_controller(config, system)
+    # 4) run
+    return run_safe_trial(
+        system,
+        controller,
+        config.system.steps,
+        rng,
+        inside=inside,
+        stop=sc.on_violation == "stop",
+        guard=guard,
+        backup=backup,
+    )
+
+
+def backup_controller(config: Config, system: System):
+    """The guard's backup law: zero force, or ``u = -Σ gain · x[state]`` on every control."""
+    F = len(system.control_names)
+    terms = [(list(system.state_names).index(d.state), d.gain) for d in config.safety.guard.damping]
+
+    def backup(x: np.ndarray) -> np.ndarray:
+        return np.full(F, -sum(g * x[i] for i, g in terms), dtype=float)
+
+    return backup
+
+
 def _show_prediction(
     rd: RunDir,
     it: int,
@@ -419,6 +558,9 @@ def _dry_run(rd: RunDir, config: Config, iteration: int | None) -> None:
     pred, pred_doc = _load_iteration_prediction(rd, it, T, len(policy_doc["state_names"]))
     propagation = pred_doc.get("propagation", "?")
     _show_prediction(rd, it, pred, propagation, policy, policy_doc, config.system.dt)
+    if config.safety.enabled and "safety" in pred_doc and "safety" in policy_doc:
+        risk = safety_check(rd, config, it, pred_doc, policy_doc)
+        typer.echo("\n".join(_risk_lines(risk, config.system.dt)))
     flag = "" if iteration is None else f" --iteration {it}"
     todo = f"`pilco rollout {arg(rd.path)}{flag}` runs this trial"
     if done(rd.ledger, STAGE, it):
@@ -437,6 +579,7 @@ def rollout(
     confirm: bool = False,
     dry_run: bool = False,
     progress: Console | None = None,
+    accept_risk: bool = False,
 ) -> RolloutOutcome | None:
     """Run the policy of one iteration for one trial; record and judge it.
 
@@ -455,6 +598,8 @@ def rollout(
     progress : rich.console.Console, optional
         Where the progress goes (default: stderr); off a terminal it gets a timestamped line
         when the trial starts and when the stage ends (:class:`pilco_cli.progress.StageLog`).
+    accept_risk : bool
+        With ``safety.enabled``: run a policy whose predicted Q <= safety.epsilon anyway.
 
     Steps
     -----
@@ -463,8 +608,12 @@ def rollout(
     2. Choose the iteration (default: the last one whose optimize is done).
     3. Load its policy and prediction.
     4. Skip if done, intact and from the same policy (unless ``force``); else say why.
-    5. ``confirm``: print the prediction table and ask; on "no" return without running.
-    6. Run the trial with ``rng("rollout", III)``; judge it (:func:`judge_trial`).
+    5. With safety: refuse a policy predicted unsafe unless ``accept_risk``
+       (:func:`safety_check`). ``confirm``: print the prediction table (and Q with the
+       riskiest steps) and ask; on "no" return without running.
+    6. Run the trial with ``rng("rollout", III)`` (with safety: end-stopped, guarded,
+       :func:`_safe_trial`); judge it (:func:`judge_trial`; a trial that left the box does
+       not succeed).
     7. Inside the ``rollout`` stage of run.json: write the trial (a new index, or the index
        of the rollout being redone), then rollout.npz; record the trial, the hashes and the
        figures.
@@ -521,9 +670,14 @@ def rollout(
             f"iteration {it}: running the rollout again ({'--force' if reason is None else reason})"
         )
     # 5) look before running
+    risk = safety_check(rd, config, it, pred_doc, policy_doc)
     if confirm:
         propagation = pred_doc.get("propagation", "?")
         _show_prediction(rd, it, pred, propagation, policy, policy_doc, system.dt)
+        if risk is not None:
+            typer.echo("\n".join(_risk_lines(risk, system.dt)))
+    _refuse_unsafe(rd, it, risk, accept_risk)
+    if confirm:
         if not typer.confirm("Run this trial on the system?", default=False):
             state = "as it was" if done(ledger, STAGE, it) else "pending"
             typer.echo(
@@ -540,37 +694,68 @@ def rollout(
     log.start(f"trial {k}, H = {T} steps of {system.dt:g} s, the policy of iteration {it}")
     t0 = time.perf_counter()
     u_max = np.asarray(policy_doc["u_max"], dtype=np.float64)
-    states, controls = _policy_trial(system, policy, u_max, T, rd.rng(STAGE, it))
+    safe = None
+    if risk is None:
+        states, controls = _policy_trial(system, policy, u_max, T, rd.rng(STAGE, it))
+    else:
+        safe = _safe_trial(rd, config, system, it, policy, u_max, risk, rd.rng(STAGE, it))
+        states, controls = safe.states, safe.controls
     outcome = judge_trial(cost, states, system.dt, tuple(system.angle_indices), config.loop.success)
+    T_run = controls.shape[0]
+    safety_figs: dict[str, Any] = {}
+    if safe is not None:
+        outcome = replace(outcome, success=outcome.success and safe.violation_step is None)
+        safety_figs = {
+            "violation_step": safe.violation_step,
+            "stopped": safe.stopped,
+            "guarded": safe.guard_step is not None,
+            "guard_step": safe.guard_step,
+            "guard_probability": safe.guard_probability,
+            "applied": risk["applied"],
+            "predicted_Q": risk["Q"],
+        }
+        if safe.guard_step is not None:
+            safety_figs["guard_reason"] = (
+                f"predicted violation probability {safe.guard_probability:.3g} of the next "
+                f"state > safety.guard.threshold = {config.safety.guard.threshold:g}"
+            )
     interaction = (
         interaction_seconds(ledger, config.system.dt, position)
         if position is not None
-        else interaction_seconds(ledger, config.system.dt) + T * config.system.dt
+        else interaction_seconds(ledger, config.system.dt) + T_run * config.system.dt
     )
     # 7) write and record
     trial_path = rd.trial_path(k)
+    source = "random" if risk is not None and risk["applied"] == "random" else "policy"
     record = TrialRecord(
         index=k,
         file=rd.relative(trial_path),
-        source="policy",
+        source=source,
         iteration=it,
-        steps=T,
+        steps=T_run,
         recorded=now(),
-        figures=_figures(outcome, interaction),
+        figures={
+            **_figures(outcome, interaction),
+            **{
+                key: safety_figs[key]
+                for key in ("violation_step", "guarded", "guard_step")
+                if key in safety_figs
+            },
+        },
     )
     J = float(pred["J"])
     with rd.stage(STAGE, it) as rec:
-        write_trial(trial_path, states, controls, _trial_info(config, system, rd, it))
+        write_trial(trial_path, states, controls, _trial_info(config, system, rd, it, source))
         record.sha256 = file_sha256(trial_path)
         save_rollout(
             rd.iter_dir(it) / ROLLOUT_FILE,
             {
                 "t": outcome.t,
                 "cost": outcome.cost,
-                "predicted_mu": pred["mu"],
-                "predicted_Sigma": pred["Sigma"],
-                "predicted_cost_mean": pred["cost_mean"],
-                "predicted_cost_var": pred["cost_var"],
+                "predicted_mu": pred["mu"][: T_run + 1],
+                "predicted_Sigma": pred["Sigma"][: T_run + 1],
+                "predicted_cost_mean": pred["cost_mean"][: T_run + 1],
+                "predicted_cost_var": pred["cost_var"][: T_run + 1],
             },
             {
                 "iteration": it,
@@ -587,6 +772,7 @@ def rollout(
                 "success_criterion": config.loop.success.model_dump(),
                 "window_max_cost": outcome.window_max,
                 "interaction_s": interaction,
+                **({"safety": safety_figs} if safety_figs else {}),
             },
         )
         seconds = time.perf_counter() - t0
@@ -600,6 +786,7 @@ def rollout(
             "success": outcome.success,
             "interaction_s": record.figures["interaction_s"],
             "seconds": round(seconds, 3),
+            **safety_figs,
         }
         ledger.iterations[it].figures.update(
             {"trial_cost": outcome.cost_sum, "success": outcome.success}
@@ -610,6 +797,8 @@ def rollout(
         else:
             ledger.trials.append(record)
     log.end(f"cost sum {outcome.cost_sum:.4g}, {'success' if outcome.success else 'no success'}")
+    if safety_figs:
+        typer.echo(f"iteration {it}: trial {k}: safety: {_safety_text(safety_figs, system.dt)}")
     crit = config.loop.success
     typer.echo(
         f"iteration {it}: trial {k} ({record.file}, policy of iteration {it}): cost sum "
@@ -619,6 +808,20 @@ def rollout(
         f"interaction {interaction:.4g} s; wrote {rd.relative(rd.iter_dir(it) / ROLLOUT_FILE)}"
     )
     return RolloutOutcome(it, record, False)
+
+
+def _safety_text(figs: dict[str, Any], dt: float) -> str:
+    """One phrase on a safe trial: applied controller, violation, stop, guard."""
+    parts = [f"applied {figs['applied']} (predicted Q {figs['predicted_Q']:.4g})"]
+    v = figs["violation_step"]
+    if v is None:
+        parts.append("stayed inside the safe box")
+    else:
+        stop = ", trial stopped there (end-stop)" if figs["stopped"] else ", flagged"
+        parts.append(f"LEFT the safe box at step {v} (t = {v * dt:.4g} s){stop}")
+    if figs["guarded"]:
+        parts.append(f"guarded from step {figs['guard_step']}: {figs['guard_reason']}")
+    return "; ".join(parts)
 
 
 def collect_with_policy(
