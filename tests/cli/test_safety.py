@@ -1,0 +1,299 @@
+"""SafePILCO through the CLI: [safety] config, the xi loop and its fallbacks, the pre-trial
+check, the end-stop and the online guard, on the tiny pendulum run of tests/cli/test_run.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import core.learn
+import pilco_cli.stages.optimize as optimize_stage
+from pilco_cli.artifacts import load_policy
+from pilco_cli.config import _prune, load_config
+from pilco_cli.rundir import RunDir
+from pilco_cli.trials import read_trial
+from tests.cli.conftest import CARTPOLE, PENDULUM, user_error
+from tests.cli.test_run import DRIVER, TINY, assert_same_run, env, killed_at
+
+#: The safe box of most tests: the pendulum's angular velocity.
+BOX = 'safety.constraints=[{state = "theta_dot", low = -0.15, high = 0.15}]'
+
+
+def sets(*extra):
+    out = []
+    for item in (*TINY, "safety.enabled=true", *extra):
+        out += ["--set", item]
+    return out
+
+
+def ok(result):
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result.stdout
+
+
+def figures(run, it, stage="optimize"):
+    return RunDir.open(run).ledger.iterations[it].stages[stage].figures
+
+
+def init_and_fit(cli, run, *extra):
+    ok(cli("init", PENDULUM, "--run", run, *sets(*extra)))
+    ok(cli("collect", run, "--random"))
+    ok(cli("fit", run))
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_safety_is_off_by_default_and_leaves_existing_configs_unchanged():
+    c = load_config(CARTPOLE)
+    assert not c.safety.enabled and c.safety.constraints == []
+    # the config hash leaves defaults out: an existing config hashes as before
+    assert "safety" not in _prune(c.model_dump(mode="json", exclude_defaults=True))
+
+
+@pytest.mark.parametrize(
+    "items, needles",
+    [
+        (["safety.enabled=true"], ["[safety]", "needs safety.constraints"]),
+        (
+            ['safety.constraints=[{state = "x", tip = "y", low = 0.0}]'],
+            ["safety.constraints[0]", "either state"],
+        ),
+        (
+            ['safety.constraints=[{state = "x", low = 0.5, high = 0.4}]'],
+            ["safety.constraints[0]", "must be below"],
+        ),
+        (['safety.constraints=[{state = "x"}]'], ["safety.constraints[0]", "low, high"]),
+        (["safety.epsilon=1.5"], ["safety.epsilon"]),
+        (["safety.guard.enabled=true"], ["needs safety.enabled = true"]),
+        (
+            ['safety.guard.backup="damping"'],
+            ["[safety.guard]", "needs safety.guard.damping"],
+        ),
+        (
+            ["safety.enabled=true", 'safety.constraints=[{state = "cart", low = -1.0}]'],
+            ["safety.constraints[0].state = 'cart'", "not a state"],
+        ),
+        (
+            [
+                "safety.enabled=true",
+                'safety.constraints=[{state = "x", low = -1.0}]',
+                "safety.guard.enabled=true",
+                'safety.guard.backup="damping"',
+                'safety.guard.damping=[{state = "v", gain = 1.0}]',
+            ],
+            ["safety.guard.damping[0].state = 'v'", "not a state"],
+        ),
+    ],
+)
+def test_config_errors_name_the_key(cli, tmp_path, items, needles):
+    args = ["init", CARTPOLE, "--run", tmp_path / "R"]
+    for item in items:
+        args += ["--set", item]
+    user_error(cli(*args), *needles)
+
+
+def test_a_tip_constraint_needs_a_tip_cost(cli, tmp_path):
+    run = tmp_path / "R"
+    args = ["init", CARTPOLE, "--run", run, "--set", "cost.form=state", "--set"]
+    args += ["cost.target=[0.0, 0.0, 0.0, 3.14]", "--set", "safety.enabled=true", "--set"]
+    args += ['safety.constraints=[{tip = "y", low = 0.0}]']
+    ok(cli(*args))
+    ok(cli("collect", run, "--random"))
+    ok(cli("fit", run))
+    user_error(cli("optimize", run), "safety.constraints[0].tip = 'y'", "cost.form")
+
+
+def test_tip_constraint_reads_the_tip_height():
+    import tomllib
+
+    from pilco_cli.build import safety_constraints
+    from pilco_cli.config import validate_config
+    from pilco_cli.systems import build_system
+
+    data = tomllib.loads(CARTPOLE.read_text())
+    data["safety"] = {
+        "enabled": True,
+        "constraints": [{"tip": "y", "low": 0.0}, {"tip": "x", "high": 0.5}],
+    }
+    config = validate_config(data, source="test")
+    box = safety_constraints(config, build_system(config))
+    # [x, x_dot, theta_dot, theta, sin theta, cos theta]: tip (x + 0.5 sin, -0.5 cos)
+    e = np.array([0.1, 0.0, 0.0, 3.0, np.sin(3.0), np.cos(3.0)])
+    y = box.A @ e
+    assert y == pytest.approx([-0.5 * np.cos(3.0), 0.1 + 0.5 * np.sin(3.0)])
+    assert box.low[0] == 0.0 and box.high[0] == np.inf and box.names == ("tip_y", "tip_x")
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def test_xi_is_raised_until_the_policy_is_safe(cli, tmp_path):
+    run = tmp_path / "R"
+    init_and_fit(cli, run, BOX, "safety.epsilon=0.99", "safety.xi_raises=2")
+    out = ok(cli("optimize", run))
+    f = figures(run, 1)
+    doc = json.loads((run / "iter-001" / "policy.json").read_text())["safety"]
+    assert doc["history"][0]["Q"] <= 0.99 < doc["history"][-1]["Q"]  # unsafe, then safe
+    assert f["xi_raises"] == len(doc["history"]) - 1 >= 1
+    assert f["xi"] == pytest.approx(1.0 * 2.0 ** f["xi_raises"])
+    assert f["safe"] and f["applied"] == "optimised" and f["Q"] == doc["history"][-1]["Q"]
+    assert f"after {f['xi_raises']} raise(s)" in out and "Q = " in out
+    # the re-optimisations are traced as further starts, after the optimiser's restarts
+    lines = (run / "iter-001" / "optimize.jsonl").read_text().splitlines()
+    starts = sorted({json.loads(line)["start"] for line in lines})
+    assert starts == list(range(f["restarts_run"] + f["xi_raises"] + 1))
+    # status shows Q and xi
+    status = ok(cli("status", run))
+    assert " Q " in status.replace("┃", " ") and " xi " in status.replace("┃", " ")
+
+
+def test_an_unsafe_policy_is_not_applied_and_the_rollout_explores_randomly(cli, tmp_path):
+    run = tmp_path / "R"
+    tight = 'safety.constraints=[{state = "theta_dot", low = -0.05, high = 0.05}]'
+    init_and_fit(cli, run, tight, "safety.epsilon=0.999", "safety.xi_raises=1")
+    ok(cli("optimize", run))
+    f = figures(run, 1)
+    assert not f["safe"] and f["applied"] == "random" and f["xi_raises"] == 1
+    assert "not applied" in f["safety_reason"] and "no earlier safe policy" in f["safety_reason"]
+    out = ok(cli("rollout", run))  # random controls are not refused
+    assert "applied random" in out
+    rd = RunDir.open(run)
+    trial = rd.ledger.trials[-1]
+    assert trial.source == "random"
+    controls = read_trial(run / trial.file).controls
+    # not the policy's controls: those of rng("rollout-random", 1)
+    rng = rd.rng("rollout-random", 1)
+    u_max = np.asarray(json.loads((run / "iter-001" / "policy.json").read_text())["u_max"])
+    expected = np.array([np.clip(rng.uniform(-u_max, u_max), -u_max, u_max) for _ in controls])
+    assert np.array_equal(controls, expected)
+
+
+def test_an_unsafe_policy_falls_back_to_the_last_safe_one(cli, tmp_path, monkeypatch):
+    run = tmp_path / "R"
+    wide = 'safety.constraints=[{state = "theta_dot", low = -5.0, high = 5.0}]'
+    init_and_fit(cli, run, wide, "safety.xi_raises=1")
+    ok(cli("optimize", run))
+    ok(cli("rollout", run))
+    assert figures(run, 1)["applied"] == "optimised"
+    ok(cli("fit", run))
+    safe_params, _ = load_policy(run / "iter-001" / "policy.npz")
+    real = core.learn.PolicyProblem.predict
+
+    def predict(self, policy, *, grad=False):  # every policy but iteration 1's is "unsafe"
+        pred = real(self, policy, grad=grad)
+        if pred.log_q is None or np.array_equal(policy.params, safe_params.params):
+            return pred
+        return dataclasses.replace(pred, log_q=-50.0)
+
+    real_opt = optimize_stage._run_optimizer
+
+    def run_optimizer(*args, **kwargs):  # the optimised policy is never iteration 1's
+        policy, result = real_opt(*args, **kwargs)
+        return policy.with_params(policy.params + 0.05), result
+
+    monkeypatch.setattr(core.learn.PolicyProblem, "predict", predict)
+    monkeypatch.setattr(optimize_stage, "_run_optimizer", run_optimizer)
+    out = ok(cli("optimize", run))
+    f = figures(run, 2)
+    assert f["applied"] == "fallback" and f["safe"] and f["xi_raises"] == 1
+    assert "the policy of iteration 1 is applied instead" in f["safety_reason"]
+    assert "applies the policy of iteration 1" in out
+    applied, _ = load_policy(run / "iter-002" / "policy.npz")
+    assert np.array_equal(applied.params, safe_params.params)
+
+
+def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, tmp_path):
+    run = tmp_path / "R"
+    tight = 'safety.constraints=[{state = "theta_dot", low = -0.05, high = 0.05}]'
+    init_and_fit(
+        cli, run, tight, "safety.epsilon=0.999", "safety.xi_raises=0", 'safety.fallback="none"'
+    )
+    ok(cli("optimize", run))
+    f = figures(run, 1)
+    assert f["applied"] == "unsafe"
+    msg = user_error(cli("rollout", run), "predicted unsafe", "Q = ", "safety.epsilon = 0.999")
+    assert "--accept-risk" in msg
+    assert RunDir.open(run).ledger.trials[-1].source == "random"  # nothing was run
+    # --confirm shows Q and the riskiest steps before refusing
+    r = cli("rollout", run, "--confirm")
+    assert r.exit_code == 2 and "safety: predicted Q = " in r.stdout
+    assert "highest violation probabilities: t = " in r.stdout
+    out = ok(cli("rollout", run, "--accept-risk"))
+    assert "applied unsafe" in out
+    assert figures(run, 1, "rollout")["predicted_Q"] == f["Q"]
+
+
+# ----------------------------------------------------------------------------- the trial
+
+
+def test_the_guard_takes_over_and_marks_the_trial(cli, tmp_path):
+    run = tmp_path / "R"
+    wide = 'safety.constraints=[{state = "theta_dot", low = -5.0, high = 5.0}]'
+    init_and_fit(cli, run, wide, "safety.guard.enabled=true", "safety.guard.threshold=1e-300")
+    ok(cli("optimize", run))
+    out = ok(cli("rollout", run))
+    f = figures(run, 1, "rollout")
+    g = f["guard_step"]
+    assert f["guarded"] and g is not None and f["guard_probability"] > 1e-300
+    assert "safety.guard.threshold = 1e-300" in f["guard_reason"]
+    assert f"guarded from step {g}" in out
+    rd = RunDir.open(run)
+    trial = rd.ledger.trials[-1]
+    assert trial.figures["guarded"] and trial.figures["guard_step"] == g
+    # the zero-force backup gave every control from the takeover on, the policy none of them
+    controls = read_trial(run / trial.file).controls
+    assert g < 5 and np.all(controls[g:] == 0.0) and np.all(controls[:g] != 0.0)
+
+
+def test_a_trial_leaving_the_box_is_end_stopped_and_flagged(cli, tmp_path):
+    run = tmp_path / "R"
+    box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
+    init_and_fit(cli, run, box, "safety.epsilon=0.999999999", "safety.xi_raises=0")
+    ok(cli("optimize", run))
+    assert figures(run, 1)["applied"] == "random"  # random controls leave the box
+    out = ok(cli("rollout", run))
+    f = figures(run, 1, "rollout")
+    v = f["violation_step"]
+    assert v is not None and f["stopped"] and not f["success"]
+    trial = RunDir.open(run).ledger.trials[-1]
+    data = read_trial(run / trial.file)
+    assert trial.steps == v == data.controls.shape[0] < 10
+    assert abs(data.states[v, 0]) > 0.4 and np.all(np.abs(data.states[:v, 0]) <= 0.4)
+    assert f"LEFT the safe box at step {v}" in out and "end-stop" in out
+    ok(cli("fit", run))  # the shorter trial trains the next model
+
+
+# ----------------------------------------------------------------------------- kill -9
+
+
+def test_kill_and_resume_with_safety_on_gives_the_uninterrupted_result(cli, tmp_path):
+    extra = (BOX, "safety.epsilon=0.99", "safety.xi_raises=2", "safety.guard.enabled=true")
+    ref, run = tmp_path / "ref", tmp_path / "K"
+    ok(cli("run", PENDULUM, "--run", ref, *sets(*extra)))
+    assert figures(ref, 1)["xi_raises"] >= 1  # the kill below lands in a re-optimisation
+    n_first = sum(
+        1
+        for line in (ref / "iter-001" / "optimize.jsonl").read_text().splitlines()
+        if json.loads(line)["start"] <= figures(ref, 1)["restarts_run"]
+    )
+    first = ["run", PENDULUM, "--run", run, *sets(*extra)]
+    # 1) inside the first xi raise's re-optimisation of iteration 1
+    killed_at(tmp_path, first, "eval", n_first + 2)
+    # 2) while the guarded rollout trial of iteration 1 is being written
+    killed_at(tmp_path, ["run", run], "trial", 1)
+    # 3) to the end
+    r = subprocess.run(
+        [sys.executable, "-c", DRIVER, "run", str(run)],
+        env=env(PAUSE_MARKER=str(tmp_path / "never"), PAUSE_ON="none", PAUSE_AT="0"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert_same_run(run, ref, (1, 2))
