@@ -38,7 +38,7 @@ from scipy.special import log_ndtr
 
 from core.chain import Joint, append
 from core.dataset import InputMap, augment
-from core.gp import GP, predict
+from core.gp import GP
 from core.trig import TrigBlock
 
 __all__ = [
@@ -280,6 +280,31 @@ class OnlineGuard:
     box: BoxConstraints
     threshold: float
 
+    def __post_init__(self) -> None:
+        # derived arrays of the point prediction, computed once per guard (not a cache: a
+        # function of the fields alone): per output the centred training inputs scaled by
+        # the inverse length scales and their squared norms
+        gp = self.gp
+        centre = gp.X.mean(axis=0)
+        inv_ell = np.exp(-np.asarray(gp.log_ell, dtype=float))  # (E, D)
+        Xs = (gp.X - centre)[None, :, :] * inv_ell[:, None, :]  # (E, n, D)
+        object.__setattr__(self, "_centre", centre)
+        object.__setattr__(self, "_inv_ell", inv_ell)
+        object.__setattr__(self, "_Xs", Xs)
+        object.__setattr__(self, "_sq", np.einsum("end,end->en", Xs, Xs))
+        object.__setattr__(self, "_noise", np.asarray(gp.sn2, dtype=float))
+
+    def _point(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GP mean and latent variance at one input, as :func:`core.gp.predict`, batched."""
+        gp = self.gp
+        xs = (q - self._centre)[None, :] * self._inv_ell  # (E, D)
+        d2 = self._sq - 2.0 * np.einsum("end,ed->en", self._Xs, xs) + (xs * xs).sum(1)[:, None]
+        k = gp.sf2[:, None] * np.exp(-0.5 * np.maximum(d2, 0.0))  # (E, n)
+        mean = np.einsum("en,en->e", k, gp.beta)
+        ik = np.matmul(gp.iK, k[:, :, None])[:, :, 0]
+        var = np.maximum(gp.sf2 - np.einsum("en,en->e", ik, k), 0.0)
+        return mean, var
+
     def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
         """``1 - P(x_{t+1} in box)`` for the control ``u`` applied at the measured state ``x``.
 
@@ -295,10 +320,10 @@ class OnlineGuard:
         x = np.asarray(x, dtype=float)
         # 1) the model at a point
         q = np.concatenate([augment(x, self.imap.angle_indices), np.asarray(u, float)])
-        pr = predict(self.gp, q)
-        var = pr.var + self.gp.sn2
+        mean, var = self._point(q)
+        var = var + self._noise
         # 2) the next state and its features
-        joint = Joint.start(x + pr.mean, np.diag(var))
+        joint = Joint.start(x + mean, np.diag(var))
         if self.imap.angle_indices:
             joint, _ = append(joint, TrigBlock(), np.asarray(self.imap.angle_indices))
         # 3) the box

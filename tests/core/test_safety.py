@@ -281,3 +281,17 @@ def test_guard_takeover_hands_the_rest_of_the_trial_to_the_backup():
     assert trial.violation_step is None and not trial.stopped
     assert np.all(trial.controls[:2] == 1.0) and np.all(trial.controls[2:] == 0.0)
     assert trial.states.shape == (21, 1) and np.allclose(trial.states[2:, 0], 0.2)
+
+
+def test_guard_point_prediction_equals_the_gp_prediction():
+    from core.gp import predict
+    from core.safety import OnlineGuard
+
+    system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=6)
+    guard = OnlineGuard(gp, imap, _cartpole_box(imap), 0.1)
+    rng = np.random.default_rng(1)
+    for q in rng.normal(size=(20, gp.D)):
+        mean, var = guard._point(q)
+        pr = predict(gp, q)
+        assert np.allclose(mean, pr.mean, rtol=1e-10, atol=1e-12)
+        assert np.allclose(var, pr.var, rtol=1e-8, atol=1e-12)

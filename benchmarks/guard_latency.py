@@ -1,0 +1,120 @@
+"""Per-step latency of the online guard (core.safety.OnlineGuard) at the cart-pole size.
+
+Model: a GP of the cart-pole's shape (4 outputs, inputs [x, ẋ, θ̇, sin θ, cos θ, u]) trained
+with fixed plausible hyperparameters on ``N_TRAIN`` random-control transitions of the MuJoCo
+cart-pole (the size of the training set after about 8 trials of 40 steps; the guard's cost
+grows linearly with it). Box: |x| <= 0.4 m and the tip height -l cos θ >= -0.45 m, as a
+[safety] section would give (:func:`pilco_cli.build.safety_constraints` builds the same
+arrays). One guard step: the GP at the measured state and the policy's control, the next
+state's Gaussian, its trig moments and the box's log-probability
+(:meth:`core.safety.OnlineGuard.unsafe`); the policy's own control (50-basis RBF policy,
+:func:`core.rollout.policy_controller`) is timed beside it.
+
+Timing: ``CALLS`` steps after ``WARMUP`` untimed ones, each on its own state drawn from
+N(0, diag(0.1, 0.5, 2, 2)²) (fixed seed), each timed alone (``time.perf_counter_ns``);
+printed: median, 99th percentile, mean and maximum in µs.
+
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/guard_latency.py [--calls N]
+[--n-train N]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.dataset import InputMap, training_data
+from core.gp import GP
+from core.rollout import policy_controller, random_controller, run_trial
+from core.safety import BoxConstraints, OnlineGuard
+from pilco_cli.build import initial_policy
+from pilco_cli.config import load_config
+from pilco_cli.systems import build_system
+
+CALLS = 5_000
+WARMUP = 500
+N_TRAIN = 320
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
+
+
+def _latencies_us(f, xs: np.ndarray) -> np.ndarray:
+    """Wall time of ``f(x)`` for every row of ``xs``, each call timed alone, in µs."""
+    out = np.empty(len(xs))
+    clock = time.perf_counter_ns
+    for i, x in enumerate(xs):
+        t0 = clock()
+        f(x)
+        out[i] = clock() - t0
+    return out / 1e3
+
+
+def _summary(t: np.ndarray) -> str:
+    return (
+        f"median {np.median(t):7.1f} µs   p99 {np.percentile(t, 99):7.1f} µs   "
+        f"mean {t.mean():7.1f} µs   max {t.max():8.1f} µs"
+    )
+
+
+def main() -> None:
+    """Build the model, guard and policy; time them; print the figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=CALLS)
+    parser.add_argument("--n-train", type=int, default=N_TRAIN)
+    args = parser.parse_args()
+    # 1) a GP of the cart-pole's size on random-control transitions
+    config = load_config(CONFIG)
+    system = build_system(config)
+    rng = np.random.default_rng(0)
+    T = config.system.steps
+    trials = [
+        run_trial(system, random_controller(rng, system.u_max), T, rng)
+        for _ in range(-(-args.n_train // T))
+    ]
+    D = len(system.state_names)
+    X, Y = training_data(trials, system.angle_indices, tuple(range(D)))
+    X, Y = X[: args.n_train], Y[: args.n_train]
+    log_ell = np.log(np.std(X, 0) * 2.0 + 0.3)[None, :].repeat(D, 0)
+    gp = GP(X, Y, log_ell, np.log(np.std(Y, 0) + 0.1), np.log(np.std(Y, 0) * 0.05 + 1e-3))
+    imap = InputMap(D, len(system.control_names), system.angle_indices)
+    # 2) the box on [x, ẋ, θ̇, θ, sin θ, cos θ] and the guard
+    A = np.zeros((2, D + 2))
+    A[0, 0] = 1.0
+    A[1, D + 1] = -config.cost.length
+    box = BoxConstraints(A, [-0.4, -0.45], [0.4, np.inf], ("x", "tip_y"))
+    guard = OnlineGuard(gp, imap, box, 0.05)
+    u_max = np.asarray(system.u_max, dtype=np.float64)
+    controller = policy_controller(initial_policy(config, system, rng), u_max, imap.angle_indices)
+    # 3) states, timing
+    xs = np.random.default_rng(1).normal(size=(args.calls + WARMUP, 4))
+    xs *= np.array([0.1, 0.5, 2.0, 2.0])
+    us = np.array([controller(x) for x in xs])
+
+    def step(i: int) -> None:
+        guard.unsafe(xs[i], us[i])
+
+    for i in range(WARMUP):
+        step(i)
+    t_guard = _latencies_us(lambda i: step(int(i)), np.arange(WARMUP, WARMUP + args.calls))
+    t_policy = _latencies_us(controller, xs[WARMUP:])
+    p = np.array([guard.violation_probability(xs[i], us[i]) for i in range(WARMUP)])
+    print(
+        f"guard on a cart-pole GP of n = {gp.n} training points, E = {gp.E} outputs, "
+        f"D = {gp.D} inputs; box |x| <= 0.4 m, tip height >= -0.45 m"
+    )
+    print(
+        f"numpy {np.__version__}, Python {platform.python_version()}, {platform.machine()}, "
+        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}"
+    )
+    print(f"{args.calls} steps, each timed alone:")
+    print(f"  core.safety.OnlineGuard.unsafe(x, u)  {_summary(t_guard)}")
+    print(f"  core.rollout.policy_controller(x)     {_summary(t_policy)}")
+    print(f"  violation probabilities of the warm-up states: median {np.median(p):.3g}")
+
+
+if __name__ == "__main__":
+    main()
