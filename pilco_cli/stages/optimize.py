@@ -18,6 +18,16 @@ diag((optimizer.init_std_scale * init_std)²)), the distribution the policy is o
 the prediction and ``predicted_J`` are those of the trials' own distribution (the same J when
 the scale is 1).
 
+With ``safety.enabled`` (SafePILCO, README "Safety") the objective is J + ξ (1 - Q)
+(:func:`core.learn.safe_objective`; ``J0`` and ``J`` are that objective), and after the
+restarts :func:`_safe_loop` judges the policy by its Q under the trials' own distribution:
+ξ raised and the policy re-optimised while Q <= ε (traced as further starts), then the
+fallback when it is still unsafe. The policy written is the one the rollout applies (or, for
+``applied = 'random'``, the optimised one, as the next warm start); policy.json's ``safety``
+holds the loop's history and reason, prediction.json's ``safety`` the per-step probability of
+being inside the box (``p_inside``) and Q; run.json's figures Q, ξ, raises, ``safe``,
+``applied`` and ``safety_reason``.
+
 Outputs (each written atomically; run.json records the stage as done only after all of them)
 -------------------------------------------------------------------------------------------
 * ``iter-III/policy.npz`` + ``policy.json`` (:func:`pilco_cli.artifacts.save_policy`): the

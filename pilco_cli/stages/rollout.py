@@ -36,6 +36,17 @@ directory (the CLI takes no lock for it). The controls are those of the determin
 controller at the predicted means, ``u_t = squash(π̃(augment(μ_t)))``, t = 0..T-1: what
 would be applied if the system followed the mean prediction.
 
+Safety (``[safety]``, README "Safety")
+-------------------------------------
+With ``safety.enabled`` the recorded Q of the policy (prediction.json) is checked before the
+trial: Q <= ``safety.epsilon`` is refused unless ``--accept-risk`` (``--confirm`` and
+``--dry-run`` print Q and the riskiest steps). The trial is run by
+:func:`core.rollout.run_safe_trial`: end-stopped at the safe box (``on_violation = 'stop'``),
+guarded by :class:`core.safety.OnlineGuard` on the iteration's model with the backup of
+:func:`backup_controller` (``safety.guard.enabled``), with random controls from
+``rng("rollout-random", III)`` when the optimize stage did not apply its policy. A stopped
+trial is shorter (its rollout.npz too); one that left the box does not succeed.
+
 Idempotence
 -----------
 A rollout recorded as done whose trial and rollout.npz are intact and whose policy is

@@ -297,3 +297,20 @@ def test_kill_and_resume_with_safety_on_gives_the_uninterrupted_result(cli, tmp_
     )
     assert r.returncode == 0, (r.stdout, r.stderr)
     assert_same_run(run, ref, (1, 2))
+
+
+def test_the_readme_safety_example_is_a_valid_section(tmp_path):
+    import re
+    import tomllib
+
+    from pilco_cli.config import validate_config
+    from pilco_cli.systems import build_system
+    from tests.cli.conftest import REPO
+
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"```toml\n(\[safety\]\n.*?)```", text, re.S).group(1)
+    data = tomllib.loads(CARTPOLE.read_text())
+    data.update(tomllib.loads(block))
+    config = validate_config(data, source="README")
+    assert config.safety.enabled and config.safety.guard.backup == "damping"
+    build_system(config)  # the names fit the cart-pole
