@@ -14,6 +14,10 @@ Files
     state dimension the actual trajectory, the predicted mean and the band mean ± 2σ
     (σ² = diag Σ_t of prediction.npz), and the actual immediate cost against the predicted
     E[c_t] ± 2 std[c_t].
+``safety-iter-III.png``
+    With ``[safety]``, for the same iterations: each constrained state's predicted band and
+    actual trajectory against its bounds, and the predicted per-step violation probability
+    (log scale) with the step the trial left the box or the guard took over.
 ``timings.png``
     Seconds per stage (fit, optimize, rollout) of every iteration, stacked.
 ``summary.json`` (:data:`SUMMARY_VERSION`)
@@ -76,7 +80,7 @@ STAGES = ("fit", "optimize", "rollout")
 _ACTUAL, _PREDICTED = "#1f77b4", "#ff7f0e"
 _SUCCESS, _FAILURE = "#2ca02c", "#d62728"
 _STAGE_COLOURS = {"fit": "#9467bd", "optimize": "#ff7f0e", "rollout": "#1f77b4"}
-_PREDICTION_PNG = re.compile(r"prediction-iter-\d{3,}\.png")
+_PREDICTION_PNG = re.compile(r"(prediction|safety)-iter-\d{3,}\.png")
 
 
 @dataclass(frozen=True)
@@ -128,7 +132,8 @@ def _prediction_summary(content: RunContent, iteration: int) -> dict[str, Any]:
     """The curves of one iteration's prediction against its trial."""
     it = content.iterations[iteration]
     trial = next(t for r, t in content.trials if r.index == it.trial)
-    mu, Sigma = it.prediction["mu"], it.prediction["Sigma"]
+    n = len(it.rollout["t"])  # shorter than the prediction for an end-stopped trial
+    mu, Sigma = it.prediction["mu"][:n], it.prediction["Sigma"][:n]
     sd = np.sqrt(np.maximum(np.diagonal(Sigma, axis1=1, axis2=2), 0.0))
     names = content.state_names
     return {
@@ -142,9 +147,43 @@ def _prediction_summary(content: RunContent, iteration: int) -> dict[str, Any]:
         "predicted_mean": {n: mu[:, i].tolist() for i, n in enumerate(names)},
         "predicted_std": {n: sd[:, i].tolist() for i, n in enumerate(names)},
         "cost": it.rollout["cost"].tolist(),
-        "predicted_cost_mean": it.prediction["cost_mean"].tolist(),
-        "predicted_cost_std": np.sqrt(np.maximum(it.prediction["cost_var"], 0.0)).tolist(),
+        "predicted_cost_mean": it.prediction["cost_mean"][:n].tolist(),
+        "predicted_cost_std": np.sqrt(np.maximum(it.prediction["cost_var"][:n], 0.0)).tolist(),
         "image": f"prediction-iter-{iteration:03d}.png",
+        **_safety_summary(content, iteration, trial),
+    }
+
+
+def _safety_summary(content: RunContent, iteration: int, trial: Any) -> dict[str, Any]:
+    """With ``[safety]``: the box, Q and the per-step violation probability of the prediction.
+
+    Read from the iteration's prediction.json (``safety``, written by ``pilco optimize``);
+    empty when safety is off or the prediction carries none.
+    """
+    sc = content.config.safety
+    path = content.path / f"iter-{iteration:03d}" / "prediction.json"
+    if not sc.enabled or not path.is_file():
+        return {}
+    risk = json.loads(path.read_text(encoding="utf-8")).get("safety")
+    if risk is None:
+        return {}
+    H = len(risk["p_inside"])
+    figs = content.ledger.iterations[iteration].stages.get("rollout")
+    figs = figs.figures if figs is not None else {}
+    return {
+        "safety": {
+            "Q": _num(risk["Q"]),
+            "epsilon": sc.epsilon,
+            "t_predicted": (content.dt * np.arange(H)).tolist(),
+            "p_violation": [float(1.0 - p) for p in risk["p_inside"]],
+            "bounds": [
+                {"state": c.state, "tip": c.tip, "low": c.low, "high": c.high}
+                for c in sc.constraints
+            ],
+            "violation_step": figs.get("violation_step"),
+            "guard_step": figs.get("guard_step"),
+            "image": f"safety-iter-{iteration:03d}.png",
+        }
     }
 
 
@@ -274,6 +313,9 @@ def summarize(content: RunContent) -> dict[str, Any]:
     }
     images = {"learning_curve": "learning_curve.png", "timings": "timings.png"}
     images.update({f"prediction_{k}": v["image"] for k, v in predictions.items()})
+    images.update(
+        {f"safety_{k}": v["safety"]["image"] for k, v in predictions.items() if "safety" in v}
+    )
     return {
         "format_version": SUMMARY_VERSION,
         "generated": now(),
@@ -354,6 +396,44 @@ def prediction_png(summary: dict[str, Any], key: str) -> bytes:
         f"iteration {p['iteration']}, trial {p['trial']}: predicted J {p['predicted_J']:.4g}, "
         f"actual cost {p['trial_cost']:.4g} ({verdict})"
     )
+    return _png(fig)
+
+
+def safety_png(summary: dict[str, Any], key: str) -> bytes:
+    """Per constrained state the predicted band against its bounds, and the per-step risk."""
+    p = summary["predictions"][key]
+    s = p["safety"]
+    states = [b for b in s["bounds"] if b["state"] is not None]
+    n = len(states) + 1
+    fig = Figure(figsize=(8, 2.8 * n), layout="constrained")
+    t = np.asarray(p["t"])
+    for k, b in enumerate(states):
+        ax = fig.add_subplot(n, 1, k + 1)
+        mean = np.asarray(p["predicted_mean"][b["state"]])
+        sd = np.asarray(p["predicted_std"][b["state"]])
+        ax.fill_between(
+            t, mean - 2 * sd, mean + 2 * sd, color=_PREDICTED, alpha=0.25, lw=0, label="±2σ"
+        )
+        ax.plot(t, mean, color=_PREDICTED, label="predicted mean")
+        ax.plot(t, p["actual"][b["state"]], color=_ACTUAL, marker=".", label="actual")
+        for bound in (b["low"], b["high"]):
+            if bound is not None:
+                ax.axhline(bound, color=_FAILURE, ls="--", lw=1)
+        ax.set_title(f"{b['state']} against its bounds (dashed)")
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.legend(loc="best", fontsize="small")
+    ax = fig.add_subplot(n, 1, n)
+    tp = np.asarray(s["t_predicted"])
+    pv = np.maximum(np.asarray(s["p_violation"]), 1e-300)
+    ax.semilogy(tp, pv, color=_PREDICTED, marker=".", label="P(x_t outside the box)")
+    for step, what in ((s["violation_step"], "left the box"), (s["guard_step"], "guard")):
+        if step is not None:
+            ax.axvline(step * summary["run"]["dt"], color=_FAILURE, ls=":", label=what)
+    ax.set_xlabel("time (s)")
+    ax.set_title(f"predicted violation probability per step (Q = {s['Q']:.6g}, ε = {s['epsilon']})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
     return _png(fig)
 
 
@@ -475,6 +555,8 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
         p = summary["predictions"][f"{it:03d}"]
         parts.append(f"<h3>{e(what.capitalize())}: iteration {it} (trial {p['trial']})</h3>\n")
         parts.append(_img(images, p["image"], f"prediction of iteration {it}"))
+        if "safety" in p:
+            parts.append(_img(images, p["safety"]["image"], f"safety of iteration {it}"))
     # model
     parts.append("<h2>GP model</h2>\n")
     model = summary["model"]
@@ -559,6 +641,8 @@ def write_report(run_path: str | Path, *, content: RunContent | None = None) -> 
     }
     for key, p in summary["predictions"].items():
         images[p["image"]] = prediction_png(summary, key)
+        if "safety" in p:
+            images[p["safety"]["image"]] = safety_png(summary, key)
     page = render_html(summary, images)
     # 3) files
     out = content.path / REPORT_DIR

@@ -583,7 +583,7 @@ def optimize(
     log.end(f"J {result.J0:.6g} → {result.J:.6g} in {result.n_evals} evaluations")
     if safety is not None:
         typer.echo(
-            f"iteration {it}: safety: Q = {safety['Q']:.4g} (epsilon {config.safety.epsilon:g}), "
+            f"iteration {it}: safety: Q = {safety['Q']:.6g} (epsilon {config.safety.epsilon}), "
             f"xi = {safety['xi']:g} after {safety['xi_raises']} raise(s); applies "
             f"{safety['applied_text']}: {safety['reason']}"
         )
@@ -662,7 +662,7 @@ def _safe_loop(
     safety = {"Q": Q, "xi": xi, "xi_raises": raises, "history": history, "safe": Q > sc.epsilon}
     # 3) apply, fall back
     if Q > sc.epsilon:
-        reason = f"Q = {Q:.4g} > epsilon = {sc.epsilon:g}"
+        reason = f"Q = {Q:.6g} > epsilon = {sc.epsilon}"
         if raises:
             reason += f" after raising xi {raises} time(s) to {xi:g}"
         return (
@@ -677,7 +677,7 @@ def _safe_loop(
             },
         )
     unsafe = (
-        f"the optimised policy has Q = {Q:.4g} <= epsilon = {sc.epsilon:g} after "
+        f"the optimised policy has Q = {Q:.6g} <= epsilon = {sc.epsilon} after "
         f"{raises} raise(s) of xi (to {xi:g})"
     )
     if sc.fallback == "none":
@@ -710,11 +710,11 @@ def _safe_loop(
                     "fallback_iteration": j,
                     "optimised_Q": Q,
                     "reason": unsafe + f"; not applied: the policy of iteration {j} is applied "
-                    f"instead (Q = {Q_old:.4g} under this model)",
+                    f"instead (Q = {Q_old:.6g} under this model)",
                     "applied_text": f"the policy of iteration {j}",
                 },
             )
-        unsafe += f"; the last safe policy (iteration {j}) has Q = {Q_old:.4g} under this model"
+        unsafe += f"; the last safe policy (iteration {j}) has Q = {Q_old:.6g} under this model"
     else:
         unsafe += "; no earlier safe policy"
     return (

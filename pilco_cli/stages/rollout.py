@@ -446,8 +446,8 @@ def _risk_lines(risk: dict[str, Any], dt: float, top: int = 3) -> list[str]:
     steps = ", ".join(f"t = {k * dt:.4g} s ({p_out[k]:.3g})" for k in order)
     verdict = "safe" if risk["Q"] > risk["epsilon"] else "UNSAFE"
     return [
-        f"safety: predicted Q = {risk['Q']:.4g} that every state stays inside "
-        f"[{', '.join(risk['constraints'])}] (epsilon = {risk['epsilon']:g}: {verdict}; "
+        f"safety: predicted Q = {risk['Q']:.6g} that every state stays inside "
+        f"[{', '.join(risk['constraints'])}] (epsilon = {risk['epsilon']}: {verdict}; "
         f"applied: {risk['applied']}); highest violation probabilities: {steps}"
     ]
 
@@ -458,8 +458,8 @@ def _refuse_unsafe(rd: RunDir, it: int, risk: dict[str, Any] | None, accept_risk
         return
     if risk["Q"] <= risk["epsilon"]:
         raise UserError(
-            f"{rd.path}: the policy of iteration {it} is predicted unsafe: Q = {risk['Q']:.4g} "
-            f"<= safety.epsilon = {risk['epsilon']:g} (the probability that every state stays "
+            f"{rd.path}: the policy of iteration {it} is predicted unsafe: Q = {risk['Q']:.6g} "
+            f"<= safety.epsilon = {risk['epsilon']} (the probability that every state stays "
             f"inside the safe box); not run. `pilco rollout {arg(rd.path)} --iteration {it} "
             "--confirm` shows where the risk lies; --accept-risk runs it anyway"
         )

@@ -266,6 +266,13 @@ def test_a_trial_leaving_the_box_is_end_stopped_and_flagged(cli, tmp_path):
     assert trial.steps == v == data.controls.shape[0] < 10
     assert abs(data.states[v, 0]) > 0.4 and np.all(np.abs(data.states[:v, 0]) <= 0.4)
     assert f"LEFT the safe box at step {v}" in out and "end-stop" in out
+    # the report draws the stopped trial against the (longer) prediction and the risk
+    ok(cli("report", run))
+    summary = json.loads((run / "report" / "summary.json").read_text())
+    s = summary["predictions"]["001"]
+    assert len(s["t"]) == len(s["predicted_mean"]["theta_dot"]) == v + 1
+    assert s["safety"]["violation_step"] == v and len(s["safety"]["p_violation"]) == 11
+    assert (run / "report" / "safety-iter-001.png").stat().st_size > 0
     ok(cli("fit", run))  # the shorter trial trains the next model
 
 
