@@ -175,7 +175,7 @@ def _safety_summary(content: RunContent, iteration: int, trial: Any) -> dict[str
             "Q": _num(risk["Q"]),
             "epsilon": sc.epsilon,
             "t_predicted": (content.dt * np.arange(H)).tolist(),
-            "p_violation": [float(1.0 - p) for p in risk["p_inside"]],
+            "p_violation": risk.get("p_violation", [float(1.0 - p) for p in risk["p_inside"]]),
             "bounds": [
                 {"state": c.state, "tip": c.tip, "low": c.low, "high": c.high}
                 for c in sc.constraints
@@ -425,8 +425,8 @@ def safety_png(summary: dict[str, Any], key: str) -> bytes:
             ax.legend(loc="best", fontsize="small")
     ax = fig.add_subplot(n, 1, n)
     tp = np.asarray(s["t_predicted"])
-    pv = np.maximum(np.asarray(s["p_violation"]), 1e-300)
-    ax.semilogy(tp, pv, color=_PREDICTED, marker=".", label="P(x_t outside the box)")
+    pv = np.maximum(np.asarray(s["p_violation"]), 1e-30)
+    ax.semilogy(tp, pv, color=_PREDICTED, marker=".", label="P(x_t outside the box), ≥ 1e-30")
     for step, what in ((s["violation_step"], "left the box"), (s["guard_step"], "guard")):
         if step is not None:
             ax.axvline(step * summary["run"]["dt"], color=_FAILURE, ls=":", label=what)

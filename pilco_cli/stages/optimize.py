@@ -514,6 +514,7 @@ def optimize(
                     "epsilon": config.safety.epsilon,
                     "constraints": list(problem.risk.names),
                     "p_inside": [float(v) for v in np.exp(pred.log_p_safe)],
+                    "p_violation": [float(v) for v in -np.expm1(pred.log_p_safe)],
                 }
             save_policy(
                 path,

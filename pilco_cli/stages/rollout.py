@@ -441,7 +441,7 @@ def safety_check(
 
 def _risk_lines(risk: dict[str, Any], dt: float, top: int = 3) -> list[str]:
     """Q and the ``top`` steps with the highest predicted violation probability."""
-    p_out = 1.0 - np.asarray(risk["p_inside"], dtype=float)
+    p_out = np.asarray(risk.get("p_violation", 1.0 - np.asarray(risk["p_inside"])), dtype=float)
     order = np.argsort(-p_out[1:], kind="stable")[:top] + 1
     steps = ", ".join(f"t = {k * dt:.4g} s ({p_out[k]:.3g})" for k in order)
     verdict = "safe" if risk["Q"] > risk["epsilon"] else "UNSAFE"

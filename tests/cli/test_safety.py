@@ -321,3 +321,18 @@ def test_the_readme_safety_example_is_a_valid_section(tmp_path):
     config = validate_config(data, source="README")
     assert config.safety.enabled and config.safety.guard.backup == "damping"
     build_system(config)  # the names fit the cart-pole
+
+
+def test_the_track_config_is_the_cartpole_with_a_safety_section():
+    from tests.cli.conftest import REPO
+
+    track = REPO / "configs" / "cartpole_track.toml"
+    a, b = load_config(track), load_config(CARTPOLE)
+    assert a.model_copy(update={"safety": b.safety}) == b
+    assert a.safety.enabled and a.safety.guard.enabled and a.safety.on_violation == "stop"
+    (c,) = a.safety.constraints
+    assert (c.state, c.low, c.high) == ("x", -0.4, 0.4)
+    lines = track.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if "=" in line and not line.lstrip().startswith("#"):
+            assert "#" in line or lines[i - 1].startswith("#"), line
