@@ -224,6 +224,7 @@ def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, t
     r = cli("rollout", run, "--confirm")
     assert r.exit_code == 2 and "safety: predicted Q = " in r.stdout
     assert "highest violation probabilities: t = " in r.stdout
+    assert "safety: predicted Q = " in ok(cli("rollout", run, "--dry-run"))
     out = ok(cli("rollout", run, "--accept-risk"))
     assert "applied unsafe" in out
     assert figures(run, 1, "rollout")["predicted_Q"] == f["Q"]
