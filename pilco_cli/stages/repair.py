@@ -13,7 +13,9 @@
      or trace redoes ``optimize`` of III, a damaged rollout.npz/.json redoes ``rollout`` of
      III (the stage functions with ``force``: the same inputs give the same arrays); a damaged
      rollout trial or ``collect --policy`` trial of III is re-run with the policy of III and
-     the trial's own generator (``rng("rollout", III)`` or ``rng("collect-policy", III, K)``).
+     the trial's own generator (``rng("rollout", III)`` or ``rng("collect-policy", III, K)``;
+     a rollout with ``[safety]`` on as the rollout ran it: end-stopped, guarded, random
+     controls where its policy was not applied, :func:`pilco_cli.stages.rollout.rollout_trial`).
 
   Imported trials and, on a real machine (``system.kind = "python"``), trials and rollouts
   cannot be re-created: repair says so, fixes the rest and exits with code 2.
@@ -50,11 +52,11 @@ from pilco_cli.stages.fit import fit
 from pilco_cli.stages.optimize import optimize
 from pilco_cli.stages.rollout import (
     COLLECT_STAGE,
-    STAGE,
     _load_iteration_policy,
     _policy_trial,
     _trial_info,
     rollout,
+    rollout_trial,
 )
 from pilco_cli.systems import build_system
 from pilco_cli.trials import TrialInfo, write_trial
@@ -107,12 +109,13 @@ def _trial_arrays(
         states, controls = random_trial(rd, system, T, record.index)
         return states, controls, random_trial_info(rd, config, system)
     it = record.iteration
+    if rollout_trial_iteration(rd, record) is not None:
+        # the rollout's own path: end-stopped and guarded with [safety] on
+        states, controls = rollout_trial(rd, config, system, it)
+        return states, controls, _trial_info(config, system, rd, it)
     policy, doc = _load_iteration_policy(rd, system, it)
     u_max = np.asarray(doc["u_max"], dtype=np.float64)
-    if rollout_trial_iteration(rd, record) is not None:
-        rng = rd.rng(STAGE, it)
-    else:
-        rng = rd.rng(COLLECT_STAGE, it, record.index)
+    rng = rd.rng(COLLECT_STAGE, it, record.index)
     states, controls = _policy_trial(system, policy, u_max, T, rng)
     return states, controls, _trial_info(config, system, rd, it)
 

@@ -44,8 +44,9 @@ trial: Q <= ``safety.epsilon`` is refused unless ``--accept-risk`` (``--confirm`
 :func:`core.rollout.run_safe_trial`: end-stopped at the safe box (``on_violation = 'stop'``),
 guarded by :class:`core.safety.OnlineGuard` on the iteration's model with the backup of
 :func:`backup_controller` (``safety.guard.enabled``), with random controls from
-``rng("rollout-random", III)`` when the optimize stage did not apply its policy. A stopped
-trial is shorter (its rollout.npz too); one that left the box does not succeed.
+``rng("rollout-random", III)`` when the optimize stage did not apply its policy (the trial
+is still the rollout of III, source ``policy``; the stage figures say ``applied``). A
+stopped trial is shorter (its rollout.npz too); one that left the box does not succeed.
 
 Idempotence
 -----------
@@ -107,6 +108,7 @@ __all__ = [
     "mean_controls",
     "prediction_table",
     "rollout",
+    "rollout_trial",
 ]
 
 #: Stage name in run.json and for :meth:`RunDir.rng`.
@@ -239,14 +241,12 @@ def _figures(outcome: TrialOutcome, interaction: float) -> dict[str, Any]:
     }
 
 
-def _trial_info(
-    config: Config, system: System, rd: RunDir, iteration: int, source: str = "policy"
-) -> TrialInfo:
+def _trial_info(config: Config, system: System, rd: RunDir, iteration: int) -> TrialInfo:
     return TrialInfo(
         scenario=scenario_name(config),
         dt=system.dt,
         seed=rd.ledger.seed,
-        source=source,
+        source="policy",
         state_names=tuple(system.state_names),
         control_names=tuple(system.control_names),
         u_max=tuple(float(u) for u in np.asarray(system.u_max)),
@@ -519,6 +519,24 @@ def _safe_trial(
     )
 
 
+def rollout_trial(
+    rd: RunDir, config: Config, system: System, it: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The states and controls of the rollout trial of ``it`` from its generators (for repair).
+
+    The policy of ``it`` with ``rng("rollout", III)``, through :func:`_safe_trial` when
+    ``safety.enabled`` (end-stop, guard, random controls as the optimize stage decided).
+    """
+    policy, doc = _load_iteration_policy(rd, system, it)
+    u_max = np.asarray(doc["u_max"], dtype=np.float64)
+    if not config.safety.enabled:
+        return _policy_trial(system, policy, u_max, config.system.steps, rd.rng(STAGE, it))
+    _, pred_doc = load_prediction(rd.iter_dir(it) / PREDICTION_FILE)
+    risk = safety_check(rd, config, it, pred_doc, doc)
+    safe = _safe_trial(rd, config, system, it, policy, u_max, risk, rd.rng(STAGE, it))
+    return safe.states, safe.controls
+
+
 def backup_controller(config: Config, system: System):
     """The guard's backup law: zero force, or ``u = -Σ gain · x[state]`` on every control."""
     F = len(system.control_names)
@@ -737,11 +755,10 @@ def rollout(
     )
     # 7) write and record
     trial_path = rd.trial_path(k)
-    source = "random" if risk is not None and risk["applied"] == "random" else "policy"
     record = TrialRecord(
         index=k,
         file=rd.relative(trial_path),
-        source=source,
+        source="policy",
         iteration=it,
         steps=T_run,
         recorded=now(),
@@ -756,7 +773,7 @@ def rollout(
     )
     J = float(pred["J"])
     with rd.stage(STAGE, it) as rec:
-        write_trial(trial_path, states, controls, _trial_info(config, system, rd, it, source))
+        write_trial(trial_path, states, controls, _trial_info(config, system, rd, it))
         record.sha256 = file_sha256(trial_path)
         save_rollout(
             rd.iter_dir(it) / ROLLOUT_FILE,

@@ -165,7 +165,7 @@ def test_an_unsafe_policy_is_not_applied_and_the_rollout_explores_randomly(cli, 
     assert "applied random" in out
     rd = RunDir.open(run)
     trial = rd.ledger.trials[-1]
-    assert trial.source == "random"
+    assert trial.source == "policy" and figures(run, 1, "rollout")["applied"] == "random"
     controls = read_trial(run / trial.file).controls
     # not the policy's controls: those of rng("rollout-random", 1)
     rng = rd.rng("rollout-random", 1)
@@ -219,7 +219,7 @@ def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, t
     assert f["applied"] == "unsafe"
     msg = user_error(cli("rollout", run), "predicted unsafe", "Q = ", "safety.epsilon = 0.999")
     assert "--accept-risk" in msg
-    assert RunDir.open(run).ledger.trials[-1].source == "random"  # nothing was run
+    assert len(RunDir.open(run).ledger.trials) == 1  # nothing was run
     # --confirm shows Q and the riskiest steps before refusing
     r = cli("rollout", run, "--confirm")
     assert r.exit_code == 2 and "safety: predicted Q = " in r.stdout
@@ -337,3 +337,29 @@ def test_the_track_config_is_the_cartpole_with_a_safety_section():
     for i, line in enumerate(lines):
         if "=" in line and not line.lstrip().startswith("#"):
             assert "#" in line or lines[i - 1].startswith("#"), line
+
+
+def test_repair_recreates_an_end_stopped_guarded_rollout_trial(cli, tmp_path):
+    run = tmp_path / "R"
+    box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
+    init_and_fit(
+        cli,
+        run,
+        box,
+        "safety.epsilon=0.999999999",
+        "safety.xi_raises=0",
+        "safety.guard.enabled=true",
+        "safety.guard.threshold=0.3",
+        'safety.guard.backup="damping"',
+        'safety.guard.damping=[{state = "theta_dot", gain = 1.0}]',
+    )
+    ok(cli("optimize", run))
+    ok(cli("rollout", run))
+    f = figures(run, 1, "rollout")
+    assert f["applied"] == "random" and (f["guarded"] or f["stopped"])
+    trial = RunDir.open(run).ledger.trials[-1]
+    before = (run / trial.file).read_bytes()
+    (run / trial.file).unlink()
+    out = ok(cli("repair", run))
+    assert trial.file in out
+    assert (run / trial.file).read_bytes() == before
