@@ -277,6 +277,11 @@ def check_config_against_system(config: Config, system: System, source: str) -> 
             problems.append(
                 f"safety.constraints[{k}].state = {c.state!r} is not a state [{', '.join(names)}]"
             )
+        if c.tip is not None and config.cost.form not in ("cartpole_tip", "pendulum_tip"):
+            problems.append(
+                f"safety.constraints[{k}].tip = {c.tip!r} needs cost.form 'cartpole_tip' or "
+                f"'pendulum_tip' (the tip is the cost's), not {config.cost.form!r}"
+            )
     for k, term in enumerate(config.safety.guard.damping):
         if term.state not in names:
             problems.append(

@@ -8,8 +8,10 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from core.rollout import random_controller, run_trial
+from core.rollout import random_controller, run_safe_trial, run_trial
+from core.safety import extended_state
 from core.systems.base import System
+from pilco_cli.build import safety_constraints
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.progress import StageLog
@@ -19,7 +21,13 @@ from pilco_cli.stages.rollout import collect_with_policy
 from pilco_cli.systems import build_system, scenario_name
 from pilco_cli.trials import TrialInfo, write_trial
 
-__all__ = ["RANDOM_STAGE", "collect", "random_trial", "random_trial_info"]
+__all__ = [
+    "RANDOM_STAGE",
+    "collect",
+    "end_stopped_random_trial",
+    "random_trial",
+    "random_trial_info",
+]
 
 #: Stage name of random trials, for :meth:`RunDir.rng`.
 RANDOM_STAGE = "collect-random"
@@ -34,6 +42,34 @@ def random_trial(rd: RunDir, system: System, steps: int, k: int) -> tuple[np.nda
     u_max = np.asarray(system.u_max, dtype=np.float64)
     controller = random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max)
     return run_trial(system, controller, steps, rd.rng(RANDOM_STAGE, k, 0))
+
+
+def end_stopped_random_trial(
+    rd: RunDir, config: Config, system: System, steps: int, k: int
+) -> tuple[np.ndarray, np.ndarray, int | None]:
+    """Random trial ``k`` ended at the safe box (``[safety]`` with ``on_violation = 'stop'``).
+
+    The same generators as :func:`random_trial`, consumed in the same order, so the stopped
+    trial is the first steps of the unstopped one and ``random_trial(rd, system, steps', k)``
+    with its own length re-creates it (``pilco repair``).
+
+    Returns
+    -------
+    states, controls, violation_step
+        ``violation_step``: the first step outside the box (None: it stayed inside).
+    """
+    box = safety_constraints(config, system)
+    angles = tuple(system.angle_indices)
+    u_max = np.asarray(system.u_max, dtype=np.float64)
+    trial = run_safe_trial(
+        system,
+        random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max),
+        steps,
+        rd.rng(RANDOM_STAGE, k, 0),
+        inside=lambda x: bool(box.inside(extended_state(x, angles)).all()),
+        stop=True,
+    )
+    return trial.states, trial.controls, trial.violation_step
 
 
 def random_trial_info(rd: RunDir, config: Config, system: System) -> TrialInfo:
@@ -67,8 +103,9 @@ def collect(
        ``loop.initial_random_trials`` random trials.
     3. Per trial k: controls uniform in [-u_max, u_max], drawn once per step and held for dt,
        from ``rng("collect-random", k, 1)``; the system's reset from
-       ``rng("collect-random", k, 0)`` (:func:`random_trial`); write trials/trial-KKK.mcap,
-       then record it with its SHA-256.
+       ``rng("collect-random", k, 0)`` (:func:`random_trial`; with ``[safety]`` on and
+       ``on_violation = 'stop'`` ended at the safe box, :func:`end_stopped_random_trial`);
+       write trials/trial-KKK.mcap, then record it with its SHA-256.
 
     Before the first trial (either kind) it refuses if the estimated peak memory
     (:func:`pilco_cli.resources.collect_estimate`) exceeds ``max_memory`` (a ``--max-memory``
@@ -123,23 +160,36 @@ def collect(
     done = []
     log = StageLog(progress, "collect")
     log.start(f"{K} random trial(s), H = {T} steps each")
+    end_stop = config.safety.enabled and config.safety.on_violation == "stop"
     with rd.stage("collect"):
         for _ in range(K):
             k = rd.next_trial_index()
-            states, controls = random_trial(rd, system, T, k)
+            figures, stop_text = {}, ""
+            if end_stop:
+                states, controls, v = end_stopped_random_trial(rd, config, system, T, k)
+                figures = {"violation_step": v}
+                if v is not None and v > 0:
+                    stop_text = f"; LEFT the safe box at step {v}, stopped there (end-stop)"
+            else:
+                states, controls = random_trial(rd, system, T, k)
             path = rd.trial_path(k)
             write_trial(path, states, controls, info)
+            n = controls.shape[0]
             record = TrialRecord(
                 index=k,
                 file=rd.relative(path),
                 source="random",
-                steps=T,
+                steps=n,
                 recorded=now(),
+                figures=figures,
                 sha256=file_sha256(path),
             )
             rd.add_trial(record)
             done.append(record)
-            typer.echo(f"trial {k}: {record.file} ({T} steps of {system.dt:g} s, random controls)")
+            typer.echo(
+                f"trial {k}: {record.file} ({n} steps of {system.dt:g} s, random controls"
+                f"{stop_text})"
+            )
     log.end(f"{len(done)} trial(s): {', '.join(r.file for r in done)}")
     return done
 

@@ -40,9 +40,9 @@ def figures(run, it, stage="optimize"):
     return RunDir.open(run).ledger.iterations[it].stages[stage].figures
 
 
-def init_and_fit(cli, run, *extra):
+def init_and_fit(cli, run, *extra, random_trials=1):
     ok(cli("init", PENDULUM, "--run", run, *sets(*extra)))
-    ok(cli("collect", run, "--random"))
+    ok(cli("collect", run, "--random", "--trials", random_trials))
     ok(cli("fit", run))
 
 
@@ -103,10 +103,7 @@ def test_a_tip_constraint_needs_a_tip_cost(cli, tmp_path):
     args = ["init", CARTPOLE, "--run", run, "--set", "cost.form=state", "--set"]
     args += ["cost.target=[0.0, 0.0, 0.0, 3.14]", "--set", "safety.enabled=true", "--set"]
     args += ['safety.constraints=[{tip = "y", low = 0.0}]']
-    ok(cli(*args))
-    ok(cli("collect", run, "--random"))
-    ok(cli("fit", run))
-    user_error(cli("optimize", run), "safety.constraints[0].tip = 'y'", "cost.form")
+    user_error(cli(*args), "safety.constraints[0].tip = 'y'", "cost.form")
 
 
 def test_tip_constraint_reads_the_tip_height():
@@ -135,7 +132,9 @@ def test_tip_constraint_reads_the_tip_height():
 
 def test_xi_is_raised_until_the_policy_is_safe(cli, tmp_path):
     run = tmp_path / "R"
-    init_and_fit(cli, run, BOX, "safety.epsilon=0.99", "safety.xi_raises=2")
+    init_and_fit(
+        cli, run, BOX, "safety.epsilon=0.99", "safety.xi_raises=2", 'safety.on_violation="flag"'
+    )
     out = ok(cli("optimize", run))
     f = figures(run, 1)
     doc = json.loads((run / "iter-001" / "policy.json").read_text())["safety"]
@@ -255,7 +254,8 @@ def test_the_guard_takes_over_and_marks_the_trial(cli, tmp_path):
 def test_a_trial_leaving_the_box_is_end_stopped_and_flagged(cli, tmp_path):
     run = tmp_path / "R"
     box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
-    init_and_fit(cli, run, box, "safety.epsilon=0.999999999", "safety.xi_raises=0")
+    # the random trials are end-stopped too: three of them for enough transitions
+    init_and_fit(cli, run, box, "safety.epsilon=0.999999999", "safety.xi_raises=0", random_trials=3)
     ok(cli("optimize", run))
     assert figures(run, 1)["applied"] == "random"  # random controls leave the box
     out = ok(cli("rollout", run))
@@ -282,6 +282,7 @@ def test_a_trial_leaving_the_box_is_end_stopped_and_flagged(cli, tmp_path):
 
 def test_kill_and_resume_with_safety_on_gives_the_uninterrupted_result(cli, tmp_path):
     extra = (BOX, "safety.epsilon=0.99", "safety.xi_raises=2", "safety.guard.enabled=true")
+    extra += ('safety.on_violation="flag"',)
     ref, run = tmp_path / "ref", tmp_path / "K"
     ok(cli("run", PENDULUM, "--run", ref, *sets(*extra)))
     assert figures(ref, 1)["xi_raises"] >= 1  # the kill below lands in a re-optimisation
@@ -352,6 +353,7 @@ def test_repair_recreates_an_end_stopped_guarded_rollout_trial(cli, tmp_path):
         "safety.guard.threshold=0.3",
         'safety.guard.backup="damping"',
         'safety.guard.damping=[{state = "theta_dot", gain = 1.0}]',
+        random_trials=3,
     )
     ok(cli("optimize", run))
     ok(cli("rollout", run))
@@ -362,4 +364,20 @@ def test_repair_recreates_an_end_stopped_guarded_rollout_trial(cli, tmp_path):
     (run / trial.file).unlink()
     out = ok(cli("repair", run))
     assert trial.file in out
+    assert (run / trial.file).read_bytes() == before
+
+
+def test_the_random_trials_are_end_stopped_too_and_repair_recreates_them(cli, tmp_path):
+    run = tmp_path / "R"
+    box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
+    ok(cli("init", PENDULUM, "--run", run, *sets(box)))
+    out = ok(cli("collect", run, "--random"))
+    (trial,) = RunDir.open(run).ledger.trials
+    v = trial.figures["violation_step"]
+    assert v is not None and trial.steps == v < 10 and "end-stop" in out
+    data = read_trial(run / trial.file)
+    assert data.controls.shape[0] == v and abs(data.states[v, 0]) > 0.4
+    before = (run / trial.file).read_bytes()
+    (run / trial.file).unlink()
+    ok(cli("repair", run))
     assert (run / trial.file).read_bytes() == before
