@@ -330,7 +330,9 @@ def test_the_track_config_is_the_cartpole_with_a_safety_section():
 
     track = REPO / "configs" / "cartpole_track.toml"
     a, b = load_config(track), load_config(CARTPOLE)
-    assert a.model_copy(update={"safety": b.safety}) == b
+    assert a.model_copy(update={"safety": b.safety, "loop": b.loop}) == b
+    assert a.loop.model_copy(update={"initial_random_trials": 1}) == b.loop
+    assert a.loop.initial_random_trials == 4
     assert a.safety.enabled and a.safety.guard.enabled and a.safety.on_violation == "stop"
     (c,) = a.safety.constraints
     assert (c.state, c.low, c.high) == ("x", -0.4, 0.4)
