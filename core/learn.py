@@ -99,6 +99,8 @@ class PolicyProblem:
         State constraints (SafePILCO, :mod:`core.safety`); None: none.
     xi : float
         Trade-off ξ of the safe objective ``J + ξ (1 - Q)`` (:func:`safe_objective`).
+    penalty : {"1-Q", "-logQ"}
+        The safety term: ``ξ (1 - Q)`` (the reference's) or ``-ξ log Q``.
     """
 
     u_max: np.ndarray
@@ -112,6 +114,7 @@ class PolicyProblem:
     variance_jitter: float = 0.0
     risk: BoxConstraints | None = None
     xi: float = 0.0
+    penalty: str = "1-Q"
 
     def predict(self, policy: Block, *, grad: bool = False) -> Prediction:
         """The predicted trajectory, J and (when asked) dJ/dθ under ``policy``.
@@ -136,19 +139,26 @@ class PolicyProblem:
         )
 
 
-def safe_objective(pred: Prediction, xi: float) -> tuple[float, np.ndarray | None]:
-    """The SafePILCO objective ``J + ξ (1 - Q)`` and its gradient.
+def safe_objective(
+    pred: Prediction, xi: float, penalty: str = "1-Q"
+) -> tuple[float, np.ndarray | None]:
+    """The SafePILCO objective ``J + ξ (1 - Q)`` (or ``J - ξ log Q``) and its gradient.
 
     The seed's form ``ξ Q + Σ E[c]`` (its eq. 24) is the reference's reward-side form with the
     sign of the safety term as written there; minimised, it would reward violations. Ours,
     ``J + ξ (1 - Q)``, equals ``J - ξ Q`` up to the constant ξ (same minimiser, same
     gradient) and is ``J`` itself for a policy with ``Q = 1``.
 
+    With ``penalty = "-logQ"`` the objective is ``J - ξ log Q`` (gradient
+    ``dJ/dθ - ξ d log Q/dθ``): also 0 at ``Q = 1``, but its gradient does not vanish where Q
+    underflows (a policy far from safe), where ``ξ Q d log Q/dθ`` does.
+
     Parameters
     ----------
     pred : Prediction
         With ``log_q`` (and ``dlogq_dp`` for a gradient) when ``xi`` is not 0.
     xi : float
+    penalty : {"1-Q", "-logQ"}
 
     Returns
     -------
@@ -158,6 +168,11 @@ def safe_objective(pred: Prediction, xi: float) -> tuple[float, np.ndarray | Non
     """
     if not xi or pred.log_q is None:
         return pred.J, pred.dJdp
+    if penalty == "-logQ":
+        value = pred.J - xi * pred.log_q
+        return value, None if pred.dJdp is None else pred.dJdp - xi * pred.dlogq_dp
+    if penalty != "1-Q":
+        raise ValueError(f"penalty must be '1-Q' or '-logQ', not {penalty!r}")
     Q = float(np.exp(pred.log_q))
     value = pred.J + xi * (1.0 - Q)
     if pred.dJdp is None:
@@ -199,7 +214,8 @@ def improve_policy(
 
     def objective(p: np.ndarray) -> tuple[float, np.ndarray]:
         pred = problem.predict(policy.with_params(p), grad=True)
-        return safe_objective(pred, problem.xi if problem.risk is not None else 0.0)
+        xi = problem.xi if problem.risk is not None else 0.0
+        return safe_objective(pred, xi, problem.penalty)
 
     bounds = None
     if lengthscale_range is not None:

@@ -343,4 +343,5 @@ def policy_problem(
         variance_jitter=config.policy.variance_jitter,
         risk=safety_constraints(config, system),
         xi=config.safety.xi,
+        penalty=config.safety.penalty,
     )

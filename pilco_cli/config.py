@@ -650,6 +650,12 @@ class SafetyConfig(_Section):
     xi: NonNegFloat = Field(
         1.0, description="trade-off xi of the objective J + xi (1 - Q) (dimensionless)"
     )
+    penalty: Literal["1-Q", "-logQ"] = Field(
+        "1-Q",
+        description="the safety term of the objective: '1-Q' (J + xi (1 - Q), the reference's) "
+        "or '-logQ' (J - xi log Q: its gradient does not vanish for a policy far from safe, "
+        "where Q underflows)",
+    )
     epsilon: float = Field(
         0.9,
         gt=0,

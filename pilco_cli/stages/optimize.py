@@ -585,7 +585,8 @@ def optimize(
     if safety is not None:
         typer.echo(
             f"iteration {it}: safety: Q = {safety['Q']:.6g} (epsilon {config.safety.epsilon}), "
-            f"xi = {safety['xi']:g} after {safety['xi_raises']} raise(s); applies "
+            f"xi = {safety['xi']:g} after {safety['xi_raises']} raise(s) (J: the "
+            f"objective at the last xi); applies "
             f"{safety['applied_text']}: {safety['reason']}"
         )
     typer.echo(

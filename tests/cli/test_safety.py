@@ -383,3 +383,26 @@ def test_the_random_trials_are_end_stopped_too_and_repair_recreates_them(cli, tm
     (run / trial.file).unlink()
     ok(cli("repair", run))
     assert (run / trial.file).read_bytes() == before
+
+
+def test_the_log_penalty_is_the_objective_optimised(cli, tmp_path):
+    from core.learn import safe_objective
+    from pilco_cli.artifacts import load_model
+    from pilco_cli.build import policy_problem
+    from pilco_cli.systems import build_system
+
+    run = tmp_path / "R"
+    init_and_fit(
+        cli, run, BOX, 'safety.penalty="-logQ"', "safety.xi_raises=0", 'safety.on_violation="flag"'
+    )
+    ok(cli("optimize", run))
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    gp = load_model(run / "iter-001" / "model.npz")
+    system = build_system(config)
+    plan = policy_problem(config, system, gp, std_scale=config.optimizer.init_std_scale)
+    assert plan.penalty == "-logQ"
+    policy, doc = load_policy(run / "iter-001" / "policy.npz")
+    J, _ = safe_objective(plan.predict(policy), config.safety.xi, "-logQ")
+    assert doc["J"] == pytest.approx(J, rel=1e-9)  # the saved policy: last-digit noise
+    assert J > plan.predict(policy).J  # the penalty is there (Q < 1)

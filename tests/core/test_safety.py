@@ -173,6 +173,9 @@ def test_dlogQ_and_safe_objective_gradients_over_a_horizon(mode):
     value, g = safe_objective(full, xi)
     assert value == pytest.approx(full.J + xi * (1 - full.Q), rel=1e-14)
     _check_gradient(g, _fd5(lambda q: safe_objective(pred(q), xi)[0], p))
+    value, g = safe_objective(full, xi, "-logQ")
+    assert value == pytest.approx(full.J - xi * full.log_q, rel=1e-14)
+    _check_gradient(g, _fd5(lambda q: safe_objective(pred(q), xi, "-logQ")[0], p))
     # the risk leaves J and dJ/dθ untouched
     plain = predict_trajectory(policy, system.u_max, dyn, cost, imap, mu0, S0, T, grad=True)
     assert plain.J == full.J and np.array_equal(plain.dJdp, full.dJdp)
