@@ -4,11 +4,13 @@
 (MJCF file, state in PILCO order mapped onto qpos / qvel, control names, angle indices,
 default control period); :func:`make_system` builds a :class:`MujocoSystem` from it.
 
-Conventions shared by both models (see the comments in the MJCF files): world x is
+Conventions shared by all models (see the comments in the MJCF files): world x is
 horizontal (the rail), world z is up, the motion is planar in x-z; θ = 0 hangs down, θ = π
 is upright and positive θ swings the tip towards +x, so the ``tip`` site is at
 ``(x + l sin θ, -l cos θ)`` (cart-pole) or ``(l sin θ, -l cos θ)`` (pendulum) in (x, z),
-as the cost of MATH.md §6 assumes.
+as the cost of MATH.md §6 assumes. The two-link systems (double pendulum, pendubot,
+cart-double-pendulum) state each link's absolute angle, so their tip is
+``(x + l1 sin θ1 + l2 sin θ2, -l1 cos θ1 - l2 cos θ2)`` (x = 0 without a cart).
 """
 
 from __future__ import annotations
@@ -49,6 +51,55 @@ SCENARIOS: MappingProxyType[str, ScenarioSpec] = MappingProxyType(
             angle_indices=(1,),
             dt=0.1,
         ),
+        # state [theta1_dot, theta2_dot, theta1, theta2] (the reference's order): angular
+        # velocities (rad/s) and ABSOLUTE angles (rad, 0 down, pi up) of the inner and outer
+        # link; theta2 = q_shoulder + q_elbow of the relative MuJoCo hinges.
+        "double_pendulum": ScenarioSpec(
+            name="double_pendulum",
+            xml="double_pendulum.xml",
+            state=(
+                StateSlot("theta1_dot", "shoulder", "qvel"),
+                StateSlot("theta2_dot", ("shoulder", "elbow"), "qvel"),
+                StateSlot("theta1", "shoulder", "qpos"),
+                StateSlot("theta2", ("shoulder", "elbow"), "qpos"),
+            ),
+            # N m, generalised forces on theta1 and theta2, |u| <= 2 each
+            control_names=("torque1", "torque2"),
+            angle_indices=(2, 3),
+            dt=0.1,
+        ),
+        # the double pendulum with a torque at the shoulder only (N m, |u| <= 3.5)
+        "pendubot": ScenarioSpec(
+            name="pendubot",
+            xml="pendubot.xml",
+            state=(
+                StateSlot("theta1_dot", "shoulder", "qvel"),
+                StateSlot("theta2_dot", ("shoulder", "elbow"), "qvel"),
+                StateSlot("theta1", "shoulder", "qpos"),
+                StateSlot("theta2", ("shoulder", "elbow"), "qpos"),
+            ),
+            control_names=("torque",),
+            angle_indices=(2, 3),
+            dt=0.05,
+        ),
+        # state [x, x_dot, theta1_dot, theta2_dot, theta1, theta2] (the reference's order):
+        # cart position (m) and velocity (m/s), the links' angular velocities (rad/s) and
+        # ABSOLUTE angles (rad, 0 down, pi up); control: force on the cart (N, |u| <= 20).
+        "cart_double_pendulum": ScenarioSpec(
+            name="cart_double_pendulum",
+            xml="cart_double_pendulum.xml",
+            state=(
+                StateSlot("x", "cart_slider", "qpos"),
+                StateSlot("x_dot", "cart_slider", "qvel"),
+                StateSlot("theta1_dot", "hinge1", "qvel"),
+                StateSlot("theta2_dot", ("hinge1", "hinge2"), "qvel"),
+                StateSlot("theta1", "hinge1", "qpos"),
+                StateSlot("theta2", ("hinge1", "hinge2"), "qpos"),
+            ),
+            control_names=("force",),
+            angle_indices=(4, 5),
+            dt=0.05,
+        ),
     }
 )
 
@@ -66,10 +117,12 @@ def make_system(
     Parameters
     ----------
     name : str
-        One of ``SCENARIOS`` (``"cartpole"``, ``"pendulum"``).
+        One of ``SCENARIOS`` (``"cartpole"``, ``"pendulum"``, ``"double_pendulum"``,
+        ``"pendubot"``, ``"cart_double_pendulum"``).
     dt : float, optional
-        Control period in seconds (default: the scenario's, 0.1 s); an integer multiple of
-        the model's 0.01 s physics timestep.
+        Control period in seconds (default: the scenario's, 0.1 s, or 0.05 s for the pendubot
+        and the cart-double-pendulum); an integer multiple of the model's physics timestep
+        (a tenth of the default period).
     init_mean : array_like of shape (D,), optional
         Mean of the initial state (default zeros, i.e. hanging down at rest).
     init_std : float or array_like of shape (D,), optional

@@ -4,7 +4,9 @@ The wrapper owns one ``mujoco.MjModel`` / ``mujoco.MjData`` pair and adds what P
 top of the physics:
 
 * a state vector in PILCO's order (e.g. cart-pole ``[x, x_dot, theta_dot, theta]``), mapped
-  explicitly and by name onto MuJoCo's ``qpos`` / ``qvel`` (:class:`StateSlot`);
+  explicitly and by name onto MuJoCo's ``qpos`` / ``qvel`` (:class:`StateSlot`); a slot may
+  sum several joints, so that a link's absolute angle on a chain of relative hinges
+  (double pendulum: ``theta2 = q_shoulder + q_elbow``) is one state;
 * a control period ``dt`` that is an integer number of physics timesteps, with the control
   held constant (zero-order hold) over those substeps;
 * control clipping to the actuator ``ctrlrange`` (the MJCF also sets ``ctrllimited``);
@@ -38,15 +40,22 @@ class StateSlot:
     ----------
     name : str
         Name of the state dimension (e.g. ``"theta_dot"``).
-    joint : str
-        Name of the MJCF joint (one degree of freedom: slide or hinge).
+    joint : str or tuple of str
+        Name of the MJCF joint (one degree of freedom: slide or hinge), or several joints
+        whose positions (velocities) are summed: a link's absolute angle is the sum of the
+        relative hinge angles from the base to it.
     field : {"qpos", "qvel"}
         ``"qpos"`` for the joint's position (m or rad), ``"qvel"`` for its velocity.
     """
 
     name: str
-    joint: str
+    joint: str | tuple[str, ...]
     field: Literal["qpos", "qvel"]
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """The summed joints (one for a plain slot), base first."""
+        return (self.joint,) if isinstance(self.joint, str) else tuple(self.joint)
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,22 +184,33 @@ class MujocoSystem:
         self.control_names = tuple(spec.control_names)
         self.angle_indices = tuple(int(i) for i in spec.angle_indices)
         D = len(spec.state)
-        self._qpos_state, self._qpos_adr = [], []  # state index -> qpos address
-        self._qvel_state, self._qvel_adr = [], []  # state index -> qvel address
+        # each field is x[states] = P q with an integer matrix P (a permutation, or sums of
+        # relative hinges), inverted exactly: q = P^{-1} x[states]
+        self._qpos_state, self._qvel_state = [], []  # state indices of each field
+        rows = {"qpos": [], "qvel": []}
         for i, slot in enumerate(spec.state):
-            j = _name_to_id(self._model, mujoco.mjtObj.mjOBJ_JOINT, slot.joint, "joint")
-            if slot.field == "qpos":
-                self._qpos_state.append(i)
-                self._qpos_adr.append(int(self._model.jnt_qposadr[j]))
-            elif slot.field == "qvel":
-                self._qvel_state.append(i)
-                self._qvel_adr.append(int(self._model.jnt_dofadr[j]))
-            else:
+            if slot.field not in rows:
                 raise ValueError(f"state slot {slot.name!r}: field must be 'qpos' or 'qvel'")
-        covers_qpos = sorted(self._qpos_adr) == list(range(self._model.nq))
-        covers_qvel = sorted(self._qvel_adr) == list(range(self._model.nv))
-        if not (covers_qpos and covers_qvel):
-            raise ValueError(f"the state of {spec.name!r} must cover every qpos and qvel once")
+            n = self._model.nq if slot.field == "qpos" else self._model.nv
+            row = np.zeros(n)
+            for name in slot.joints:
+                j = _name_to_id(self._model, mujoco.mjtObj.mjOBJ_JOINT, name, "joint")
+                adr = self._model.jnt_qposadr if slot.field == "qpos" else self._model.jnt_dofadr
+                row[int(adr[j])] += 1.0
+            rows[slot.field].append(row)
+            (self._qpos_state if slot.field == "qpos" else self._qvel_state).append(i)
+        self._P, self._P_inv = {}, {}
+        for f, n in (("qpos", self._model.nq), ("qvel", self._model.nv)):
+            P = np.array(rows[f]).reshape(-1, n)
+            P_inv = np.linalg.inv(P) if P.shape == (n, n) and abs(np.linalg.det(P)) > 0.5 else None
+            if P_inv is not None:
+                P_inv = np.round(P_inv)
+            if P_inv is None or not np.array_equal(P @ P_inv, np.eye(n)):
+                raise ValueError(
+                    f"the state of {spec.name!r} must determine every {f} exactly once (one "
+                    "slot per joint, or sums of joints that can be undone)"
+                )
+            self._P[f], self._P_inv[f] = P, P_inv
         if any(not 0 <= i < D for i in self.angle_indices):
             raise ValueError(f"angle indices {self.angle_indices} out of range for D = {D}")
 
@@ -251,8 +271,8 @@ class MujocoSystem:
     def true_state(self) -> np.ndarray:
         """The noise-free state, of shape (D,), in PILCO order (read from qpos / qvel)."""
         x = np.empty(self.D)
-        x[self._qpos_state] = self._data.qpos[self._qpos_adr]
-        x[self._qvel_state] = self._data.qvel[self._qvel_adr]
+        x[self._qpos_state] = self._P["qpos"] @ self._data.qpos
+        x[self._qvel_state] = self._P["qvel"] @ self._data.qvel
         return x
 
     @property
@@ -279,11 +299,26 @@ class MujocoSystem:
         """
         if len(self.angle_indices) != 1:
             return None
-        slot = self.spec.state[self.angle_indices[0]]
-        joint = _name_to_id(self._model, mujoco.mjtObj.mjOBJ_JOINT, slot.joint, "joint")
+        return self.link_lengths[0]
+
+    @property
+    def link_lengths(self) -> tuple[float, ...]:
+        """Length of each angle's link, m, in angle order (hinge to next hinge, or to the tip).
+
+        Read from the model's reference pose: link k runs from the anchor of the last joint of
+        angle k's slot (its own hinge) to the next angle's hinge, the last link to the ``tip``
+        site. The ``cost.lengths`` of the multi-link tip forms must equal them.
+        """
         data = mujoco.MjData(self._model)  # the reference pose, not the running simulation
         mujoco.mj_forward(self._model, data)
-        return float(np.linalg.norm(data.site_xpos[self._tip_id] - data.xanchor[joint]))
+        points = []
+        for i in self.angle_indices:
+            name = self.spec.state[i].joints[-1]
+            joint = _name_to_id(self._model, mujoco.mjtObj.mjOBJ_JOINT, name, "joint")
+            points.append(data.xanchor[joint].copy())
+        points.append(data.site_xpos[self._tip_id].copy())
+        pairs = zip(points[:-1], points[1:], strict=True)
+        return tuple(float(np.linalg.norm(b - a)) for a, b in pairs)
 
     # ------------------------------------------------------------------ dynamics
     def set_state(self, x) -> None:
@@ -293,8 +328,8 @@ class MujocoSystem:
         """
         x = _as_vector(x, self.D, "state")
         mujoco.mj_resetData(self._model, self._data)
-        self._data.qpos[self._qpos_adr] = x[self._qpos_state]
-        self._data.qvel[self._qvel_adr] = x[self._qvel_state]
+        self._data.qpos[:] = self._P_inv["qpos"] @ x[self._qpos_state]
+        self._data.qvel[:] = self._P_inv["qvel"] @ x[self._qvel_state]
         mujoco.mj_forward(self._model, self._data)
 
     def reset(self, rng: np.random.Generator) -> np.ndarray:

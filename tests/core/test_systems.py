@@ -234,7 +234,8 @@ def test_names_and_bounds():
     np.testing.assert_array_equal(pd.u_max, [2.5])
     assert pd.dt == pytest.approx(0.1, abs=1e-15) and pd.n_substeps == 10
 
-    for name, spec in SCENARIOS.items():
+    for name in ("cartpole", "pendulum"):  # the two-link ones: test_systems_two_link.py
+        spec = SCENARIOS[name]
         assert spec.name == name
         system = make_system(name)
         m = system.model

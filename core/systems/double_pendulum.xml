@@ -1,0 +1,71 @@
+<!--
+  Double pendulum of PILCO (MATLAB scenarios/doublePendulum, dynamics_dp.m; Deisenroth 2010,
+  Appendix C): two uniform rods on a fixed pivot, a torque on each link.
+
+  World axes: x is horizontal, z is up (gravity along -z), y is unused (planar motion in the
+  x-z plane). Both hinges turn about -y. PILCO's state holds the links' ABSOLUTE angles
+  theta1, theta2 (as the reference's, so the tip is linear in their sines and cosines):
+  theta1 = q_shoulder, theta2 = q_shoulder + q_elbow (MuJoCo's hinges are relative).
+  theta = 0 hangs a link straight down, theta = pi holds it upright, positive theta swings it
+  towards +x: the site "tip" lies at (l1 sin theta1 + l2 sin theta2, 0,
+  -l1 cos theta1 - l2 cos theta2). (The reference's angles are ours minus pi.)
+
+  Physics chosen to reproduce dynamics_dp.m exactly:
+  * explicit inertia (<inertial>); geoms are massless and visual only (inertiafromgeom="false");
+    each link is a uniform rod: mass m at l/2, inertia m l^2/12 about its centre;
+  * contacts off, RK4 at timestep 0.001 s (one hundredth of the 0.1 s control period, not the
+    tenth of the other models: random trials spin the links up to ~20 rad/s, where the chaotic
+    motion amplifies RK4's error at 0.01 s to 1e-2..1 over 40 steps against the exact ODE;
+    at 0.001 s the median deviation is 5e-6, tests/core/test_systems_two_link.py);
+  * no friction (b1 = b2 = 0);
+  * controls: the reference's generalised forces on the absolute angles, u1 on theta1 and u2
+    on theta2 (|u| <= 2 N m each). Motor "torque1" drives the shoulder hinge; motor "torque2"
+    drives the fixed tendon "outer" = q_shoulder + q_elbow (= theta2), i.e. joint torques
+    u1 + u2 at the shoulder and u2 at the elbow.
+
+  Parameters: m1 = m2 = 0.5 kg, l1 = l2 = 0.5 m, g = 9.82 m/s^2.
+  Geometry for a 3D replay: geom "pivot", geoms "link1_rod", "link2_rod" (capsules), site "tip".
+-->
+<mujoco model="double_pendulum">
+  <compiler angle="radian" inertiafromgeom="false"/>
+
+  <option timestep="0.001" integrator="RK4" gravity="0 0 -9.82">
+    <flag contact="disable"/>
+  </option>
+
+  <default>
+    <geom contype="0" conaffinity="0" mass="0"/>
+  </default>
+
+  <worldbody>
+    <geom name="pivot" type="sphere" pos="0 0 0" size="0.04" rgba="0.5 0.5 0.5 1"/>
+    <body name="link1" pos="0 0 0">
+      <joint name="shoulder" type="hinge" axis="0 -1 0" damping="0"/>
+      <!-- uniform rod: m l^2 / 12 = 0.5 * 0.5^2 / 12 about the centre, at l / 2 below the hinge -->
+      <inertial pos="0 0 -0.25" mass="0.5"
+                diaginertia="0.010416666666666666 0.010416666666666666 1e-06"/>
+      <geom name="link1_rod" type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02"
+            rgba="0.8 0.3 0.2 1"/>
+      <body name="link2" pos="0 0 -0.5">
+        <joint name="elbow" type="hinge" axis="0 -1 0" damping="0"/>
+        <inertial pos="0 0 -0.25" mass="0.5"
+                  diaginertia="0.010416666666666666 0.010416666666666666 1e-06"/>
+        <geom name="link2_rod" type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02"
+              rgba="0.2 0.6 0.3 1"/>
+        <site name="tip" pos="0 0 -0.5" size="0.03" rgba="1 0.8 0 1"/>
+      </body>
+    </body>
+  </worldbody>
+
+  <tendon>
+    <fixed name="outer">
+      <joint joint="shoulder" coef="1"/>
+      <joint joint="elbow" coef="1"/>
+    </fixed>
+  </tendon>
+
+  <actuator>
+    <motor name="torque1" joint="shoulder" gear="1" ctrllimited="true" ctrlrange="-2 2"/>
+    <motor name="torque2" tendon="outer" gear="1" ctrllimited="true" ctrlrange="-2 2"/>
+  </actuator>
+</mujoco>
