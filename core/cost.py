@@ -37,6 +37,7 @@ __all__ = [
     "SaturatingCost",
     "cartpole_tip_cost",
     "embed",
+    "links_tip_cost",
     "pendulum_tip_cost",
 ]
 
@@ -374,3 +375,49 @@ def pendulum_tip_cost(length: float, width: float | Sequence[float]) -> Saturati
     l = float(length)
     C = np.array([[l, 0.0], [0.0, l]])
     return SaturatingCost(C.T @ C, np.array([0.0, -1.0]), _widths(width))
+
+
+def links_tip_cost(
+    lengths: Sequence[float], width: float | Sequence[float], *, cart: bool = False
+) -> SaturatingCost:
+    """Saturating distance of the outer tip of a chain of links from its upright target.
+
+    For links of lengths ``l_1 .. l_K`` with ABSOLUTE angles ``theta_k`` (each against the
+    vertical, 0 hanging down, pi upright) on a fixed pivot, or on a cart at ``x``
+    (``cart=True``), the outer tip is at
+    ``(x + sum_k l_k sin theta_k, -sum_k l_k cos theta_k)`` (x = 0 without a cart), which is
+    linear in ``v = [x, sin theta_1, cos theta_1, ..., sin theta_K, cos theta_K]`` (``x``
+    only with a cart). The target is the tip with every link upright, ``(0, sum_k l_k)``: with
+    ``z = [0, 0, -1, ..., 0, -1]`` and ``C = [[1, l_1, 0, ..., l_K, 0], [0, 0, l_1, ..., 0,
+    l_K]]`` (the first column only with a cart) the squared distance is ``|C (v - z)|^2``
+    and ``c = 1 - exp(-d^2 / (2 width^2))`` (the reference's loss_dp.m, loss_pendubot.m,
+    loss_cdp.m in our angle convention). One link is :func:`pendulum_tip_cost`
+    (:func:`cartpole_tip_cost` with a cart).
+
+    Parameters
+    ----------
+    lengths : sequence of float, of length K >= 1
+        Link lengths, m, from the pivot outwards.
+    width : float or sequence of float
+        Cost width(s) sigma_c, m; several give the scale mixture (costs averaged).
+    cart : bool
+        Whether ``v`` starts with the cart position ``x``.
+
+    Returns
+    -------
+    SaturatingCost
+        On ``v`` of dimension ``2 K`` (``2 K + 1`` with a cart), with ``W = C^T C`` and
+        ``widths = width``.
+    """
+    l = np.asarray(lengths, dtype=float).ravel()
+    if l.size == 0 or np.any(~np.isfinite(l)) or np.any(l <= 0):
+        raise ValueError(f"links_tip_cost: lengths must be positive, got {l}")
+    K, c0 = l.size, int(cart)
+    C = np.zeros((2, c0 + 2 * K))
+    if cart:
+        C[0, 0] = 1.0
+    C[0, c0 + 2 * np.arange(K)] = l  # horizontal: sum l_k sin theta_k
+    C[1, c0 + 2 * np.arange(K) + 1] = l  # vertical (down): sum l_k cos theta_k
+    z = np.zeros(c0 + 2 * K)
+    z[c0 + 2 * np.arange(K) + 1] = -1.0
+    return SaturatingCost(C.T @ C, z, _widths(width))

@@ -16,6 +16,11 @@ Cost forms (``cost.form``)
 * ``cartpole_tip``: the tip distance of :func:`core.cost.cartpole_tip_cost` on
   ``[x, sin θ, cos θ]``, where ``x`` is the state named ``"x"`` and θ the system's one angle;
 * ``pendulum_tip``: :func:`core.cost.pendulum_tip_cost` on ``[sin θ, cos θ]`` of the one angle;
+* ``double_pendulum_tip``: :func:`core.cost.links_tip_cost` with ``cost.lengths`` on
+  ``[sin θ1, cos θ1, sin θ2, cos θ2]`` of the system's two angles (absolute link angles,
+  inner first): the outer tip ``(l1 sin θ1 + l2 sin θ2, -l1 cos θ1 - l2 cos θ2)`` from
+  ``(0, l1 + l2)``;
+* ``cart_double_pendulum_tip``: the same on a cart, on ``[x, sin θ1, cos θ1, sin θ2, cos θ2]``;
 * ``state``: ``d² = Σ_i w_i (x_i - z_i)²`` with target ``z = cost.target`` and weights
   ``w = cost.weights`` (default 1), written on the augmented state: a non-angle state keeps
   its entry; an angle θ_k is compared through ``(sin θ_k, cos θ_k)`` against
@@ -31,7 +36,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.cost import QuadraticCost, SaturatingCost, cartpole_tip_cost, embed, pendulum_tip_cost
+from core.cost import (
+    QuadraticCost,
+    SaturatingCost,
+    cartpole_tip_cost,
+    embed,
+    links_tip_cost,
+    pendulum_tip_cost,
+)
 from core.dataset import InputMap
 from core.gp import GP, GPBlock
 from core.learn import PolicyProblem, augmented_gaussian
@@ -91,6 +103,17 @@ def _one_angle(system: System, form: str) -> int:
     return 0
 
 
+def _cart_index(system: System, form: str, imap: InputMap) -> int:
+    """Position of the non-angle state ``x`` in the augmented state (a UserError if none)."""
+    names = tuple(system.state_names)
+    if "x" not in names or names.index("x") in imap.angle_indices:
+        raise UserError(
+            f"cost.form = '{form}' needs a (non-angle) state named 'x' (the cart position); "
+            f"the states are [{', '.join(names)}]"
+        )
+    return imap.nonangle_indices.index(names.index("x"))
+
+
 def build_cost(config: Config, system: System) -> SaturatingCost | QuadraticCost:
     """The immediate cost of ``[cost]`` on the system's augmented state (module docstring).
 
@@ -104,8 +127,8 @@ def build_cost(config: Config, system: System) -> SaturatingCost | QuadraticCost
     Raises
     ------
     UserError
-        A tip form on a system without exactly one angle (or, for ``cartpole_tip``, without a
-        state named ``"x"``).
+        A one-pole tip form on a system without exactly one angle, a two-link form without
+        exactly two (or, for the cart forms, without a state named ``"x"``).
     """
     cc = config.cost
     imap = input_map(system)
@@ -116,16 +139,24 @@ def build_cost(config: Config, system: System) -> SaturatingCost | QuadraticCost
         k = _one_angle(system, cc.form)
         trig = [n_free + 2 * k, n_free + 2 * k + 1]  # sin θ, cos θ in the augmented state
         if cc.form == "cartpole_tip":
-            if "x" not in names or names.index("x") in imap.angle_indices:
-                raise UserError(
-                    "cost.form = 'cartpole_tip' needs a (non-angle) state named 'x' (the cart "
-                    f"position); the states are [{', '.join(names)}]"
-                )
-            idx = [imap.nonangle_indices.index(names.index("x")), *trig]
+            idx = [_cart_index(system, cc.form, imap), *trig]
             tip = cartpole_tip_cost(cc.length, 1.0)
         else:
             idx = trig
             tip = pendulum_tip_cost(cc.length, 1.0)
+        W, z = tip.W, tip.z
+    elif cc.form in ("double_pendulum_tip", "cart_double_pendulum_tip"):
+        if len(system.angle_indices) != 2:
+            raise UserError(
+                f"cost.form = '{cc.form}' needs a system with exactly two angle states (the "
+                f"links' absolute angles, inner first); this one has "
+                f"{len(system.angle_indices)} (states [{', '.join(names)}])"
+            )
+        idx = list(range(n_free, n_free + 4))  # sin θ1, cos θ1, sin θ2, cos θ2
+        cart = cc.form == "cart_double_pendulum_tip"
+        if cart:
+            idx = [_cart_index(system, cc.form, imap), *idx]
+        tip = links_tip_cost(cc.lengths, 1.0, cart=cart)
         W, z = tip.W, tip.z
     else:
         w = np.ones(imap.D) if cc.weights is None else np.asarray(cc.weights, dtype=float)
@@ -160,7 +191,8 @@ def check_compatible(config: Config, system: System, source: str) -> None:
     1. Build the cost (:func:`build_cost`): a tip form needs exactly one angle, and
        ``cartpole_tip`` a non-angle state named ``x``.
     2. A tip form on a system that states its ``pole_length`` (m): ``cost.length`` must
-       equal it, or the cost would aim at a point that is not the tip.
+       equal it, or the cost would aim at a point that is not the tip; a two-link form on a
+       system that states its ``link_lengths``: ``cost.lengths`` must equal them.
 
     (The policy's sizes, ``policy.init_log_lengthscales`` against the augmented state, are
     checked by :func:`pilco_cli.systems.check_config_against_system`.)
@@ -177,6 +209,9 @@ def check_compatible(config: Config, system: System, source: str) -> None:
     except UserError as e:
         raise UserError(f"{source}: the cost does not fit the system: {e}") from None
     # 2) the tip's length
+    if cc.form in ("double_pendulum_tip", "cart_double_pendulum_tip"):
+        _check_link_lengths(config, system, source)
+        return
     pole = getattr(system, "pole_length", None)
     if cc.form != "state" and pole is not None:
         ok = isinstance(pole, int | float) and not isinstance(pole, bool) and np.isfinite(pole)
@@ -191,6 +226,33 @@ def check_compatible(config: Config, system: System, source: str) -> None:
                 f"long (pivot to tip, its pole_length): cost.form = '{cc.form}' would measure "
                 f"the distance of a point that is not the tip; set cost.length = {pole:g}"
             )
+
+
+def _check_link_lengths(config: Config, system: System, source: str) -> None:
+    """``cost.lengths`` against the system's ``link_lengths`` (m, inner first), if it states
+    them (a UserError naming both otherwise)."""
+    links = getattr(system, "link_lengths", None)
+    if links is None:
+        return
+    lengths = config.cost.lengths
+    try:
+        links = tuple(float(v) for v in links)
+    except (TypeError, ValueError):
+        links = ()
+    if len(links) != 2 or not all(np.isfinite(v) and v > 0 for v in links):
+        raise UserError(
+            f"{source}: the system's link_lengths must be two positive numbers of metres (or "
+            f"None), got {getattr(system, 'link_lengths', None)!r}"
+        )
+    if not np.allclose(lengths, links, rtol=_LENGTH_RTOL, atol=0.0):
+        want = ", ".join(f"{v:g}" for v in links)
+        have = ", ".join(f"{v:g}" for v in lengths)
+        raise UserError(
+            f"{source}: cost.lengths = [{have}] m but the system's links are [{want}] m long "
+            f"(hinge to hinge, hinge to tip; its link_lengths): cost.form = "
+            f"'{config.cost.form}' would measure the distance of a point that is not the "
+            f"outer tip; set cost.lengths = [{want}]"
+        )
 
 
 def initial_policy(

@@ -177,9 +177,10 @@ class SystemConfig(_Section):
         "'gymnasium' (a Gymnasium environment with continuous actions, see id; needs "
         "pip install -e '.[gym]')",
     )
-    name: Literal["cartpole", "pendulum"] | None = Field(
-        None, description="packaged MuJoCo scenario (kind = 'mujoco')"
-    )
+    name: (
+        Literal["cartpole", "pendulum", "double_pendulum", "pendubot", "cart_double_pendulum"]
+        | None
+    ) = Field(None, description="packaged MuJoCo scenario (kind = 'mujoco')")
     entry: str | None = Field(
         None,
         description="'package.module:Class' of your own system (kind = 'python'); it is called "
@@ -288,7 +289,10 @@ class SystemConfig(_Section):
     @model_validator(mode="after")
     def _cross_fields(self) -> SystemConfig:
         if self.kind == "mujoco" and self.name is None:
-            raise ValueError("kind = 'mujoco' needs system.name ('cartpole' or 'pendulum')")
+            raise ValueError(
+                "kind = 'mujoco' needs system.name ('cartpole', 'pendulum', 'double_pendulum', "
+                "'pendubot' or 'cart_double_pendulum')"
+            )
         if self.kind == "python" and self.entry is None:
             raise ValueError("kind = 'python' needs system.entry = 'package.module:Class'")
         if self.kind == "gymnasium":
@@ -432,16 +436,27 @@ class CostConfig(_Section):
         "saturating",
         description="'saturating' 1 - exp(-d^2 / (2 width^2)) or 'quadratic' d^2 / width^2",
     )
-    form: Literal["cartpole_tip", "pendulum_tip", "state"] = Field(
+    form: Literal[
+        "cartpole_tip", "pendulum_tip", "double_pendulum_tip", "cart_double_pendulum_tip", "state"
+    ] = Field(
         "cartpole_tip",
         description="what the distance d measures: the pole tip from the upright target "
-        "('cartpole_tip', 'pendulum_tip') or the weighted state from cost.target ('state')",
+        "('cartpole_tip', 'pendulum_tip'), the outer tip of two links from theirs "
+        "('double_pendulum_tip', 'cart_double_pendulum_tip') or the weighted state from "
+        "cost.target ('state')",
     )
     width: PosFloat = Field(
         0.25, description="cost width sigma_c, in the unit of d (m for the tip forms)"
     )
     length: PosFloat | None = Field(
-        None, description="pole length used by the tip forms, m (tip forms only)"
+        None,
+        description="pole length used by the one-pole tip forms, m ('cartpole_tip', "
+        "'pendulum_tip' only)",
+    )
+    lengths: list[PosFloat] | None = Field(
+        None,
+        description="the two link lengths, inner then outer, m (the two-link tip forms "
+        "'double_pendulum_tip', 'cart_double_pendulum_tip' only)",
     )
     target: list[float] | None = Field(
         None, description="target state z, one entry per state (form 'state'; state units)"
@@ -459,9 +474,23 @@ class CostConfig(_Section):
 
     @model_validator(mode="after")
     def _form_fields(self) -> CostConfig:
-        if self.form in ("cartpole_tip", "pendulum_tip"):
-            if self.length is None:
+        tip1 = ("cartpole_tip", "pendulum_tip")
+        tip2 = ("double_pendulum_tip", "cart_double_pendulum_tip")
+        if self.form in tip1 + tip2:
+            if self.form in tip1 and self.length is None:
                 raise ValueError(f"cost.form = '{self.form}' needs cost.length (m)")
+            if self.form in tip2 and (self.lengths is None or len(self.lengths) != 2):
+                raise ValueError(
+                    f"cost.form = '{self.form}' needs cost.lengths = [inner, outer] (two link "
+                    "lengths, m)"
+                )
+            if self.form in tip1 and self.lengths is not None:
+                raise ValueError(f"cost.lengths only applies to the two-link tip forms {tip2}")
+            if self.form in tip2 and self.length is not None:
+                raise ValueError(
+                    f"cost.length only applies to 'cartpole_tip' and 'pendulum_tip'; "
+                    f"cost.form = '{self.form}' takes cost.lengths"
+                )
             if self.target is not None or self.weights is not None:
                 raise ValueError("cost.target and cost.weights only apply to form = 'state'")
         else:

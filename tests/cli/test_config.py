@@ -155,7 +155,10 @@ def test_bad_values_name_key_value_and_allowed(write, extra, needles):
             ["system.init_std has 1 entries", "init_mean has 4"],
         ),
         (("horizon = 2.5", "horizon = 2.55"), ["not a whole number of steps"]),
-        (('name = "cartpole"', 'name = "acrobot"'), ["system.name", "'cartpole' or 'pendulum'"]),
+        (
+            ('name = "cartpole"', 'name = "acrobot"'),
+            ["system.name", "'cartpole', 'pendulum', 'double_pendulum'"],
+        ),
         (('name = "cartpole"', 'kind = "python"'), ["needs system.entry"]),
         (("dt = 0.1", "dt = nan"), ["system.dt", "finite"]),
         (("dt = 0.1", ""), ["required key system.dt is missing", "control period"]),

@@ -10,6 +10,7 @@ from core.cost import (
     SaturatingCost,
     cartpole_tip_cost,
     embed,
+    links_tip_cost,
     pendulum_tip_cost,
 )
 from tests.blockcheck import assert_psd, fd_block, mc_check, random_gaussian
@@ -31,6 +32,10 @@ def _costs(rng: np.random.Generator):
         ("cartpole-mixture", cartpole_tip_cost(0.6, [0.25, 0.5])),
         ("pendulum", pendulum_tip_cost(1.0, 0.5)),
         ("pendulum-mixture", pendulum_tip_cost(0.8, (0.3, 0.6, 1.2))),
+        ("double-pendulum", links_tip_cost([0.5, 0.5], 0.5)),
+        ("pendubot", links_tip_cost([0.5, 0.5], 0.25)),
+        ("cart-double-pendulum", links_tip_cost([0.6, 0.6], 0.5, cart=True)),
+        ("cart-double-pendulum-mixture", links_tip_cost([0.6, 0.4], [0.25, 0.5], cart=True)),
     ]
 
 
@@ -179,3 +184,38 @@ def test_cost_rejects_bad_input():
         SaturatingCost(np.eye(2), np.zeros(2), widths=[0.0])
     with pytest.raises(ValueError):
         cartpole_tip_cost(0.5, 0.25)(np.zeros(2), np.eye(2))
+
+
+@pytest.mark.parametrize("cart", [False, True])
+@pytest.mark.parametrize("widths", [0.5, [0.25, 0.7]])
+def test_links_tip_cost_geometry(cart, widths):
+    """The two-link cost is 1 - mean exp(-d^2 / 2σ²) of the outer tip's distance from
+    (0, l1 + l2), written out from the geometry (absolute angles, 0 hanging down)."""
+    rng = np.random.default_rng(5)
+    l1, l2 = 0.6, 0.4
+    cost = links_tip_cost([l1, l2], widths, cart=cart)
+    n = 200
+    x = rng.normal(0, 0.5, n) if cart else np.zeros(n)
+    th1, th2 = rng.uniform(-np.pi, np.pi, (2, n))
+    trig = np.column_stack([np.sin(th1), np.cos(th1), np.sin(th2), np.cos(th2)])
+    v = np.column_stack([x, trig]) if cart else trig
+    tip_x = x + l1 * np.sin(th1) + l2 * np.sin(th2)
+    tip_z = -l1 * np.cos(th1) - l2 * np.cos(th2)
+    d2 = tip_x**2 + (tip_z - (l1 + l2)) ** 2
+    want = 1.0 - np.mean(np.exp(-d2[:, None] / (2.0 * np.asarray(widths, float) ** 2)), axis=1)
+    np.testing.assert_allclose(cost.evaluate(v), want, rtol=0, atol=1e-12)
+    # both links upright costs nothing; hanging straight down is the farthest point
+    up = [0.0, 0.0, -1.0, 0.0, -1.0] if cart else [0.0, -1.0, 0.0, -1.0]
+    assert cost.evaluate(np.array([up]))[0] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_links_tip_cost_with_one_link_is_the_pole_cost():
+    for a, b in [
+        (links_tip_cost([0.7], [0.3, 0.5]), pendulum_tip_cost(0.7, [0.3, 0.5])),
+        (links_tip_cost([0.5], 0.25, cart=True), cartpole_tip_cost(0.5, 0.25)),
+    ]:
+        np.testing.assert_allclose(a.W, b.W, atol=1e-15)
+        np.testing.assert_array_equal(a.z, b.z)
+        np.testing.assert_array_equal(a.widths, b.widths)
+    with pytest.raises(ValueError, match="lengths must be positive"):
+        links_tip_cost([0.5, -0.1], 0.5)
