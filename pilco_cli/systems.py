@@ -18,7 +18,8 @@ Either way the built system is checked against the whole config
 (:func:`check_config_against_system`, :func:`pilco_cli.build.check_compatible`), so vector
 lengths, state names, ``dt`` mismatches and a cost or policy the system cannot have (a tip
 cost without its angle or ``x``, a ``cost.length`` other than the system's
-``pole_length``) are reported as configuration errors before any trial runs.
+``pole_length``, ``cost.lengths`` other than its ``link_lengths``) are reported as
+configuration errors before any trial runs.
 """
 
 from __future__ import annotations

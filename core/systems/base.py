@@ -55,7 +55,9 @@ class System(Protocol):
     A system may also state ``pole_length`` (float, m; optional, not part of the protocol's
     required members): the pivot-to-tip length of its one angle's pole. The tip cost forms
     of the CLI (``cost.form = "cartpole_tip"`` / ``"pendulum_tip"``) then need
-    ``cost.length`` equal to it, which ``pilco init`` checks.
+    ``cost.length`` equal to it, which ``pilco init`` checks. A two-link system may state
+    ``link_lengths`` (two floats, m, inner link first) in the same way for the forms
+    ``"double_pendulum_tip"`` / ``"cart_double_pendulum_tip"`` and their ``cost.lengths``.
     """
 
     dt: float
