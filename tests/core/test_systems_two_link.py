@@ -408,3 +408,43 @@ def test_determinism(name):
         yb.append(b.step(u))
     np.testing.assert_array_equal(np.array(ya), Xa)
     np.testing.assert_array_equal(np.array(yb), Xa)
+
+
+# ----------------------------------------------------------------------------- state slots
+def test_summed_slots_must_be_invertible():
+    """A state that does not determine every qpos / qvel exactly once is refused."""
+    from core.systems import MujocoSystem, ScenarioSpec, StateSlot
+
+    base = SCENARIOS["double_pendulum"]
+    bad = (
+        StateSlot("theta1_dot", "shoulder", "qvel"),
+        StateSlot("theta2_dot", ("shoulder", "elbow"), "qvel"),
+        StateSlot("theta1", ("shoulder", "elbow"), "qpos"),  # both angles the same sum
+        StateSlot("theta2", ("shoulder", "elbow"), "qpos"),
+    )
+    spec = ScenarioSpec(
+        name="broken",
+        xml=base.xml,
+        state=bad,
+        control_names=base.control_names,
+        angle_indices=base.angle_indices,
+        dt=base.dt,
+    )
+    with pytest.raises(ValueError, match="must determine every qpos exactly once"):
+        MujocoSystem(spec)
+    missing = ScenarioSpec(
+        name="short",
+        xml=base.xml,
+        state=base.state[:3],
+        control_names=base.control_names,
+        angle_indices=(2,),
+        dt=base.dt,
+    )
+    with pytest.raises(ValueError, match="must determine every qpos exactly once"):
+        MujocoSystem(missing)
+
+
+def test_link_lengths_of_the_one_pole_systems():
+    assert make_system("cartpole").link_lengths == pytest.approx((0.5,), abs=1e-12)
+    assert make_system("pendulum").link_lengths == pytest.approx((1.0,), abs=1e-12)
+    assert make_system("pendulum").pole_length == pytest.approx(1.0, abs=1e-12)
