@@ -1,10 +1,10 @@
 """The one definition of "the GP's input": trig augmentation of states and training pairs.
 
 The augmented state (docs/maths.md §gp-model and §trig-augmentation) is ``[non-angle
-states in state order, sin θ_1,
-cos θ_1, sin θ_2, cos θ_2, ...]`` for the angle states θ_k in state order; the policy sees the
-augmented state and the GP sees ``[augmented state, u]``. For the cart-pole state
-``[x, ẋ, θ̇, θ]`` that is ``[x, ẋ, θ̇, sin θ, cos θ]`` and, for the GP, ``[..., u]``.
+states in state order, sin θ_1, cos θ_1, sin θ_2, cos θ_2, ...]`` for the angle states θ_k
+in state order; the policy sees the augmented state and the GP sees
+``[augmented state, u]``. For the cart-pole state ``[x, ẋ, θ̇, θ]`` that is
+``[x, ẋ, θ̇, sin θ, cos θ]`` and, for the GP, ``[..., u]``.
 
 :func:`augment` maps deterministic states, :func:`training_data` turns trials into the GP's
 training pairs, and :class:`InputMap` gives the same index sets to the long-term prediction,

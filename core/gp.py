@@ -908,8 +908,7 @@ class GPBlock:
         * ``mean``: a deterministic model without model uncertainty, the exact moments of the
           posterior mean function ``Σ_i β_ai k_a(q_i, ·)`` at N(m, s) (no variance term; this
           differs from a linearised model's "S = J s Jᵀ" (docs/maths.md §propagation-modes)
-          in that the mean function's
-          nonlinearity is propagated exactly).
+          in that the mean function's nonlinearity is propagated exactly).
 
     Attributes
     ----------

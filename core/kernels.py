@@ -108,9 +108,8 @@ def se_moments(
 ) -> Moments:
     """Moments of ``f_a(x) = sum_i beta_ai k_a(x_i, x)`` (+ GP variance) at ``x ~ N(m, s)``.
 
-    docs/maths.md §moment-matching (mean, covariance, input-output covariance),
-    §rbf-policy (no ``iK``)
-    and §separable-evaluation (derivatives, without n x n x D arrays).
+    docs/maths.md §moment-matching (mean, covariance, input-output covariance), §rbf-policy
+    (no ``iK``) and §separable-evaluation (derivatives, without n x n x D arrays).
 
     * ``M_a = beta_a^T r_a``, ``r_ai = alpha_a^2 |s Lambda_a^{-1} + I|^{-1/2}
       exp(-1/2 nu_i^T (s + Lambda_a)^{-1} nu_i)``, ``nu_i = x_i - m``;

@@ -8,8 +8,8 @@ Gaussian):
 * ``S`` -- the output covariance, of shape (E, E), symmetric positive semi-definite;
 * ``C`` -- the input-output covariance premultiplied by the inverse input covariance,
   ``C = s^{-1} cov[x, y]``, of shape (D, E) (the MATLAB PILCO convention,
-  docs/maths.md §blocks), so that
-  the joint covariance of ``[x; y]`` is ``[[s, s C], [(s C)^T, S]]``.
+  docs/maths.md §blocks), so that the joint covariance of ``[x; y]`` is
+  ``[[s, s C], [(s C)^T, S]]``.
 
 Derivatives are computed only when asked for (``grad=True``) and returned in a
 :class:`Derivatives` container attached to the :class:`Moments`.

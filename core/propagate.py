@@ -1,9 +1,9 @@
 """Long-term prediction of the state distribution, the expected cost J(θ) and dJ/dθ.
 
 One step of docs/maths.md §long-term-prediction, composed from blocks by the chain helper
-(:mod:`core.chain`): the
-joint Gaussian over ``x_t`` grows by the trig features, the pre-squash policy output, the
-squashed control and the GP's predicted state change, and the next state is the affine map
+(:mod:`core.chain`): the joint Gaussian over ``x_t`` grows by the trig features, the
+pre-squash policy output, the squashed control and the GP's predicted state change, and the
+next state is the affine map
 ``x_{t+1} = x_t + Δ_t``. The policy gradient rides along in forward mode (docs/maths.md
 §forward-mode-gradient) because every block returns its derivatives and
 :func:`core.chain.append` applies the chain rule.
