@@ -6,9 +6,10 @@ traceback. So does an :class:`OSError` of the environment (a full disk, a file-s
 read-only or immutable file or directory: :data:`pilco_cli.errors.ENVIRONMENT_ERRNOS`), as
 :func:`pilco_cli.errors.os_error_message` (the path, the errno's meaning, the fix); the stage
 it stopped is left pending (or ``running`` if even that could not be saved, which the next
-command treats as interrupted) and no partial file is kept. Ctrl-C ends a command with exit
-code 130 and one message (the interrupted stage is left incomplete, to be redone). Any other
-exception is a bug and keeps its traceback.
+command treats as interrupted) and no partial file is kept. A :class:`MemoryError` (more
+memory than the stage's estimate allowed for, :mod:`pilco_cli.resources`) is one such message
+too. Ctrl-C ends a command with exit code 130 and one message (the interrupted stage is left
+incomplete, to be redone). Any other exception is a bug and keeps its traceback.
 
 Every command that changes a run directory holds its lock (:mod:`pilco_cli.lock`) while it
 works: ``init --force``, ``collect``, ``import``, ``fit``, ``optimize``, ``rollout``, ``run``
@@ -139,6 +140,16 @@ class _Group(TyperGroup):
             if environment_error(e) is None:
                 raise  # a bug: keep the traceback
             typer.echo(f"error: {os_error_message(e)}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except MemoryError:
+            typer.echo(
+                "error: out of memory: the machine could not give the memory the stage asked "
+                "for (more than the estimate the memory check allowed); the stage that was "
+                "running is left incomplete and nothing half-written was kept; lower the sizes "
+                "(policy.n_basis, fewer or shorter trials, model.kind = 'sparse') or free memory, "
+                "and run the command again",
+                err=True,
+            )
             ctx.exit(EXIT_USER_ERROR)
         except KeyboardInterrupt:
             typer.echo(

@@ -173,6 +173,30 @@ def test_a_stage_over_the_limit_is_refused_and_the_run_is_unchanged(cli, write, 
     assert (run / "iter-001" / "rollout.npz").is_file()
 
 
+def test_running_out_of_memory_is_one_error_and_the_stage_stays_pending(
+    cli, write, tmp_path, monkeypatch
+):
+    """A MemoryError the estimate did not foresee: one error line, exit 2, nothing kept."""
+    import json
+
+    import pilco_cli.stages.fit as fit_stage
+
+    run = pendulum_run(cli, write, tmp_path, 10, 2)
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(fit_stage, "gp_fit", no_memory)
+    err = user_error(cli("fit", run), "out of memory", "run the command again")
+    assert len(err.strip().splitlines()) == 1, err
+    ledger = json.loads((run / "run.json").read_text())
+    assert ledger["iterations"]["1"]["stages"]["fit"]["state"] == "pending"
+    assert not (run / "iter-001" / "model.npz").exists()
+    assert not [p for p in run.rglob("*") if p.name.endswith((".tmp", ".partial"))]
+    monkeypatch.undo()
+    ok(cli("fit", run))  # with the memory back, the stage is redone from its start
+
+
 def test_the_environment_sets_the_limit(cli, write, tmp_path, monkeypatch):
     run = pendulum_run(cli, write, tmp_path, 10, 2)
     monkeypatch.setenv("PILCO_MAX_MEMORY", "1K")
