@@ -314,7 +314,8 @@ def _cores() -> int:
 
 @contextmanager
 def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
-    """A Dask client: of a new LocalCluster (127.0.0.1, no dashboard) or of ``scheduler``."""
+    """A Dask client: of a new LocalCluster (127.0.0.1, status pages on a free port) or of
+    ``scheduler``."""
     import logging
 
     from distributed import Client, LocalCluster
@@ -338,7 +339,7 @@ def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",
-            dashboard_address=None,
+            dashboard_address="127.0.0.1:0",  # the HTTP server always starts: no fixed port
             env=BLAS_ENV,
         ) as cluster,
         Client(cluster) as client,

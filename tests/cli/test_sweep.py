@@ -64,7 +64,7 @@ def reference(tmp_path_factory):
         threads_per_worker=1,
         processes=True,
         host="127.0.0.1",
-        dashboard_address=None,
+        dashboard_address="127.0.0.1:0",  # the HTTP server always starts: no fixed port
     ) as cluster:
         result = CliRunner().invoke(app, sweep_args(out, "--scheduler", cluster.scheduler_address))
     ok(result)
