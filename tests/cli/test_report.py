@@ -242,20 +242,15 @@ def _chromium() -> str | None:
     )
 
 
-def test_report_renders_in_headless_chromium(written, tmp_path):
-    _, out = written
-    browser = _chromium()
-    if browser is None:
-        assert not REQUIRE_CHROMIUM, "PILCO_REQUIRE_CHROMIUM=1 but no chromium on PATH"
-        warnings.warn(
-            "no Chromium on PATH: the report was only validated as HTML "
-            "(test_html_is_well_formed_self_contained_and_every_image_decodes); "
-            "install it (apt-get install chromium) to render it in a browser",
-            stacklevel=1,
-        )
-        return
-    shot = tmp_path / "report.png"
-    home = tmp_path / "home"
+def render_page(browser: str, page: Path, tmp_path: Path, size: tuple[int, int]) -> np.ndarray:
+    """Screenshot ``page`` in headless Chromium at ``size``; its grey levels (H, W).
+
+    Chromium runs with a throw-away profile and home, so nothing is written outside
+    ``tmp_path``.
+    """
+    from PIL import Image
+
+    shot, home = tmp_path / "page.png", tmp_path / "home"
     env = {
         **os.environ,
         "HOME": str(home),
@@ -273,9 +268,9 @@ def test_report_renders_in_headless_chromium(written, tmp_path):
             "--disable-component-update",
             "--disable-sync",
             f"--user-data-dir={tmp_path / 'profile'}",
-            "--window-size=1280,2400",
+            f"--window-size={size[0]},{size[1]}",
             f"--screenshot={shot}",
-            (out / "index.html").as_uri(),
+            page.as_uri(),
         ],
         capture_output=True,
         text=True,
@@ -284,8 +279,23 @@ def test_report_renders_in_headless_chromium(written, tmp_path):
     )
     assert result.returncode == 0, result.stderr[-2000:]
     with Image.open(shot) as im:
-        assert im.size == (1280, 2400)
-        grey = np.asarray(im.convert("L"), dtype=float)
+        assert im.size == size
+        return np.asarray(im.convert("L"), dtype=float)
+
+
+def test_report_renders_in_headless_chromium(written, tmp_path):
+    _, out = written
+    browser = _chromium()
+    if browser is None:
+        assert not REQUIRE_CHROMIUM, "PILCO_REQUIRE_CHROMIUM=1 but no chromium on PATH"
+        warnings.warn(
+            "no Chromium on PATH: the report was only validated as HTML "
+            "(test_html_is_well_formed_self_contained_and_every_image_decodes); "
+            "install it (apt-get install chromium) to render it in a browser",
+            stacklevel=1,
+        )
+        return
+    grey = render_page(browser, out / "index.html", tmp_path, (1280, 2400))
     # the page drew something: text, the images' lines and the tables, on a white page
     assert grey.std() > 10 and (grey < 128).mean() > 0.01
 

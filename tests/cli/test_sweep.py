@@ -375,9 +375,7 @@ def test_report_page_has_the_curve_and_the_tables(report):
 
 
 def test_report_renders_in_headless_chromium(report, tmp_path):
-    from PIL import Image
-
-    from tests.cli.test_report import REQUIRE_CHROMIUM, _chromium
+    from tests.cli.test_report import REQUIRE_CHROMIUM, _chromium, render_page
 
     _, out = report
     browser = _chromium()
@@ -389,33 +387,7 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
             stacklevel=1,
         )
         return
-    shot, home = tmp_path / "report.png", tmp_path / "home"
-    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / "config")}
-    env["XDG_CACHE_HOME"] = str(home / "cache")
-    result = subprocess.run(
-        [
-            browser,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--no-first-run",
-            "--disable-component-update",
-            "--disable-sync",
-            f"--user-data-dir={tmp_path / 'profile'}",
-            "--window-size=1280,1600",
-            f"--screenshot={shot}",
-            (out / "report.html").as_uri(),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
-    with Image.open(shot) as im:
-        assert im.size == (1280, 1600)
-        grey = np.asarray(im.convert("L"), dtype=float)
+    grey = render_page(browser, out / "report.html", tmp_path, (1280, 1600))
     assert grey.std() > 10 and (grey < 128).mean() > 0.01
 
 
