@@ -22,6 +22,15 @@ from core.systems.mujoco_system import MujocoSystem, ScenarioSpec, StateSlot
 
 __all__ = ["SCENARIOS", "MujocoSystem", "ScenarioSpec", "StateSlot", "System", "make_system"]
 
+#: The state of the double pendulum and the pendubot, ``[theta1_dot, theta2_dot, theta1,
+#: theta2]``: the links' ABSOLUTE angles, theta2 = q_shoulder + q_elbow of the MuJoCo hinges.
+_TWO_LINK_STATE = (
+    StateSlot("theta1_dot", "shoulder", "qvel"),
+    StateSlot("theta2_dot", ("shoulder", "elbow"), "qvel"),
+    StateSlot("theta1", "shoulder", "qpos"),
+    StateSlot("theta2", ("shoulder", "elbow"), "qpos"),
+)
+
 SCENARIOS: MappingProxyType[str, ScenarioSpec] = MappingProxyType(
     {
         # state [x, x_dot, theta_dot, theta] (PILCO order): x (m) cart position,
@@ -57,12 +66,7 @@ SCENARIOS: MappingProxyType[str, ScenarioSpec] = MappingProxyType(
         "double_pendulum": ScenarioSpec(
             name="double_pendulum",
             xml="double_pendulum.xml",
-            state=(
-                StateSlot("theta1_dot", "shoulder", "qvel"),
-                StateSlot("theta2_dot", ("shoulder", "elbow"), "qvel"),
-                StateSlot("theta1", "shoulder", "qpos"),
-                StateSlot("theta2", ("shoulder", "elbow"), "qpos"),
-            ),
+            state=_TWO_LINK_STATE,
             # N m, generalised forces on theta1 and theta2, |u| <= 2 each
             control_names=("torque1", "torque2"),
             angle_indices=(2, 3),
@@ -72,12 +76,7 @@ SCENARIOS: MappingProxyType[str, ScenarioSpec] = MappingProxyType(
         "pendubot": ScenarioSpec(
             name="pendubot",
             xml="pendubot.xml",
-            state=(
-                StateSlot("theta1_dot", "shoulder", "qvel"),
-                StateSlot("theta2_dot", ("shoulder", "elbow"), "qvel"),
-                StateSlot("theta1", "shoulder", "qpos"),
-                StateSlot("theta2", ("shoulder", "elbow"), "qpos"),
-            ),
+            state=_TWO_LINK_STATE,
             control_names=("torque",),
             angle_indices=(2, 3),
             dt=0.05,
