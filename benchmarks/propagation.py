@@ -4,7 +4,8 @@ Sizes:
 
 * ``cartpole`` (issue "Core: policies, costs, long-term prediction"): 4-D state, 1 control,
   n = 250 GP training points (10 random trials of 25 steps on the MuJoCo cart-pole, GP
-  trained), an RBF policy with 50 basis functions (305 parameters), horizon H = 40;
+  trained; ``--cartpole-trials K`` takes K trials, n = 25 K), an RBF policy with 50 basis
+  functions (305 parameters), horizon H = 40;
 * ``cdp`` (issue 16, the cart-double-pendulum): 6-D state (2 angles), 1 control, E = 6 GP
   outputs on a sparse GP of M = 400 pseudo-inputs (5 random trials of 100 steps, n = 500; the
   data-scaled hyperparameters and farthest-point pseudo-inputs, untrained: the cost of an
@@ -66,11 +67,14 @@ def _times(f, repeats: int) -> tuple[float, float, float]:
     return statistics.median(times), min(times), statistics.median(cpu)
 
 
-def cartpole(mode: str, horizon: int | None) -> tuple[str, PolicyProblem, object]:
-    """The cart-pole problem: a trained GP on n = 250 points, 50 basis functions, H = 40."""
+def cartpole(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, PolicyProblem, object]:
+    """The cart-pole problem: a trained GP on n = 25 ``trials`` points (default 250), 50 basis
+    functions, H = 40."""
     rng = np.random.default_rng(0)
     system = make_system("cartpole", dt=0.1, init_std=0.1, noise_std=0.01)
-    trials = [run_trial(system, random_controller(rng, system.u_max), 25, rng) for _ in range(10)]
+    trials = [
+        run_trial(system, random_controller(rng, system.u_max), 25, rng) for _ in range(trials)
+    ]
     X, Y = training_data(trials, system.angle_indices, (0, 1, 2, 3))
     gp, _ = fit(X, Y, rng=rng, restarts=0)
     imap = InputMap(4, 1, system.angle_indices)
@@ -88,8 +92,11 @@ def cartpole(mode: str, horizon: int | None) -> tuple[str, PolicyProblem, object
     return title, problem, policy
 
 
-def cart_double_pendulum(mode: str, horizon: int | None) -> tuple[str, PolicyProblem, object]:
-    """The cart-double-pendulum problem: sparse GP, M = 400, E = 6, 200 basis functions."""
+def cart_double_pendulum(
+    mode: str, horizon: int | None, trials: int = 10
+) -> tuple[str, PolicyProblem, object]:
+    """The cart-double-pendulum problem: sparse GP, M = 400, E = 6, 200 basis functions
+    (``trials`` is the cart-pole's)."""
     rng = np.random.default_rng(0)
     std = np.array([0.1, 0.1, 0.1, 0.1, 0.01, 0.01])
     system = make_system("cart_double_pendulum", init_std=std, noise_std=0.01)
@@ -125,6 +132,12 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=None, help="H (default 40 / 100)")
     ap.add_argument("--mode", choices=MODES, default="moment_matching")
     ap.add_argument("--iterations", type=int, default=0, help="cart-pole optimisation (0: none)")
+    ap.add_argument(
+        "--cartpole-trials",
+        type=int,
+        default=10,
+        help="random trials of 25 steps in the cart-pole's GP (default 10: n = 250)",
+    )
     args = ap.parse_args()
     counts = [int(t) for t in args.threads.split(",")]
     sizes = list(SIZES) if args.size == "all" else [args.size]
@@ -135,7 +148,7 @@ def main() -> None:
     )
     for size in sizes:
         # 1) the problem
-        title, problem, policy = SIZES[size](args.mode, args.horizon)
+        title, problem, policy = SIZES[size](args.mode, args.horizon, args.cartpole_trials)
         print(title)
         ref = None
         for threads in counts:

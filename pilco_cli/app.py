@@ -211,7 +211,8 @@ ThreadsOpt = Annotated[
         metavar="N",
         envvar="PILCO_THREADS",
         help="Threads for one evaluation of J and dJ/dθ (the GP's output pairs, blocks of "
-        "policy parameters): a number, or all (default: all, every core of this machine). "
+        "policy parameters): a number, all (every core of this machine) or auto (the default: "
+        "every core for a model of 1000 or more support points, where they pay, else 1). "
         "The results are the same for any N.",
     ),
 ]

@@ -33,10 +33,19 @@ Threads
 -------
 :func:`parse_threads` reads ``--threads N`` of ``pilco optimize`` and ``pilco run`` (and the
 ``PILCO_THREADS`` environment variable, the option's default): the number of threads one
-evaluation of J and dJ/dθ uses (:mod:`core.parallel`), ``all`` or unset for every core this
-process may run on. It is a property of the machine, not of the experiment, so it is not a
-config value: the results are the same for any N. Each extra thread holds its own
-moment-matching matrices, which :func:`optimize_estimate` counts.
+evaluation of J and dJ/dθ uses (:mod:`core.parallel`), ``all`` for every core this process may
+run on, ``auto`` or unset for :func:`auto_threads`' choice once the model's size is known. It
+is a property of the machine, not of the experiment, so it is not a config value: the results
+are the same for any N. Each extra thread holds its own moment-matching matrices, which
+:func:`optimize_estimate` counts.
+
+Why ``auto``: the threads share out the output pairs of the kernel expectations and blocks of
+policy parameters, small numpy tasks whose hand-overs of the interpreter lock cost more than
+they save on small models. Measured on a quiet 2-core machine
+(``benchmarks/propagation.py``, J + dJ/dθ, 2 threads against 1): 1.72 x the time at the
+cart-pole size (n = 250), 1.24 x at the cart-double-pendulum size (sparse, M = 400, E = 6),
+0.87 x at n = 1000 and 0.59 x at n = 2000. So ``auto`` uses every core from
+:data:`AUTO_MIN_SUPPORT` support points on (n, or M of a sparse model) and one thread below.
 """
 
 from __future__ import annotations
@@ -60,6 +69,8 @@ __all__ = [
     "import_estimate",
     "optimize_estimate",
     "parse_size",
+    "AUTO_MIN_SUPPORT",
+    "auto_threads",
     "parse_threads",
 ]
 
@@ -372,15 +383,19 @@ def parse_size(text: str | None) -> int | None | str:
 MAX_THREADS = 256
 
 
-def parse_threads(text: str | None, option: str = "--threads") -> int:
+#: The model support (n, or M of a sparse model) from which ``--threads auto`` uses every core.
+AUTO_MIN_SUPPORT = 1000
+
+
+def parse_threads(text: str | None, option: str = "--threads") -> int | None:
     """Parse a ``--threads`` value (module docstring, Threads).
 
     Returns
     -------
-    int
-        The number of threads: ``N`` for a whole number 1 <= N <= :data:`MAX_THREADS`, or every
-        core this process may run on (:func:`core.parallel.default_threads`) for ``all`` or
-        None (the option not given).
+    int or None
+        The number of threads: ``N`` for a whole number 1 <= N <= :data:`MAX_THREADS`, every
+        core this process may run on (:func:`core.parallel.default_threads`) for ``all``, or
+        None (:func:`auto_threads` decides) for ``auto`` or None (the option not given).
 
     Raises
     ------
@@ -389,15 +404,40 @@ def parse_threads(text: str | None, option: str = "--threads") -> int:
     """
     from core.parallel import default_threads
 
-    if text is None or text.strip().lower() == "all":
+    if text is None or text.strip().lower() == "auto":
+        return None
+    if text.strip().lower() == "all":
         return default_threads()
     t = text.strip()
     if not t.isdigit() or not 1 <= int(t) <= MAX_THREADS:
         raise UserError(
             f"{option} {text!r}: expected a whole number of threads from 1 to {MAX_THREADS} "
-            f"(e.g. 2), or all for every core of this machine ({default_threads()})"
+            f"(e.g. 2), all for every core of this machine ({default_threads()}) or auto"
         )
     return int(t)
+
+
+def auto_threads(threads: int | None, support: int) -> int:
+    """The threads of one optimisation: ``threads`` if given, else ``auto``'s choice.
+
+    Parameters
+    ----------
+    threads : int or None
+        A :func:`parse_threads` result.
+    support : int
+        The model's support: its n training points, or the M pseudo-inputs of a sparse model.
+
+    Returns
+    -------
+    int
+        ``threads``; for None every core (:func:`core.parallel.default_threads`) when
+        ``support >= AUTO_MIN_SUPPORT``, else 1 (module docstring, Threads: where threads pay).
+    """
+    from core.parallel import default_threads
+
+    if threads is not None:
+        return threads
+    return default_threads() if support >= AUTO_MIN_SUPPORT else 1
 
 
 def format_bytes(n: float) -> str:

@@ -70,7 +70,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from contextlib import suppress
+from contextlib import ExitStack, suppress
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
@@ -105,7 +105,7 @@ from pilco_cli.deepmodel import bnn_problems
 from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
 from pilco_cli.progress import StageLog
-from pilco_cli.resources import check_memory, optimize_estimate
+from pilco_cli.resources import auto_threads, check_memory, optimize_estimate
 from pilco_cli.rundir import Ledger, RunDir
 from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
@@ -333,22 +333,25 @@ def optimize(
     force: bool = False,
     progress: Console | None = None,
     max_memory: str | None = None,
-    threads: int = 1,
+    threads: int | None = 1,
 ) -> OptimizeOutcome:
     """Optimise the policy of one iteration on ``threads`` threads (:func:`_optimize`).
 
-    The stage owns the threads: it starts them (:class:`core.parallel.Workers`), hands them to
-    the problems J(θ) is computed from (:func:`pilco_cli.build.policy_problem`) and stops them
-    when it ends, however it ends. The results do not depend on ``threads``.
+    ``threads`` None lets :func:`pilco_cli.resources.auto_threads` choose from the model's
+    support size. The stage owns the threads: it starts them (:class:`core.parallel.Workers`)
+    once it knows that size, hands them to the problems J(θ) is computed from
+    (:func:`pilco_cli.build.policy_problem`) and stops them when it ends, however it ends.
+    The results do not depend on ``threads``.
     """
-    with Workers(threads) as workers:
+    with ExitStack() as stack:
         return _optimize(
             run_path,
             iteration=iteration,
             force=force,
             progress=progress,
             max_memory=max_memory,
-            workers=workers,
+            threads=threads,
+            stack=stack,
         )
 
 
@@ -359,7 +362,8 @@ def _optimize(
     force: bool,
     progress: Console | None,
     max_memory: str | None,
-    workers: Workers,
+    threads: int | None,
+    stack: ExitStack,
 ) -> OptimizeOutcome:
     """Optimise the policy of one iteration and write its policy, prediction and trace.
 
@@ -370,10 +374,12 @@ def _optimize(
     3. Read the model's file; choose the start policy (warm or initial); the ``inputs``
        record.
     4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
-    5. Refuse if the estimated peak memory (:func:`pilco_cli.resources.optimize_estimate`)
-       exceeds ``max_memory`` (a ``--max-memory`` value; None: the memory available); build
-       the model and the problem (:func:`pilco_cli.build.policy_problem`; with particles on
-       the random numbers of :func:`pilco_cli.build.particle_numbers`).
+    5. Start the threads (``threads``, or :func:`pilco_cli.resources.auto_threads` from the
+       model's support size) on ``stack``. Refuse if the estimated peak memory
+       (:func:`pilco_cli.resources.optimize_estimate`) exceeds ``max_memory`` (a
+       ``--max-memory`` value; None: the memory available); build the model and the problem
+       (:func:`pilco_cli.build.policy_problem`; with particles on the random numbers of
+       :func:`pilco_cli.build.particle_numbers`).
     6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with the
        streamed trace and, when ``progress`` (default: stderr) is a terminal, a live bar of
        J, evaluations and elapsed time, else a timestamped start and end line
@@ -442,11 +448,13 @@ def _optimize(
             )
         why = "--force" if reason is None else reason
         typer.echo(f"iteration {it}: optimising {rel} again ({why})")
-    # 5) memory; the problems (optimised on, predicted with) and the number of restarts
+    # 5) threads, memory; the problems (optimised on, predicted with) and the number of restarts
     bnn = config.model.kind == "bnn"  # DeepPILCO: its own problems (pilco_cli.deepmodel)
     particles = config.model.propagation == "particles" and not bnn
+    support = int(model_doc.get("M", model_doc["n"]))  # a sparse model's support: M points
+    workers = stack.enter_context(Workers(auto_threads(threads, support)))
     estimate = optimize_estimate(
-        n=int(model_doc.get("M", model_doc["n"])),  # a sparse model's support: M points
+        n=support,
         D=len(system.state_names),
         A=len(system.angle_indices),
         F=len(system.control_names),

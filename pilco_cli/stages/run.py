@@ -361,7 +361,7 @@ def run(
     verbose: bool = False,
     console: Console | None = None,
     max_memory: str | None = None,
-    threads: int = 1,
+    threads: int | None = 1,
 ) -> RunSummary:
     """Initialise if needed, collect the random trials, then iterate fit → optimize → rollout.
 
@@ -385,8 +385,9 @@ def run(
 
     ``max_memory`` (``--max-memory``) goes to collect, fit and optimize: each checks its own
     estimated peak memory before it starts (:mod:`pilco_cli.resources`). ``threads``
-    (``--threads``) goes to optimize, which runs J and dJ/dθ on that many threads
-    (:mod:`core.parallel`; the results do not depend on it).
+    (``--threads``) goes to optimize, which runs J and dJ/dθ on that many threads, or for
+    None on :func:`pilco_cli.resources.auto_threads`' choice (:mod:`core.parallel`; the
+    results do not depend on it).
 
     Returns
     -------

@@ -9,7 +9,13 @@ import pytest
 
 from core.parallel import default_threads
 from pilco_cli.errors import UserError
-from pilco_cli.resources import MAX_THREADS, optimize_estimate, parse_threads
+from pilco_cli.resources import (
+    AUTO_MIN_SUPPORT,
+    MAX_THREADS,
+    auto_threads,
+    optimize_estimate,
+    parse_threads,
+)
 from tests.cli.conftest import PYTHON_SYSTEM, user_error
 from tests.cli.test_resources import ok, pendulum_run
 
@@ -18,11 +24,34 @@ BAD = ("0", "-1", "two", "1.5", "", str(MAX_THREADS + 1))
 
 def test_parse_threads():
     assert parse_threads("1") == 1 and parse_threads(" 3 ") == 3
-    assert parse_threads(None) == default_threads() == parse_threads("all") == parse_threads("ALL")
-    assert default_threads() >= 1
+    assert parse_threads("all") == parse_threads("ALL") == default_threads() >= 1
+    assert parse_threads(None) is None and parse_threads("auto") is None  # auto_threads decides
     for bad in BAD:
         with pytest.raises(UserError, match="--threads"):
             parse_threads(bad)
+
+
+def test_auto_threads_use_every_core_only_for_large_models():
+    assert auto_threads(None, AUTO_MIN_SUPPORT - 1) == 1
+    assert auto_threads(None, AUTO_MIN_SUPPORT) == default_threads()
+    assert auto_threads(None, 10**6) == default_threads()
+    for given in (1, 2, 3):  # a given number is kept, whatever the size
+        assert auto_threads(given, 10) == auto_threads(given, 10**6) == given
+
+
+def test_optimize_without_threads_chooses_by_the_model_size(cli, write, tmp_path, monkeypatch):
+    """Unset (or auto): one thread for a small model, every core from AUTO_MIN_SUPPORT on."""
+    run = pendulum_run(cli, write, tmp_path, 10, 1, "optimizer.max_iter=1", "optimizer.max_evals=2")
+    ok(cli("fit", run, "--max-memory", "none"))
+    monkeypatch.delenv("PILCO_THREADS", raising=False)
+    for args in ((), ("--threads", "auto")):
+        result = cli("optimize", run, "--force", "--max-memory", "none", *args)
+        ok(result)
+        assert "restart(s), 1 thread(s)" in result.stderr
+    monkeypatch.setattr("pilco_cli.resources.AUTO_MIN_SUPPORT", 5)  # the model's n = 9 or 10
+    result = cli("optimize", run, "--force", "--max-memory", "none")
+    ok(result)
+    assert f"restart(s), {default_threads()} thread(s)" in result.stderr
 
 
 def test_bad_threads_values_are_one_error_line(cli, write, tmp_path):
