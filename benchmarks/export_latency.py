@@ -39,7 +39,7 @@ WARMUP = 1_000
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
 
 
-def _latencies_us(f, xs: np.ndarray) -> np.ndarray:
+def latencies_us(f, xs: np.ndarray) -> np.ndarray:
     """Wall time of ``f(x)`` for every row of ``xs``, each call timed alone, in µs."""
     out = np.empty(len(xs))
     clock = time.perf_counter_ns
@@ -50,7 +50,8 @@ def _latencies_us(f, xs: np.ndarray) -> np.ndarray:
     return out / 1e3
 
 
-def _summary(t: np.ndarray) -> str:
+def summary(t: np.ndarray) -> str:
+    """Median, 99th percentile, mean and maximum of latencies ``t`` in µs, one line."""
     return (
         f"median {np.median(t):7.2f} µs   p99 {np.percentile(t, 99):7.2f} µs   "
         f"mean {t.mean():7.2f} µs   max {t.max():8.1f} µs"
@@ -106,8 +107,8 @@ def main() -> None:
     for x in xs[:WARMUP]:
         exported(x)
         controller(x)
-    t_export = _latencies_us(exported, xs[WARMUP:])
-    t_core = _latencies_us(controller, xs[WARMUP:])
+    t_export = latencies_us(exported, xs[WARMUP:])
+    t_core = latencies_us(controller, xs[WARMUP:])
     print(
         f"exported cart-pole policy: {policy.n_basis} basis functions, D_aug = {policy.D}, "
         f"F = {policy.F}; file {len(text.encode()) / 1024:.1f} KiB, parsed and checked in "
@@ -118,8 +119,8 @@ def main() -> None:
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}"
     )
     print(f"{args.calls} calls, each timed alone:")
-    print(f"  core.export.ExportedPolicy(x)     {_summary(t_export)}")
-    print(f"  core.rollout.policy_controller(x) {_summary(t_core)}")
+    print(f"  core.export.ExportedPolicy(x)     {summary(t_export)}")
+    print(f"  core.rollout.policy_controller(x) {summary(t_core)}")
     print(f"  identical controls on the first 1000 states: {same}")
 
 

@@ -23,10 +23,10 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 from pathlib import Path
 
 import numpy as np
+from export_latency import latencies_us, summary  # a sibling script: run from benchmarks/
 
 from core.dataset import InputMap, training_data
 from core.gp import GP
@@ -40,24 +40,6 @@ CALLS = 5_000
 WARMUP = 500
 N_TRAIN = 320
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
-
-
-def _latencies_us(f, xs: np.ndarray) -> np.ndarray:
-    """Wall time of ``f(x)`` for every row of ``xs``, each call timed alone, in µs."""
-    out = np.empty(len(xs))
-    clock = time.perf_counter_ns
-    for i, x in enumerate(xs):
-        t0 = clock()
-        f(x)
-        out[i] = clock() - t0
-    return out / 1e3
-
-
-def _summary(t: np.ndarray) -> str:
-    return (
-        f"median {np.median(t):7.1f} µs   p99 {np.percentile(t, 99):7.1f} µs   "
-        f"mean {t.mean():7.1f} µs   max {t.max():8.1f} µs"
-    )
 
 
 def main() -> None:
@@ -99,8 +81,8 @@ def main() -> None:
 
     for i in range(WARMUP):
         step(i)
-    t_guard = _latencies_us(lambda i: step(int(i)), np.arange(WARMUP, WARMUP + args.calls))
-    t_policy = _latencies_us(controller, xs[WARMUP:])
+    t_guard = latencies_us(lambda i: step(int(i)), np.arange(WARMUP, WARMUP + args.calls))
+    t_policy = latencies_us(controller, xs[WARMUP:])
     p = np.array([guard.violation_probability(xs[i], us[i]) for i in range(WARMUP)])
     print(
         f"guard on a cart-pole GP of n = {gp.n} training points, E = {gp.E} outputs, "
@@ -111,8 +93,8 @@ def main() -> None:
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}"
     )
     print(f"{args.calls} steps, each timed alone:")
-    print(f"  core.safety.OnlineGuard.unsafe(x, u)  {_summary(t_guard)}")
-    print(f"  core.rollout.policy_controller(x)     {_summary(t_policy)}")
+    print(f"  core.safety.OnlineGuard.unsafe(x, u)  {summary(t_guard)}")
+    print(f"  core.rollout.policy_controller(x)     {summary(t_policy)}")
     print(f"  violation probabilities of the warm-up states: median {np.median(p):.3g}")
 
 
