@@ -4,7 +4,11 @@ The expensive parts of a long-term prediction are many independent numpy operati
 arrays of a few hundred rows: the kernel expectations of each output pair (a, b) of the GP
 (:func:`core.kernels.se_moments`) and the chain rule on blocks of policy-parameter columns
 (:func:`core.chain.append`). numpy releases the GIL inside its matrix products and
-element-wise loops, so threads run them on several cores at once.
+element-wise loops, so threads run them on several cores at once -- but only where each
+task is large enough: the Python between those operations holds the GIL, and on a quiet
+2-core machine two threads took 1.7 times as long as one for J + dJ/dθ at the cart-pole size
+(n = 250) and 0.6 times as long at n = 2000 (README, "Speed of J and dJ/dθ: threads"), which
+is why ``pilco optimize`` uses one thread for small models unless told otherwise.
 
 :class:`Workers` is the one object that owns such threads. It is created by whoever runs the
 computation (a CLI stage, a benchmark, a notebook), passed down explicitly to the functions
