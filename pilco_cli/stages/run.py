@@ -40,6 +40,7 @@ was killed at any point and resumed ends with the same artifacts as an uninterru
 from __future__ import annotations
 
 import io
+import math
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -103,7 +104,8 @@ class IterationRow:
     interaction_s : float
         Duration of those trials, s.
     train_nll : float
-        The GP's negative log marginal likelihood after training, summed over the outputs.
+        The GP's negative log marginal likelihood after training, summed over the outputs
+        (NaN for a model without one, the BNN: printed as ``-``).
     predicted_J : float
         J of the optimised policy under the model.
     trial_cost : float
@@ -127,7 +129,7 @@ class IterationRow:
             str(self.iteration),
             str(self.trials),
             f"{self.interaction_s:.1f}",
-            f"{self.train_nll:.4g}",
+            f"{self.train_nll:.4g}" if math.isfinite(self.train_nll) else "-",
             f"{self.predicted_J:.4g}",
             f"{self.trial_cost:.4g}",
             "yes" if self.success else "no",

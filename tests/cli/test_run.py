@@ -469,3 +469,23 @@ def test_a_killed_continuation_of_a_solved_run_resumes_to_the_same_result(cli, t
     assert "continued to iteration 3 as asked (solved at iteration 1)" in out
     assert_same_run(run, ref, (1, 2, 3))
     assert RunDir.open(run).ledger.stages["run"].state == "done"
+
+
+def test_a_table_line_without_a_model_nll_shows_a_dash():
+    """A BNN run's iterations have no GP NLL: the table prints "-", not "nan"."""
+    from pilco_cli.stages.run import COLUMNS, IterationRow
+
+    kw = dict(
+        iteration=2,
+        trials=3,
+        interaction_s=12.0,
+        predicted_J=4.5,
+        trial_cost=5.25,
+        success=False,
+        wall_s=1.5,
+    )
+    gp = IterationRow(train_nll=-123.456, **kw).line().split()
+    bnn = IterationRow(train_nll=float("nan"), **kw).line().split()
+    assert len(gp) == len(bnn) == len(COLUMNS)
+    assert gp[3] == "-123.5" and bnn[3] == "-" and "nan" not in " ".join(bnn)
+    assert gp[:3] + gp[4:] == bnn[:3] + bnn[4:]
