@@ -74,7 +74,7 @@ from __future__ import annotations
 import os
 import secrets
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,7 +88,14 @@ from pilco_cli.artifacts import load_prediction, load_rollout, read_model
 from pilco_cli.config import Config, config_hash, load_config
 from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
-from pilco_cli.rundir import Ledger, RunDir, StageRecord, TrialRecord, predicted_J
+from pilco_cli.rundir import (
+    Ledger,
+    RunDir,
+    StageRecord,
+    TrialRecord,
+    atomic_write_bytes,
+    predicted_J,
+)
 from pilco_cli.trials import Trial, read_trial
 
 __all__ = [
@@ -1051,15 +1058,88 @@ def build_recording(
 
 
 def save_blueprint(content: RunContent, path: str | Path, iteration: int | None = None) -> Path:
-    """Write the blueprint with ``iteration``'s tab active as a ``.rbl`` file, atomically."""
+    """Write the blueprint with ``iteration``'s tab active as a ``.rbl`` file, atomically.
+
+    rerun's blueprint writer cannot be trusted with a disk that fills while it writes: it
+    hangs for good (and under a file-size limit it leaves a truncated file and returns). So
+    where the system has anonymous memory files (``os.memfd_create``, Linux) rerun writes
+    into one, one byte more is written after its end (a write that was cut short by a
+    file-size limit fails again there: that OSError is raised, naming ``path``), and pilco
+    writes the bytes to ``path`` itself (:func:`pilco_cli.rundir.atomic_write_bytes`: a full
+    disk raises there, naming ``path``). Elsewhere rerun writes a temporary file beside
+    ``path``, which gets the same check before it is renamed into place.
+
+    Steps
+    -----
+    1. Build the blueprint.
+    2. Let rerun write it to a memory file (or the temporary file); check it was not cut
+       short (:func:`_check_room`).
+    3. Write the memory file's bytes to ``path`` atomically (or fsync and rename the
+       temporary file).
+    """
     path = Path(path)
+    # 1) the blueprint
     bp = blueprint(content, iteration, scene=mujoco_scene(content.config))
+    if hasattr(os, "memfd_create"):
+        # 2) into memory
+        fd = os.memfd_create("pilco-blueprint")
+        try:
+            _save_checked(bp, f"/proc/self/fd/{fd}", fd, path)
+            size = os.fstat(fd).st_size
+            data = b"".join(_pread_all(fd, size))
+        finally:
+            os.close(fd)
+        # 3) onto the disk
+        atomic_write_bytes(path, data)
+        return path
     tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
     try:
-        bp.save(APP_ID, tmp)
+        # 2) into a temporary file
+        with open(tmp, "wb") as f:
+            _save_checked(bp, str(tmp), f.fileno(), path)
+            os.fsync(f.fileno())
+        # 3) into place
         os.replace(tmp, path)
     except BaseException:
         with suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
     return path
+
+
+def _save_checked(bp: rrb.Blueprint, target: str, fd: int, path: Path) -> None:
+    """rerun writes ``bp`` to ``target``, a path of the open file ``fd``; raise if cut short.
+
+    The check (also where rerun raises its RuntimeError, which names no errno):
+    :func:`_check_room`, whose OSError names ``path``.
+    """
+    try:
+        bp.save(APP_ID, target)
+    except RuntimeError:
+        _check_room(fd, path)
+        raise
+    _check_room(fd, path)
+
+
+def _check_room(fd: int, path: Path) -> None:
+    """Write one byte after the end of the file ``fd`` and cut it off again; an OSError of that
+    write is raised naming ``path``."""
+    size = os.fstat(fd).st_size
+    try:
+        os.pwrite(fd, b"\0", size)
+        os.fsync(fd)
+    except OSError as e:
+        e.filename = str(path)
+        raise e from None
+    os.ftruncate(fd, size)
+
+
+def _pread_all(fd: int, size: int) -> Iterator[bytes]:
+    """The ``size`` bytes of the file ``fd`` from its start, in blocks."""
+    offset = 0
+    while offset < size:
+        block = os.pread(fd, min(1 << 24, size - offset), offset)
+        if not block:
+            raise OSError(f"the blueprint file ended after {offset} of {size} bytes")
+        offset += len(block)
+        yield block

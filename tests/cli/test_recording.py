@@ -261,6 +261,20 @@ def test_blueprint_file_for_an_iteration(run, content, tmp_path):
     assert not (tmp_path / "bad.rbl").exists()
 
 
+@pytest.mark.parametrize("memfd", [True, False], ids=["memory file", "temporary file"])
+def test_blueprint_file_is_the_same_through_memory_or_a_temporary_file(
+    memfd, content, tmp_path, monkeypatch
+):
+    """Both ways of writing the blueprint (os.memfd_create or not) give a complete file."""
+    if not memfd:
+        monkeypatch.delattr(os, "memfd_create", raising=False)
+    elif not hasattr(os, "memfd_create"):
+        pytest.skip("no os.memfd_create on this system")
+    path = save_blueprint(content, tmp_path / "view.rbl", 1)
+    assert _active_tab(_blueprint(path))[0] == "iteration 1 (trial 1)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["view.rbl"]  # no temporary left
+
+
 def test_rerun_rrd_verify_accepts_the_file(run):
     result = subprocess.run(
         [rerun_executable(), "rrd", "verify", str(run / RECORDING_FILE)],

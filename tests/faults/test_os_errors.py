@@ -483,3 +483,40 @@ def test_os_error_message(code, fix, tmp_path):
     assert fix.format(d=tmp_path) in msg and msg.endswith("and run the command again"), msg
     assert environment_error(OSError(errno.ENOENT, "x")) is None
     assert environment_error(ValueError("x")) is None
+
+
+def test_file_size_limit_writing_the_blueprint(tmp_path, reference):
+    """rerun's blueprint writer fails too (a RuntimeError): the error names the .rbl file."""
+    run = tmp_path / "R"
+    shutil.copytree(reference, run)
+    cli("view", run)  # the recording, up to date: the next view writes the blueprint only
+    size = (run / "recording.rbl").stat().st_size
+    (run / "recording.rbl").unlink()
+    r = pilco("view", run, fsize=size // 2)  # (rerun alone would leave half a file)
+    assert_fault(r, run, "EFBIG", run / "recording.rbl")
+    assert not (run / "recording.rbl").exists()
+    cli("view", run)
+    assert (run / "recording.rbl").stat().st_size > size // 2
+
+
+def test_full_disk_writing_the_blueprint(tmp_path, reference):
+    """A disk with no room for the blueprint: one error naming it, no half-written file."""
+    disk = tmp_path / "disk"
+    if shutil.which("mount") is None or not _mount_tmpfs(disk, "16m"):
+        pytest.skip("cannot mount a tmpfs here (EFBIG covers the failing write)")
+    try:
+        run = disk / "R"
+        shutil.copytree(reference, run)
+        cli("view", run)
+        size = (run / "recording.rbl").stat().st_size
+        (run / "recording.rbl").unlink()
+        st = os.statvfs(disk)
+        (disk / "filler").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - size // 2))
+        # (rerun writing the file itself would hang here for good)
+        assert_fault(pilco("view", run), run, "ENOSPC", run / "recording.rbl")
+        assert not (run / "recording.rbl").exists()
+        (disk / "filler").unlink()
+        cli("view", run)
+        assert (run / "recording.rbl").stat().st_size > size // 2
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
