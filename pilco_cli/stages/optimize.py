@@ -375,7 +375,8 @@ def _optimize(
        record.
     4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
     5. Start the threads (``threads``, or :func:`pilco_cli.resources.auto_threads` from the
-       model's support size) on ``stack``. Refuse if the estimated peak memory
+       model's support size; one for particles and the BNN, which do not use them) on
+       ``stack``. Refuse if the estimated peak memory
        (:func:`pilco_cli.resources.optimize_estimate`) exceeds ``max_memory`` (a
        ``--max-memory`` value; None: the memory available); build the model and the problem
        (:func:`pilco_cli.build.policy_problem`; with particles on the random numbers of
@@ -452,7 +453,9 @@ def _optimize(
     bnn = config.model.kind == "bnn"  # DeepPILCO: its own problems (pilco_cli.deepmodel)
     particles = config.model.propagation == "particles" and not bnn
     support = int(model_doc.get("M", model_doc["n"]))  # a sparse model's support: M points
-    workers = stack.enter_context(Workers(auto_threads(threads, support)))
+    # (the particle and BNN problems run in JAX: no threads of ours)
+    n_threads = 1 if bnn or particles else auto_threads(threads, support)
+    workers = stack.enter_context(Workers(n_threads))
     estimate = optimize_estimate(
         n=support,
         D=len(system.state_names),
