@@ -715,7 +715,8 @@ def sweep(
             "--grid",
             metavar="SECTION.KEY=V1,V2",
             help="One axis of the grid: a config key and its values (TOML values, else "
-            "strings; commas inside [...] stay); every combination is one grid point; "
+            "strings; commas inside [...] stay), or keys that change together, each value a "
+            "list: a.k1+b.k2=[x1, y1],[x2, y2]; every combination is one grid point; "
             "repeatable.",
         ),
     ] = None,

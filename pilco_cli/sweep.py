@@ -3,8 +3,9 @@
 Core-free: pydantic, the standard library and :func:`pilco_cli.rundir.atomic_write_text`.
 
 A sweep is a base config (the source config with its ``--set`` items, validated and written
-as ``DIR/config.toml``), a grid (``--grid section.key=v1,v2``: every combination of the
-values is one grid point) and a list of seeds. Each (grid point, seed) is one ordinary pilco
+as ``DIR/config.toml``), a grid (``--grid section.key=v1,v2``, or keys that change together
+``--grid a.k1+b.k2=[x1, y1],[x2, y2]``: every combination of the axes' values is one grid
+point) and a list of seeds. Each (grid point, seed) is one ordinary pilco
 run in ``DIR/<point slug>/seed-SSS`` (:func:`run_id`), made from ``DIR/config.toml`` with the
 point's values as ``--set`` items and the seed as ``--seed``; its output goes to
 ``DIR/<point slug>/seed-SSS.log``.
@@ -38,6 +39,7 @@ __all__ = [
     "GridAxis",
     "SweepLedger",
     "SweepRun",
+    "axis_keys",
     "grid_points",
     "load_sweep",
     "parse_grid",
@@ -194,13 +196,19 @@ def split_values(raw: str) -> list[str]:
 def parse_grid(
     items: list[str] | tuple[str, ...], sets: list[str] | tuple[str, ...]
 ) -> list[GridAxis]:
-    """The ``--grid section.key=v1,v2,...`` options as axes (values parsed as ``--set``'s).
+    """The ``--grid`` options as axes (values parsed as ``--set``'s).
+
+    ``section.key=v1,v2,...`` is one key and its values. ``a.k1+b.k2=[x1, y1],[x2, y2]`` is
+    one *joint* axis: keys that change together (a setting made of several values), each
+    value a list with one element per key; its :class:`GridAxis` key is the keys joined by
+    ``+`` and its values those lists.
 
     Raises
     ------
     UserError
-        A malformed item, an empty or repeated value, a key given twice (or also in
-        ``--set``), or ``run.seed`` (the seeds are ``--seeds``).
+        A malformed item, an empty or repeated value, a joint value that is not a list of one
+        element per key, a key given twice (or also in ``--set``), or ``run.seed`` (the seeds
+        are ``--seeds``).
     """
     axes: list[GridAxis] = []
     set_keys = {".".join(parse_override(s)[0]) for s in sets}
@@ -210,29 +218,56 @@ def parse_grid(
         if not sep or not raw.strip() or any(v == "" for v in values):
             raise UserError(
                 f"--grid {item!r}: expected section.key=v1,v2,... with no empty value, e.g. "
-                "--grid model.propagation=moment_matching,mean"
+                "--grid model.propagation=moment_matching,mean (or keys that change together: "
+                "--grid system.horizon+optimizer.restarts=[2.5, 0],[4.0, 1])"
             )
-        parsed = [parse_override(f"{key}={v}") for v in values]
-        name = ".".join(parsed[0][0])
-        if name == "run.seed":
+        keys = [k.strip() for k in key.split("+")]
+        if len(keys) == 1:
+            parsed = [parse_override(f"{key}={v}") for v in values]
+            names = [".".join(parsed[0][0])]
+            vals = [v for _, v in parsed]
+        else:
+            names = [".".join(parse_override(f"{k}=0")[0]) for k in keys]
+            vals = []
+            for v in values:
+                joint = parse_override(f"{keys[0]}={v}")[1]
+                if not isinstance(joint, list) or len(joint) != len(keys):
+                    raise UserError(
+                        f"--grid {item!r}: the value {v} must be a list of {len(keys)} values, "
+                        f"one for each of {', '.join(names)} in that order"
+                    )
+                vals.append(joint)
+        if "run.seed" in names:
             raise UserError(f"--grid {item!r}: the seeds are given by --seeds, not the grid")
-        if name in set_keys or any(a.key == name for a in axes):
-            raise UserError(f"--grid {item!r}: {name} is also given by another --grid or --set")
-        vals = [v for _, v in parsed]
+        taken = set_keys | {k for a in axes for k in axis_keys(a)}
+        twice = [n for n in names if n in taken or names.count(n) > 1]
+        if twice:
+            raise UserError(f"--grid {item!r}: {twice[0]} is also given by another --grid or --set")
         shown = [json.dumps(v, sort_keys=True) for v in vals]
         if len(set(shown)) < len(shown):
             raise UserError(f"--grid {item!r}: a value appears more than once")
-        axes.append(GridAxis(key=name, values=vals))
+        axes.append(GridAxis(key="+".join(names), values=vals))
     return axes
 
 
+def axis_keys(axis: GridAxis) -> list[str]:
+    """The config keys an axis sets: one, or those of a joint axis (``a.k1+b.k2``)."""
+    return axis.key.split("+")
+
+
 def grid_points(grid: list[GridAxis]) -> list[dict[str, Any]]:
-    """Every combination of the axes' values, the first axis slowest ([{}] without a grid)."""
-    keys = [a.key for a in grid]
-    return [
-        dict(zip(keys, combo, strict=True))
-        for combo in itertools.product(*(a.values for a in grid))
-    ]
+    """Every combination of the axes' values, the first axis slowest ([{}] without a grid).
+
+    A point maps each config key to its value; a joint axis contributes all its keys.
+    """
+    points = []
+    for combo in itertools.product(*(a.values for a in grid)):
+        point: dict[str, Any] = {}
+        for axis, value in zip(grid, combo, strict=True):
+            keys = axis_keys(axis)
+            point.update(zip(keys, value, strict=True) if len(keys) > 1 else {keys[0]: value})
+        points.append(point)
+    return points
 
 
 def _toml(value: Any) -> str:

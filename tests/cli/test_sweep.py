@@ -221,6 +221,23 @@ def test_a_killed_sweep_resumes_to_the_same_result(cli, reference, tmp_path):
         (("--seeds", "0", "--grid", "model.restarts=1,1"), "a value appears more than once"),
         (("--seeds", "0", "--grid", "model.restarts=1,2", "--set", "model.restarts=0"), "also"),
         (("--grid", "model.restarts=1,2"), "--seeds is needed"),
+        # keys that change together: one list per value, one element per key
+        (("--seeds", "0", "--grid", "model.restarts+model.max_iter=1,2"), "a list of 2 values"),
+        (("--seeds", "0", "--grid", "model.restarts+model.max_iter=[1, 2, 3]"), "list of 2"),
+        (("--seeds", "0", "--grid", "model.restarts+model.restarts=[1, 2]"), "also given"),
+        (("--seeds", "0", "--grid", "run.seed+model.restarts=[1, 2]"), "given by --seeds"),
+        (
+            (
+                "--seeds",
+                "0",
+                "--grid",
+                "model.restarts=1,2",
+                "--grid",
+                "model.max_iter+model.restarts=[9, 1]",
+            ),
+            "model.restarts is also given",
+        ),
+        (("--seeds", "0", "--grid", "model.restarts+model.nope=[1, 2]"), "model.nope"),
     ],
 )
 def test_bad_options_are_one_error_line(cli, tmp_path, args, needle):
@@ -427,3 +444,32 @@ def test_seeds_grid_values_and_slugs():
     assert parse_grid(["model.propagation=mean"], []) == [
         grid[1].__class__(key="model.propagation", values=["mean"])
     ]
+
+
+def test_a_joint_grid_axis_sets_its_keys_together():
+    """``a+b=[x1, y1],[x2, y2]``: one axis, each point sets both keys; crossed with the others."""
+    from pilco_cli.sweep import axis_keys, grid_points, parse_grid, point_items, point_slug
+
+    grid = parse_grid(
+        [
+            "model.propagation=moment_matching,mean",
+            "system.horizon + optimizer.restarts=[2.5, 0],[4.0, 1]",
+        ],
+        ["optimizer.init_std_scale=1.0"],
+    )
+    assert [a.key for a in grid] == ["model.propagation", "system.horizon+optimizer.restarts"]
+    assert axis_keys(grid[1]) == ["system.horizon", "optimizer.restarts"]
+    assert grid[1].values == [[2.5, 0], [4.0, 1]]
+    points = grid_points(grid)
+    assert points == [
+        {"model.propagation": p, "system.horizon": h, "optimizer.restarts": r}
+        for p in ("moment_matching", "mean")
+        for h, r in ((2.5, 0), (4.0, 1))
+    ]
+    assert point_items(points[1]) == [
+        'model.propagation="moment_matching"',
+        "system.horizon=4.0",
+        "optimizer.restarts=1",
+    ]
+    assert point_slug(points[1]) == "propagation-moment_matching_horizon-4.0_restarts-1"
+    assert len({point_slug(p) for p in points}) == 4
