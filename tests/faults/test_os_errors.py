@@ -23,6 +23,8 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -271,35 +273,45 @@ def test_report_directory_not_writable(tmp_path, reference):
 # --------------------------------------------------------------------------- ENOSPC
 
 
-def _mount_tmpfs(where: Path, size: str) -> bool:
-    """Mount a tmpfs of ``size`` at ``where``; False where this process may not mount."""
+@contextmanager
+def _tmpfs(where: Path, size: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` mounted at ``where`` for the block, unmounted after; the test is
+    skipped where this process may not mount one (EFBIG covers the failing writes there)."""
     where.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
-        capture_output=True,
-    )
-    return r.returncode == 0
+    if (
+        shutil.which("mount") is None
+        or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True
+        ).returncode
+    ):
+        pytest.skip("cannot mount a tmpfs here (EFBIG covers the failing writes)")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], capture_output=True)
+
+
+def _fill(disk: Path, leave: int) -> Path:
+    """Fill ``disk`` with one file so that ``leave`` bytes stay free; the file."""
+    st = os.statvfs(disk)
+    filler = disk / "filler"
+    filler.write_bytes(b"\0" * (st.f_bavail * st.f_frsize - leave))
+    return filler
 
 
 def test_full_disk_during_run(tmp_path, reference):
     """A disk that fills up (a 1 MiB tmpfs, filled but 4 KiB): the error and the resume."""
-    disk = tmp_path / "disk"
-    if shutil.which("mount") is None or not _mount_tmpfs(disk, "1m"):
-        pytest.skip("cannot mount a tmpfs here (EFBIG covers the failing writes)")
-    try:
+    with _tmpfs(tmp_path / "disk", "1m") as disk:
         run = disk / "R"
         _prep_random(run)
-        st = os.statvfs(disk)
-        (disk / "filler").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - 4096))
+        filler = _fill(disk, 4096)
         r = pilco(*run_args(run))
         line = assert_fault(r, run, "ENOSPC", run)
         assert "free space on the disk holding" in line, line
         assert_fault(pilco(*run_args(run)), run, "ENOSPC", run)  # still full: the same
-        (disk / "filler").unlink()
+        filler.unlink()
         cli(*run_args(run))
         assert_same_as(run, reference)
-    finally:
-        subprocess.run(["umount", str(disk)], check=False)
 
 
 # ------------------------------------------------------------- every command, in this process
@@ -501,22 +513,16 @@ def test_file_size_limit_writing_the_blueprint(tmp_path, reference):
 
 def test_full_disk_writing_the_blueprint(tmp_path, reference):
     """A disk with no room for the blueprint: one error naming it, no half-written file."""
-    disk = tmp_path / "disk"
-    if shutil.which("mount") is None or not _mount_tmpfs(disk, "16m"):
-        pytest.skip("cannot mount a tmpfs here (EFBIG covers the failing write)")
-    try:
+    with _tmpfs(tmp_path / "disk", "16m") as disk:
         run = disk / "R"
         shutil.copytree(reference, run)
         cli("view", run)
         size = (run / "recording.rbl").stat().st_size
         (run / "recording.rbl").unlink()
-        st = os.statvfs(disk)
-        (disk / "filler").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - size // 2))
+        filler = _fill(disk, size // 2)
         # (rerun writing the file itself would hang here for good)
         assert_fault(pilco("view", run), run, "ENOSPC", run / "recording.rbl")
         assert not (run / "recording.rbl").exists()
-        (disk / "filler").unlink()
+        filler.unlink()
         cli("view", run)
         assert (run / "recording.rbl").stat().st_size > size // 2
-    finally:
-        subprocess.run(["umount", str(disk)], capture_output=True)
