@@ -700,13 +700,16 @@ def sweep(
         typer.Argument(
             metavar="CONFIG|DIR",
             help="A scenario config (a new sweep, with --seeds and --out) or a sweep directory "
-            "(resumed).",
+            "(resumed; with --seeds, the seeds it lacks are added).",
         ),
     ],
     seeds: Annotated[
         str | None,
         typer.Option(
-            "--seeds", metavar="SEEDS", help="Seeds of a new sweep: 0-19, 3, 0,2,5 or 0-4,10-12."
+            "--seeds",
+            metavar="SEEDS",
+            help="Seeds of a new sweep: 0-19, 3, 0,2,5 or 0-4,10-12; of an existing one: all "
+            "of its seeds and the new ones.",
         ),
     ] = None,
     grid: Annotated[

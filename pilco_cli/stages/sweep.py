@@ -8,6 +8,8 @@ process may use), or the scheduler at ADDRESS (``tcp://host:8786``; then DIR mus
 same path on every worker, a shared file system, and pilco installed there). ``pilco sweep
 DIR`` (or the same CONFIG, grid and seeds with ``--out DIR``) resumes it: done runs are
 skipped, interrupted and failed ones started again, each resuming from its own files.
+``pilco sweep DIR --seeds 0-39`` (or the same CONFIG, grid and sets with more seeds) adds
+the seeds it lacks to every grid point and runs them; a sweep's seeds only grow.
 
 Each task (:func:`run_task`) runs ``pilco run`` as a subprocess of the worker
 (:mod:`pilco_cli.child`), with one BLAS thread (``OPENBLAS_NUM_THREADS=1`` ...), its output in
@@ -69,7 +71,7 @@ from pilco_cli.sweep import (
 )
 from pilco_cli.systems import build_system
 
-__all__ = ["BLAS_ENV", "EVENTS", "RunCrashed", "run_figures", "run_task", "sweep"]
+__all__ = ["BLAS_ENV", "EVENTS", "RunCrashed", "extend_seeds", "run_figures", "run_task", "sweep"]
 
 #: One BLAS / OpenMP thread in every run, and one pilco thread (``--threads``): the sweep
 #: already runs one run per core.
@@ -266,13 +268,16 @@ def _resolve(
     """
     if target.is_dir():
         ledger = load_sweep(target)
-        extra = [o for o, v in (("--seeds", seeds), ("--grid", grid), ("--set", sets)) if v]
+        extra = [o for o, v in (("--grid", grid), ("--set", sets)) if v]
         if extra or (out is not None and out.resolve() != target.resolve()):
             raise UserError(
                 f"{target} is a sweep directory: {', '.join(extra) or '--out'} only apply to a "
                 f"new sweep from a config (`pilco sweep CONFIG --seeds ... --out DIR`); "
-                f"`pilco sweep {arg(target)}` resumes this one as it is"
+                f"`pilco sweep {arg(target)}` resumes this one as it is, `pilco sweep "
+                f"{arg(target)} --seeds ...` adds seeds to it"
             )
+        if seeds is not None:
+            _added_seeds(target, ledger, parse_seeds(seeds))  # checks only; added under the lock
         return target, ledger
     if not target.is_file():
         raise UserError(f"{target} not found: give a config file or a sweep directory")
@@ -283,6 +288,10 @@ def _resolve(
     new, text = _new_ledger(target, sets, grid, seeds)
     if (out / LEDGER).exists():
         old = load_sweep(out)
+        same_but_seeds = {**old.identity(), "seeds": None} == {**new.identity(), "seeds": None}
+        if same_but_seeds:
+            _added_seeds(out, old, new.seeds)  # checks only; added under the lock
+            return out, old
         if old.identity() != new.identity():
             what = [
                 name
@@ -305,6 +314,38 @@ def _resolve(
     atomic_write_text(out / BASE_CONFIG, text)
     save_sweep(out, new)  # its presence marks the sweep
     return out, new
+
+
+def _added_seeds(path: Path, ledger: SweepLedger, seeds: list[int]) -> list[int]:
+    """The seeds of ``seeds`` that ``ledger`` lacks (in their order); a UserError if
+    ``seeds`` leaves out one of the sweep's seeds (a sweep's seeds only grow)."""
+    dropped = [s for s in ledger.seeds if s not in seeds]
+    if dropped:
+        raise UserError(
+            f"{path} already has seed(s) {', '.join(map(str, dropped))}, which --seeds leaves "
+            f"out: a sweep's seeds can only grow; give all of them and the new ones (e.g. "
+            f"--seeds {min(ledger.seeds)}-{max([*ledger.seeds, *seeds])}), or use another --out"
+        )
+    return [s for s in seeds if s not in ledger.seeds]
+
+
+def extend_seeds(ledger: SweepLedger, seeds: list[int]) -> SweepLedger:
+    """``ledger`` with every grid point's run of each new seed added, pending.
+
+    The existing runs keep their records; the runs are ordered by grid point, then seed, as
+    in a new sweep. ``seeds`` must contain every seed of the ledger (:func:`_added_seeds`).
+    """
+    new = [s for s in seeds if s not in ledger.seeds]
+    if not new:
+        return ledger
+    all_seeds = [*ledger.seeds, *new]
+    old = {r.id: r for r in ledger.runs}
+    runs = [
+        old.get(run_id(p, s)) or SweepRun(id=run_id(p, s), point=p, seed=s)
+        for p in grid_points(list(ledger.grid))
+        for s in all_seeds
+    ]
+    return ledger.model_copy(update={"seeds": all_seeds, "runs": runs})
 
 
 def _cores() -> int:
@@ -410,7 +451,10 @@ def sweep(
     1. Resolve the sweep: an existing sweep directory, or a new one from a config
        (:func:`_resolve`: seeds, grid, every point's config checked; DIR/config.toml and
        sweep.json written). Take the directory's lock (:class:`pilco_cli.lock.RunLock`: a
-       second ``pilco sweep`` on it is refused) and read sweep.json again under it.
+       second ``pilco sweep`` on it is refused) and read sweep.json again under it. Seeds
+       given for an existing sweep (``pilco sweep DIR --seeds 0-19``, or the same CONFIG,
+       grid and sets with more seeds) that it lacks are added, every grid point's run of
+       each pending (:func:`extend_seeds`); save.
     2. Mark the runs that are not done ``pending`` (a killed call's ``running`` ones, and
        the failed ones, are tried again); save.
     3. Connect to the cluster (:func:`_client`), subscribe to the tasks' start events,
@@ -430,7 +474,8 @@ def sweep(
         redone by the next call).
     """
     progress = progress_console(console)
-    # 1) the sweep, then its lock (one `pilco sweep` at a time per directory)
+    # 1) the sweep, then its lock (one `pilco sweep` at a time per directory); new seeds
+    #    are added under it
     path, _ = _resolve(Path(target), out, seeds, list(grid), list(sets))
     lock = RunLock(path)
     try:
@@ -441,7 +486,13 @@ def sweep(
             f"it to finish or stop it, then `pilco sweep {arg(path)}` resumes"
         ) from None
     try:
-        return _sweep(path, load_sweep(path), workers, scheduler, retries, progress)
+        ledger = load_sweep(path)
+        if seeds is not None:
+            wanted = parse_seeds(seeds)
+            if _added_seeds(path, ledger, wanted):
+                ledger = extend_seeds(ledger, wanted)
+                save_sweep(path, ledger)
+        return _sweep(path, ledger, workers, scheduler, retries, progress)
     finally:
         lock.release()
 

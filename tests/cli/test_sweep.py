@@ -251,11 +251,11 @@ def test_a_mismatched_or_damaged_sweep_directory_is_refused(cli, reference, tmp_
     before = (ref / "sweep.json").read_bytes()
     err = user_error(cli(*sweep_args(ref), "--set", "model.max_iter=21"), "holds another sweep")
     assert "config (with --set) differ" in err
-    args = ["sweep", PENDULUM, "--seeds", "0-2", *GRID, "--out", ref]
+    args = ["sweep", PENDULUM, "--seeds", "0-1", "--grid", "loop.success.threshold=2.0"]
     for item in TINY:
         args += ["--set", item]
-    assert "its seeds differ" in user_error(cli(*args), "holds another sweep")
-    user_error(cli("sweep", ref, "--seeds", "0-1"), "only apply to a new sweep")
+    assert "its grid differ" in user_error(cli(*args, "--out", ref), "holds another sweep")
+    user_error(cli("sweep", ref, "--set", "model.max_iter=21"), "only apply to a new sweep")
     user_error(cli("sweep", PENDULUM, "--seeds", "0"), "--out DIR is needed")
     user_error(cli("sweep", ref, "--workers", 1, "--scheduler", "tcp://127.0.0.1:1"), "exclude")
     # one `pilco sweep` at a time per sweep directory
@@ -276,6 +276,57 @@ def test_a_mismatched_or_damaged_sweep_directory_is_refused(cli, reference, tmp_
     (damaged / "sweep.json").write_text("{")
     user_error(cli("sweep", damaged), "is damaged (not JSON")
     user_error(cli("sweep", tmp_path / "nowhere"), "not found")
+
+
+def test_seeds_added_to_a_sweep_run_and_the_old_runs_stay(cli, reference, tmp_path):
+    """`pilco sweep DIR --seeds 0-2` and `pilco sweep CONFIG ... --seeds 0-2 --out DIR` add
+    seed 2 to both grid points of a done 2-seed sweep: only the two new runs run, the same
+    ones both ways; the old runs keep their records and files; seeds only grow."""
+    ref, _ = reference
+    before = load_sweep(ref)
+    a, b = tmp_path / "A", tmp_path / "B"
+    shutil.copytree(ref, a)
+    shutil.copytree(ref, b)
+    # 1) a seed left out: refused, nothing changed
+    err = user_error(cli("sweep", a, "--seeds", "1-2"), "already has seed(s) 0, which --seeds")
+    assert "a sweep's seeds can only grow" in err and "--seeds 0-2" in err
+    args = ["sweep", PENDULUM, "--seeds", "1", *GRID, "--out", b]
+    for item in TINY:
+        args += ["--set", item]
+    user_error(cli(*args), "already has seed(s) 0, which --seeds leaves out")
+    assert load_sweep(a).model_dump() == load_sweep(b).model_dump() == before.model_dump()
+    # 2) seed 2 added, from the directory and from the config
+    result = ok(cli("sweep", a, "--seeds", "0-2", "--workers", 2))
+    assert "6 run(s), 4 done already, 2 to run" in result.stderr
+    assert result.stdout.splitlines()[-1].startswith(f"{a}: all 6 run(s) done")
+    args = ["sweep", PENDULUM, "--seeds", "0-2", *GRID, "--out", b, "--workers", 2]
+    for item in TINY:
+        args += ["--set", item]
+    assert "6 run(s), 4 done already, 2 to run" in ok(cli(*args)).stderr
+    for out in (a, b):
+        ledger = load_sweep(out)
+        assert ledger.seeds == [0, 1, 2]
+        new_ids = [f"{p}/seed-002" for p in POINTS]
+        assert [r.id for r in ledger.runs] == [
+            f"{p}/seed-{s:03d}" for p in POINTS for s in (0, 1, 2)
+        ]
+        old = {r.id: r for r in before.runs}
+        for r in ledger.runs:
+            if r.id in old:  # untouched: the same record
+                assert r.model_dump() == old[r.id].model_dump()
+            else:
+                assert r.id in new_ids and r.state == "done" and r.attempts == 1
+                assert r.point == old[r.id.replace("seed-002", "seed-000")].point
+                assert RunDir.open(out / r.id).load_config().run.seed == 2
+        for rid in RUNS:  # the old runs' files too
+            for f in sorted((ref / rid / "trials").iterdir()):
+                assert (out / rid / "trials" / f.name).read_bytes() == f.read_bytes()
+    for rid in (f"{p}/seed-002" for p in POINTS):  # the same new runs both ways
+        for f in sorted((a / rid / "trials").iterdir()):
+            assert (b / rid / "trials" / f.name).read_bytes() == f.read_bytes()
+        assert_same_run(b / rid, a / rid, (1, 2))
+    # 3) the same seeds again: a resume that runs nothing
+    assert "6 done already, 0 to run" in ok(cli("sweep", a, "--seeds", "0-2")).stderr
 
 
 def test_a_run_that_fails_with_a_user_error_is_failed_with_its_message(cli, reference, tmp_path):
