@@ -23,7 +23,13 @@ For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
   posterior mean, the share of it from the worst held-out trial (the squared errors are heavy
   tailed: a trial that swings the pole fast can hold nearly all of it), and mean negative
   log predictive density ``½ log(2π v) + (y - μ)² / (2 v)`` with ``v`` = latent variance +
-  noise variance.
+  noise variance;
+* where the full GP finished: per output, the sparse model's MSE relative to the full GP's on
+  all held-out points and on those where the full GP is sure of itself (its latent variance
+  at most its ``--sure`` = 99th percentile), and the number of held-out points that carry the
+  sparse model's whole excess of squared error (largest excess first): where the excess sits
+  in a handful of points that lie beyond the training data, the all-points ratio measures the
+  two models' extrapolation there.
 
 Run (one core): ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/sparse.py [--n 300 1000]``
 """
@@ -140,11 +146,12 @@ def mm_times(model, m, s, repeats):
 
 
 def accuracy(model, Xt, Yt):
-    """Held-out MSE and mean NLPD per output, and the worst trial's share of the MSE.
+    """Held-out MSE and mean NLPD per output, the worst trial's share of the MSE, and more.
 
     The share is, per output, the fraction of the summed squared error that comes from the
     single held-out trial (``STEPS`` consecutive transitions) with the largest error: where
-    it is near 1, the MSE compares the models on that one trial.
+    it is near 1, the MSE compares the models on that one trial. Also returned: the squared
+    errors and the latent variances, both of shape (N, E), for :func:`excess`.
     """
     p = predict(model, Xt)
     v = p.var + model.sn2
@@ -153,14 +160,47 @@ def accuracy(model, Xt, Yt):
     nlpd = np.mean(0.5 * np.log(2 * np.pi * v) + e2 / (2 * v), axis=0)
     per_trial = np.add.reduceat(e2, np.arange(0, len(e2), STEPS), axis=0)
     worst = per_trial.max(axis=0) / e2.sum(axis=0)
-    return mse, nlpd, worst
+    return mse, nlpd, worst, e2, p.var
+
+
+def excess(e2_full, var_full, e2_sparse, sure):
+    """Where the sparse model's extra squared error is, per output.
+
+    Parameters
+    ----------
+    e2_full, e2_sparse : ndarray of shape (N, E)
+        Squared errors of the full and the sparse GP at the held-out points.
+    var_full : ndarray of shape (N, E)
+        The full GP's latent variance there.
+    sure : float
+        Percentile of ``var_full`` that bounds the "sure" points.
+
+    Returns
+    -------
+    ratio_all, ratio_sure : ndarray of shape (E,)
+        MSE of the sparse model over the full GP's, on all points and on the points with
+        ``var_full`` at most its ``sure`` percentile (per output).
+    carriers : ndarray of shape (E,)
+        The number of points, largest excess ``e2_sparse - e2_full`` first, whose excess sums
+        to the whole excess (0 where the sparse model's MSE is not larger).
+    """
+    ratio_all = e2_sparse.sum(0) / e2_full.sum(0)
+    E = e2_full.shape[1]
+    ratio_sure, carriers = np.empty(E), np.zeros(E, dtype=int)
+    for a in range(E):
+        ok = var_full[:, a] <= np.percentile(var_full[:, a], sure)
+        ratio_sure[a] = e2_sparse[ok, a].sum() / e2_full[ok, a].sum()
+        d = e2_sparse[:, a] - e2_full[:, a]
+        if d.sum() > 0:
+            carriers[a] = int(np.searchsorted(np.cumsum(np.sort(d)[::-1]), d.sum())) + 1
+    return ratio_all, ratio_sure, carriers
 
 
 def _row(values, fmt="{:10.3g}"):
     return " ".join(fmt.format(v) for v in values)
 
 
-def _print_accuracy(mse, nlpd, worst) -> None:
+def _print_accuracy(mse, nlpd, worst, *_) -> None:
     print(f"            held-out MSE  {_row(mse)}")
     print(f"            worst trial's share of the MSE {_row(worst, '{:10.2f}')}")
     print(f"            held-out NLPD {_row(nlpd)}")
@@ -178,6 +218,7 @@ def main() -> None:
     ap.add_argument("--restarts", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--held-out", type=int, default=1000, help="held-out transitions")
+    ap.add_argument("--sure", type=float, default=99.0, help="percentile of the full GP's variance")
     args = ap.parse_args()
 
     Xt, Yt = transitions(args.held_out, seed=1)
@@ -193,6 +234,7 @@ def main() -> None:
     for n in args.n:
         X, Y = transitions(n, seed=0)
         print(f"\nn = {n}")
+        full_accuracy = None
         full = train_full(X, Y, args)
         if full is None:
             print(f"  full GP   training did not finish within {args.full_limit:.0f} s")
@@ -200,22 +242,32 @@ def main() -> None:
             gp, evals, seconds, peak = full
             models[f"full n={n}"] = gp
             t0, t1 = mm_times(gp, m, s, args.repeats)
-            mse, nlpd, worst = accuracy(gp, Xt, Yt)
+            full_accuracy = accuracy(gp, Xt, Yt)
             print(
                 f"  full GP   training {seconds:8.2f} s (evals/output {evals}), peak "
                 f"{peak:7.1f} MB; moment matching {t0:8.3f} ms, with derivatives {t1:8.3f} ms"
             )
-            _print_accuracy(mse, nlpd, worst)
+            _print_accuracy(*full_accuracy)
         sp, evals, t_hyp, t_u, peak, n_hyp = train_sparse(X, Y, args)
         models[f"sparse n={n}"] = sp
         t0, t1 = mm_times(sp, m, s, args.repeats)
-        mse, nlpd, worst = accuracy(sp, Xt, Yt)
+        sparse_accuracy = accuracy(sp, Xt, Yt)
         print(
             f"  sparse GP training {t_hyp + t_u:8.2f} s = hyperparameters on {n_hyp} points "
             f"{t_hyp:.2f} s + {sp.M} pseudo-inputs {t_u:.2f} s ({evals} evals), peak "
             f"{peak:7.1f} MB; moment matching {t0:8.3f} ms, with derivatives {t1:8.3f} ms"
         )
-        _print_accuracy(mse, nlpd, worst)
+        _print_accuracy(*sparse_accuracy)
+        if full_accuracy is not None:
+            ratio_all, ratio_sure, carriers = excess(
+                full_accuracy[3], full_accuracy[4], sparse_accuracy[3], args.sure
+            )
+            print(f"            MSE sparse / full, all points   {_row(ratio_all, '{:10.3f}')}")
+            print(
+                f"            ... where the full GP is sure ({args.sure:g} % of the points) "
+                f"{_row(ratio_sure, '{:10.3f}')}"
+            )
+            print(f"            points carrying the whole excess {_row(carriers, '{:10d}')}")
     # the moment-matching calls again, back to back (the machine's load varies over a run)
     print("\nmoment matching, re-timed back to back (ms, without / with derivatives):")
     for name, model in models.items():

@@ -198,18 +198,40 @@ def test_benchmark_helpers_on_a_tiny_problem():
     )
     sp, evals, t_hyp, t_u, peak, n_hyp = b.train_sparse(X, Y, args)
     assert isinstance(sp, SparseGP) and sp.M == 10 and n_hyp == 40 and evals >= 1
-    mse, nlpd, worst = b.accuracy(sp, Xt, Yt)
+    mse, nlpd, worst, e2, var = b.accuracy(sp, Xt, Yt)
     assert mse.shape == nlpd.shape == worst.shape == (4,)
+    assert e2.shape == var.shape == (30, 4) and np.allclose(e2.mean(axis=0), mse)
     assert np.all(np.isfinite(nlpd)) and np.all(mse >= 0)
     # the worst trial's share: of 50 held-out transitions the first STEPS = 40 are one trial
     Xt, Yt = b.transitions(50, seed=1)
-    mse, nlpd, worst = b.accuracy(sp, Xt, Yt)
+    mse, nlpd, worst, *_ = b.accuracy(sp, Xt, Yt)
     e2 = (Yt - predict(sp, Xt).mean) ** 2
     first, rest = e2[: b.STEPS].sum(axis=0), e2[b.STEPS :].sum(axis=0)
     assert np.allclose(worst, np.maximum(first, rest) / (first + rest))
     args.M = 60  # M >= n: the training inputs, untrained
     sp, evals, *_ = b.train_sparse(X, Y, args)
     assert evals == 0 and np.array_equal(sp.U, X)
+
+
+def test_benchmark_excess_locates_the_extra_error():
+    """benchmarks/sparse.py's excess(): ratios on all and on the "sure" points, and how many
+    points carry the sparse model's extra squared error, on a hand-made case."""
+    from tests.cli.test_benchmarks import bench
+
+    b = bench("sparse")
+    N = 100
+    e2_full = np.ones((N, 2))
+    var_full = np.tile(np.arange(N, dtype=float)[:, None], (1, 2))  # point 99 least sure
+    e2_sparse = e2_full.copy()
+    e2_sparse[99, 0] = 41.0  # output 0: one unsure point carries +40 of excess
+    e2_sparse[:, 1] = 0.5  # output 1: the sparse model is better everywhere
+    e2_sparse[[10, 20], 0] = [1.5, 0.5]  # and output 0 has +0.5 and -0.5 among sure points
+    ratio_all, ratio_sure, carriers = b.excess(e2_full, var_full, e2_sparse, sure=98.0)
+    assert np.allclose(ratio_all, [140.0 / 100.0, 0.5])
+    # the 98th percentile of 0..99 is 97.02: points 0..97 are sure
+    assert np.allclose(ratio_sure, [98.0 / 98.0, 0.5])
+    # the excess is 40 + 0.5 - 0.5 = 40, and point 99 alone carries it
+    assert carriers.tolist() == [1, 0]
 
 
 def test_joint_training_of_pseudo_inputs_and_hyperparameters(cli, tmp_path):
