@@ -12,7 +12,8 @@ For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
   given up after ``--full-limit`` = 300 s) and the sparse GP as ``pilco fit`` trains it: the
   full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1000 points when n is
   larger), then the pseudo-inputs (first chosen by ``--inducing-init``, farthest-point by
-  default) by the FITC likelihood (:func:`core.sparse.fit_sparse`,
+  default) by the FITC likelihood (:func:`core.sparse.fit_sparse`, ``--inducing-max-iter``
+  = 20 iterations, 0 for none: a measurement ``pilco fit`` does not offer;
   hyperparameters held; with M >= n the training inputs, untrained); the two phases are
   shown separately;
 * one moment-matching call (:class:`core.gp.GPBlock`, ``moment_matching``) at a Gaussian
@@ -125,6 +126,9 @@ def train_sparse(X, Y, args):
     U0 = initial_inducing(
         X, args.M, rng, method=args.inducing_init, scale=np.exp(H[:, :D].min(axis=0))
     )
+    if args.inducing_max_iter == 0:  # the first pseudo-inputs, untrained (a measurement)
+        sp, t_u, peak_u = _traced(lambda: SparseGP(X, Y, U0, H[:, :D], H[:, D], H[:, D + 1]))
+        return sp, 0, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
     (sp, info), t_u, peak_u = _traced(
         lambda: fit_sparse(X, Y, H, U0, max_iter=args.inducing_max_iter)
     )

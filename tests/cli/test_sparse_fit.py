@@ -208,6 +208,11 @@ def test_benchmark_helpers_on_a_tiny_problem():
     e2 = (Yt - predict(sp, Xt).mean) ** 2
     first, rest = e2[: b.STEPS].sum(axis=0), e2[b.STEPS :].sum(axis=0)
     assert np.allclose(worst, np.maximum(first, rest) / (first + rest))
+    U_trained = sp.U
+    args.inducing_max_iter = 0  # the first pseudo-inputs, untrained
+    sp, evals, *_ = b.train_sparse(X, Y, args)
+    assert evals == 0 and sp.M == 10 and not np.array_equal(sp.U, U_trained)
+    assert np.isin(sp.U, X).all(axis=1).all()  # training inputs
     args.M = 60  # M >= n: the training inputs, untrained
     sp, evals, *_ = b.train_sparse(X, Y, args)
     assert evals == 0 and np.array_equal(sp.U, X)
