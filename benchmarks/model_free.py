@@ -14,7 +14,10 @@ Needs the optional extra: ``.venv/bin/pip install -e '.[baselines]'`` (stable-ba
 its PyTorch; gymnasium comes with it).
 
     .venv/bin/python benchmarks/model_free.py --scenario cartpole --seeds 3 --max-steps 50000
-    .venv/bin/python benchmarks/model_free.py --scenario pendulum --seeds 3
+    .venv/bin/python benchmarks/model_free.py --scenario pendulum --seeds 3 --json sac.json
+
+``--json FILE`` also writes the results (the settings and, per seed, the steps, interaction
+time, wall time and every evaluation's successes), rewritten after each seed.
 
 This is a script, not a product command; :class:`PilcoEnv` is the part the tests check (a
 Gymnasium environment whose episodes are pilco trials: the same states as
@@ -24,6 +27,7 @@ Gymnasium environment whose episodes are pilco trials: the same states as
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 import time
@@ -141,6 +145,32 @@ def run_seed(config: Path, seed: int, args: argparse.Namespace) -> dict:
     }
 
 
+def results_document(method: str, config: Path, args: argparse.Namespace, rows: list[dict]) -> dict:
+    """The results as one JSON document: the method, the settings and one row per seed."""
+    return {
+        "format": "pilco-model-free-baseline",
+        "format_version": 1,
+        "method": method,
+        "config": str(config),
+        "overrides": list(args.overrides),
+        "max_steps": args.max_steps,
+        "eval_every": args.eval_every,
+        "eval_episodes": args.eval_episodes,
+        "need": args.need,
+        "seeds": [{**r, "evals": [list(e) for e in r["evals"]]} for r in rows],
+    }
+
+
+def write_json(
+    path: Path, method: str, config: Path, args: argparse.Namespace, rows: list[dict]
+) -> None:
+    """Write :func:`results_document` to ``path`` atomically."""
+    from pilco_cli.rundir import atomic_write_text
+
+    text = json.dumps(results_document(method, config, args, rows), indent=2, allow_nan=False)
+    atomic_write_text(path, text + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="cartpole", help="configs/NAME.toml")
@@ -151,22 +181,28 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=1000, help="steps between evaluations")
     ap.add_argument("--eval-episodes", type=int, default=5)
     ap.add_argument("--need", type=int, default=4, help="successes that count as solved")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args()
     try:
-        import stable_baselines3  # noqa: F401
+        import stable_baselines3
     except ImportError:
         sys.exit(
             "error: stable-baselines3 is not installed: .venv/bin/pip install -e '.[baselines]'"
         )
 
     config = (args.config or REPO / "configs" / f"{args.scenario}.toml").resolve()
+    method = f"SAC (stable-baselines3 {stable_baselines3.__version__}, defaults, CPU)"
     print(
         f"{config.stem}: SAC (stable-baselines3 defaults, CPU), seeds 0..{args.seeds - 1}, "
         f"evaluated every {args.eval_every} steps on {args.eval_episodes} episodes, solved at "
         f">= {args.need} successes, budget {args.max_steps} steps",
         flush=True,
     )
-    rows = [run_seed(config, s, args) for s in range(args.seeds)]
+    rows = []
+    for s in range(args.seeds):
+        rows.append(run_seed(config, s, args))
+        if args.json is not None:  # after every seed: a stopped run keeps what it measured
+            write_json(args.json, method, config, args, rows)
     print(f"\n{'seed':>4}  {'steps':>7}  {'interaction s':>13}  {'wall s':>7}")
     for r in rows:
         inter = "-" if r["interaction_s"] is None else f"{r['interaction_s']:.0f}"

@@ -179,3 +179,31 @@ def test_the_model_free_baselines_environment_is_a_pilco_trial():
     outcome = judge_trial(env.cost, states, 0.1, env.angles, env.config.loop.success)
     assert env.episode_success() == outcome.success
     assert np.allclose(rewards, -outcome.cost[1:])
+
+
+def test_the_model_free_results_file(tmp_path):
+    """benchmarks/model_free.py --json: the settings and one row per seed, read back; the
+    file is replaced whole (written after every seed)."""
+    import argparse
+
+    mf = bench("model_free")
+    args = argparse.Namespace(
+        overrides=["system.horizon=1.0"], max_steps=3000, eval_every=1000, eval_episodes=5, need=4
+    )
+    row = {"seed": 0, "steps": 2000, "interaction_s": 200.0, "evals": [(1000, 1), (2000, 4)]}
+    path = tmp_path / "sac.json"
+    mf.write_json(path, "SAC (test)", PENDULUM, args, [{**row, "wall_s": 9.5}])
+    unsolved = {"seed": 1, "steps": None, "interaction_s": None, "evals": [], "wall_s": 3.0}
+    mf.write_json(path, "SAC (test)", PENDULUM, args, [{**row, "wall_s": 9.5}, unsolved])
+    doc = json.loads(path.read_text())
+    assert doc["format"] == "pilco-model-free-baseline" and doc["format_version"] == 1
+    assert doc["method"] == "SAC (test)" and doc["config"] == str(PENDULUM)
+    assert (doc["max_steps"], doc["eval_every"], doc["eval_episodes"], doc["need"]) == (
+        3000,
+        1000,
+        5,
+        4,
+    )
+    assert doc["overrides"] == ["system.horizon=1.0"]
+    assert doc["seeds"][0]["evals"] == [[1000, 1], [2000, 4]] and doc["seeds"][1] == unsolved
+    assert [p.name for p in tmp_path.iterdir()] == ["sac.json"]
