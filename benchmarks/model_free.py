@@ -17,7 +17,8 @@ its PyTorch; gymnasium comes with it).
     .venv/bin/python benchmarks/model_free.py --scenario pendulum --seeds 3 --json sac.json
 
 ``--json FILE`` also writes the results (the settings and, per seed, the steps, interaction
-time, wall time and every evaluation's successes), rewritten after each seed.
+time, wall time and every evaluation's successes), rewritten after each seed; ``pilco
+sweep-report DIR --baseline FILE`` shows them beside a sweep of the same system.
 
 This is a script, not a product command; :class:`PilcoEnv` is the part the tests check (a
 Gymnasium environment whose episodes are pilco trials: the same states as
@@ -146,13 +147,22 @@ def run_seed(config: Path, seed: int, args: argparse.Namespace) -> dict:
 
 
 def results_document(method: str, config: Path, args: argparse.Namespace, rows: list[dict]) -> dict:
-    """The results as one JSON document: the method, the settings and one row per seed."""
+    """The results as one JSON document: the method, the settings and one row per seed
+    (:class:`pilco_cli.sweepreport.Baseline`, which ``pilco sweep-report --baseline`` reads)."""
+    from pilco_cli.config import load_config
+    from pilco_cli.sweepreport import BASELINE_FORMAT
+    from pilco_cli.systems import scenario_name
+
+    cfg = load_config(config, tuple(args.overrides))
     return {
-        "format": "pilco-model-free-baseline",
+        "format": BASELINE_FORMAT,
         "format_version": 1,
         "method": method,
         "config": str(config),
         "overrides": list(args.overrides),
+        "system": scenario_name(cfg),
+        "dt": cfg.system.dt,
+        "horizon": cfg.system.horizon,
         "max_steps": args.max_steps,
         "eval_every": args.eval_every,
         "eval_episodes": args.eval_episodes,

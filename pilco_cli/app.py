@@ -802,16 +802,26 @@ def sweep_report(
             "--long-draws", min=0, help="With --long-s: more such trials from fresh initial states."
         ),
     ] = 0,
+    baseline: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--baseline",
+            metavar="FILE",
+            help="A model-free baseline's results (benchmarks/model_free.py --json) of the "
+            "same system, shown beside the grid points; repeatable.",
+        ),
+    ] = None,
 ) -> None:
     """Write the sweep's report: DIR/report.html, DIR/summary.json, DIR/solved_curve.png.
 
     Per grid point the success rate, the interaction time to the first success (median,
     quartiles, worst), the runs solved by the stopping rule and the wall time; the fraction
     of runs solved against interaction time, one line per grid point; a table per seed.
+    With --baseline, a model-free baseline's figures and its ratio to each grid point.
     """
     from pilco_cli.stages.sweep_report import sweep_report as write
 
-    write(directory, long_s=long_s, draws=long_draws)
+    write(directory, long_s=long_s, draws=long_draws, baselines=baseline or [])
 
 
 def main() -> None:

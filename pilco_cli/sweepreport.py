@@ -15,11 +15,15 @@ first success). The curve the PILCO papers show: the fraction of a grid point's 
 had a successful trial against the total interaction time, one line per grid point. A table
 per grid point with one row per seed (:func:`pilco_cli.runsummary.summarise_run`). With
 ``long_s`` > 0 the final policies also run longer trials on the system (off by default: the
-report then only reads files).
+report then only reads files). With baselines (the ``--json`` files of
+``benchmarks/model_free.py``, :class:`Baseline`): per baseline the same figures over its
+seeds, the ratio of its median interaction time to each grid point's, and its line on the
+curve (then drawn on a logarithmic time axis).
 
 summary.json (:data:`SUMMARY_VERSION`): ``sweep`` (path, config source and hash, ``--set``
 items, grid, seeds, runs per state), ``points`` (the figures above and the curve's steps),
-``runs`` (one row per run), ``images``. NaN is written as null.
+``runs`` (one row per run), ``baselines`` (one entry per baseline file), ``images``. NaN is
+written as null.
 """
 
 from __future__ import annotations
@@ -33,15 +37,21 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from pilco_cli.config import load_config
 from pilco_cli.errors import UserError
 from pilco_cli.report import _CSS, _num, _png, _table
 from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
 from pilco_cli.runsummary import summarise_run
-from pilco_cli.sweep import load_sweep, point_items
+from pilco_cli.sweep import BASE_CONFIG, load_sweep, point_items
+from pilco_cli.systems import scenario_name
 
 __all__ = [
+    "BASELINE_FORMAT",
     "CURVE_PNG",
+    "Baseline",
+    "load_baseline",
     "SUMMARY_VERSION",
     "SweepReport",
     "render_html",
@@ -54,6 +64,82 @@ __all__ = [
 SUMMARY_VERSION = 1
 #: The curve's file in the sweep directory.
 CURVE_PNG = "solved_curve.png"
+#: The ``format`` of a baseline file (``benchmarks/model_free.py --json``).
+BASELINE_FORMAT = "pilco-model-free-baseline"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BaselineSeed(_Strict):
+    """One seed of a baseline: the steps and interaction time to the first evaluation that
+    counted as solved (None: not within the budget), the wall time, every evaluation as
+    (steps, successes)."""
+
+    seed: int = Field(ge=0)
+    steps: int | None = Field(ge=1)
+    interaction_s: float | None = Field(ge=0.0)
+    wall_s: float = Field(ge=0.0)
+    evals: list[tuple[int, int]]
+
+
+class Baseline(_Strict):
+    """A model-free baseline's results (``benchmarks/model_free.py --json``)."""
+
+    format: str
+    format_version: int
+    method: str
+    config: str
+    overrides: list[str]
+    system: str
+    dt: float = Field(gt=0.0)
+    horizon: float = Field(gt=0.0)
+    max_steps: int = Field(ge=1)
+    eval_every: int = Field(ge=1)
+    eval_episodes: int = Field(ge=1)
+    need: int = Field(ge=1)
+    seeds: list[BaselineSeed] = Field(min_length=1)
+
+
+def load_baseline(path: str | Path, sweep_dir: str | Path) -> Baseline:
+    """Read and check a baseline file against the sweep in ``sweep_dir``.
+
+    Raises
+    ------
+    UserError
+        The file is missing, not JSON, not a baseline file of a known version, or of another
+        system or control period than the sweep's base config.
+    """
+    path = Path(path)
+    fix = "give the --json file of benchmarks/model_free.py"
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserError(f"--baseline {path}: no such file; {fix}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"--baseline {path}: cannot be read as JSON ({e}); {fix}") from None
+    if not isinstance(doc, dict) or doc.get("format") != BASELINE_FORMAT:
+        raise UserError(f"--baseline {path}: not a model-free baseline file; {fix}")
+    if doc.get("format_version") != 1:
+        raise UserError(
+            f"--baseline {path}: format version {doc.get('format_version')!r}, this pilco reads "
+            "version 1; write it again with this pilco's benchmarks/model_free.py"
+        )
+    try:
+        baseline = Baseline.model_validate(doc)
+    except ValidationError as e:
+        err = e.errors()[0]
+        where = ".".join(map(str, err["loc"]))
+        raise UserError(f"--baseline {path}: {where}: {err['msg']}; {fix}") from None
+    config = load_config(Path(sweep_dir) / BASE_CONFIG)
+    mine = (scenario_name(config), config.system.dt)
+    if (baseline.system, baseline.dt) != mine:
+        raise UserError(
+            f"--baseline {path}: its system {baseline.system} (dt {baseline.dt:g} s) is not the "
+            f"sweep's {mine[0]} (dt {mine[1]:g} s); compare a baseline of the same system"
+        )
+    return baseline
 
 
 @dataclass(frozen=True)
@@ -78,7 +164,13 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     }
 
 
-def summarize_sweep(directory: str | Path, *, long_s: float = 0.0, draws: int = 0) -> dict:
+def summarize_sweep(
+    directory: str | Path,
+    *,
+    long_s: float = 0.0,
+    draws: int = 0,
+    baselines: list[str | Path] | tuple[str | Path, ...] = (),
+) -> dict:
     """Every figure of the sweep report, as the summary.json document (module docstring).
 
     Steps
@@ -86,6 +178,8 @@ def summarize_sweep(directory: str | Path, *, long_s: float = 0.0, draws: int = 
     1. Read sweep.json; every run with a run.json is summarised
        (:func:`pilco_cli.runsummary.summarise_run`), the others keep their state alone.
     2. Per grid point: counts, success rate, interaction and wall-time statistics, the curve.
+    3. Per baseline file (:func:`load_baseline`): the same statistics over its seeds, the
+       curve, and its median interaction over each grid point's.
 
     Raises
     ------
@@ -93,8 +187,9 @@ def summarize_sweep(directory: str | Path, *, long_s: float = 0.0, draws: int = 
         Not a sweep directory, a damaged sweep.json, or no run has started yet.
     """
     path = Path(directory)
-    # 1) runs
+    # 1) runs (the baseline files are checked first: a bad one is an error before any work)
     ledger = load_sweep(path)
+    loaded = [(Path(b), load_baseline(b, path)) for b in baselines]
     rows = []
     for r in ledger.runs:
         row: dict[str, Any] = {
@@ -143,6 +238,44 @@ def summarize_sweep(directory: str | Path, *, long_s: float = 0.0, draws: int = 
                 },
             }
         )
+    # 3) baselines
+    base_rows = []
+    for file, b in loaded:
+        inter = sorted(x.interaction_s for x in b.seeds if x.interaction_s is not None)
+        n = len(b.seeds)
+        med = _stats(inter)["median"]
+        base_rows.append(
+            {
+                "file": str(file),
+                "method": b.method,
+                "config": b.config,
+                "overrides": b.overrides,
+                "horizon": b.horizon,
+                "max_steps": b.max_steps,
+                "budget_s": b.max_steps * b.dt,
+                "eval_every": b.eval_every,
+                "eval_episodes": b.eval_episodes,
+                "need": b.need,
+                "seeds": [x.seed for x in b.seeds],
+                "runs": n,
+                "successes": len(inter),
+                "success_rate": len(inter) / n,
+                "interaction_s": _stats(inter),
+                "wall_s_median": _stats([x.wall_s for x in b.seeds])["median"],
+                "ratio_to_points": {
+                    p["slug"]: (
+                        None
+                        if med is None or not p["interaction_s"]["median"]
+                        else med / p["interaction_s"]["median"]
+                    )
+                    for p in points
+                },
+                "curve": {
+                    "interaction_s": inter,
+                    "fraction_solved": [(k + 1) / n for k in range(len(inter))],
+                },
+            }
+        )
     return {
         "format_version": SUMMARY_VERSION,
         "generated": now(),
@@ -159,22 +292,42 @@ def summarize_sweep(directory: str | Path, *, long_s: float = 0.0, draws: int = 
         },
         "points": points,
         "runs": rows,
+        "baselines": base_rows,
         "images": {"solved_curve": CURVE_PNG},
     }
 
 
 def solved_curve_png(summary: dict[str, Any]) -> bytes:
-    """Fraction of each grid point's runs with a successful trial against interaction time."""
+    """Fraction of each grid point's runs with a successful trial against interaction time;
+    with baselines, their fraction of seeds solved too (dashed), on a logarithmic time axis
+    from the first control period."""
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.add_subplot()
+    baselines = summary.get("baselines", [])
     totals = [r.get("total_interaction_s") or 0.0 for r in summary["runs"]]
+    for b in baselines:  # a seed not solved ran its whole budget
+        solved_all = b["successes"] == b["runs"]
+        totals.append(1.5 * b["curve"]["interaction_s"][-1] if solved_all else b["budget_s"])
     x_end = max([*totals, 1.0])
+    x0 = 0.0
+    if baselines:  # seconds to thousands of seconds: a log axis from below the first success
+        firsts = [x for p in summary["points"] for x in p["curve"]["interaction_s"] if x > 0]
+        firsts += [x for b in baselines for x in b["curve"]["interaction_s"] if x > 0]
+        x0 = min([*firsts, x_end]) / 2.0
     for p in summary["points"]:
-        xs = [0.0, *p["curve"]["interaction_s"], x_end]
+        xs = [x0, *p["curve"]["interaction_s"], x_end]
         ys = [0.0, *p["curve"]["fraction_solved"]]
         ys.append(ys[-1])
         ax.step(xs, ys, where="post", lw=2, label=f"{p['slug']} ({p['successes']}/{p['runs']})")
-    ax.set_xlim(0, x_end)
+    for b in baselines:
+        xs = [x0, *b["curve"]["interaction_s"], x_end]
+        ys = [0.0, *b["curve"]["fraction_solved"]]
+        ys.append(ys[-1])
+        label = f"{b['method']} ({b['successes']}/{b['runs']})"
+        ax.step(xs, ys, where="post", lw=2, ls="--", label=label)
+    if baselines:
+        ax.set_xscale("log")
+    ax.set_xlim(x0, x_end)
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("total interaction time, s (random trials included)")
     ax.set_ylabel("fraction of runs with a successful trial")
@@ -222,6 +375,30 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
         "trials included); solved: the run met its stopping rule (its last trials in a row "
         "succeeded).</p>\n"
     )
+    if summary.get("baselines"):
+        parts.append("<h2>Model-free baselines</h2>\n")
+        header = ["method", "file", "episode s", "seeds", "solved", "median s", "best s"]
+        header += ["worst s", "median wall s"]
+        header += [f"median ÷ {p['slug']}" for p in summary["points"]]
+        rows = []
+        for b in summary["baselines"]:
+            st = b["interaction_s"]
+            ratios = [b["ratio_to_points"][p["slug"]] for p in summary["points"]]
+            rows.append(
+                [b["method"], Path(b["file"]).name, b["horizon"], b["runs"]]
+                + [f"{b['successes']}/{b['runs']}"]
+                + [_seconds(st[k]) for k in ("median", "best", "worst")]
+                + [b["wall_s_median"]]
+                + [None if r is None else f"{r:.0f}×" for r in ratios]
+            )
+        parts.append(_table(header, rows))
+        parts.append(
+            "<p>A baseline seed is solved at the first evaluation (every <i>eval_every</i> "
+            "steps, <i>eval_episodes</i> episodes of its deterministic policy) in which at least "
+            "<i>need</i> episodes succeed by the sweep's success criterion; its interaction "
+            "time is the training steps until then times dt (evaluation episodes not counted). "
+            "The last columns: its median over each grid point's median.</p>\n"
+        )
     parts.append("<h2>Runs solved against interaction time</h2>\n")
     data = base64.b64encode(images[summary["images"]["solved_curve"]]).decode("ascii")
     parts.append(
@@ -247,7 +424,11 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
 
 
 def write_sweep_report(
-    directory: str | Path, *, long_s: float = 0.0, draws: int = 0
+    directory: str | Path,
+    *,
+    long_s: float = 0.0,
+    draws: int = 0,
+    baselines: list[str | Path] | tuple[str | Path, ...] = (),
 ) -> SweepReport:
     """Write the sweep's report into the sweep directory (module docstring).
 
@@ -259,7 +440,7 @@ def write_sweep_report(
     """
     path = Path(directory)
     # 1) summary
-    summary = summarize_sweep(path, long_s=long_s, draws=draws)
+    summary = summarize_sweep(path, long_s=long_s, draws=draws, baselines=baselines)
     # 2) figure and page
     images = {CURVE_PNG: solved_curve_png(summary)}
     page = render_html(summary, images)

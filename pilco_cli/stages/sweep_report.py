@@ -5,6 +5,8 @@ config.toml and rollouts) and writes what :mod:`pilco_cli.sweepreport` describes
 nothing else, so it can run while ``pilco sweep DIR`` is working: runs not yet done are
 shown with their state. ``--long-s S`` also runs each successful run's final policy for
 trials of S seconds on the system (``--long-draws`` of them from fresh initial states).
+``--baseline FILE`` (repeatable) adds a model-free baseline's results
+(``benchmarks/model_free.py --json``) to the page, the summary and the curve.
 """
 
 from __future__ import annotations
@@ -19,7 +21,13 @@ from pilco_cli.sweepreport import SweepReport, write_sweep_report
 __all__ = ["sweep_report"]
 
 
-def sweep_report(directory: Path, *, long_s: float = 0.0, draws: int = 0) -> SweepReport:
+def sweep_report(
+    directory: Path,
+    *,
+    long_s: float = 0.0,
+    draws: int = 0,
+    baselines: list[Path] | tuple[Path, ...] = (),
+) -> SweepReport:
     """Write the sweep's report and say where it is and what it found.
 
     Steps
@@ -31,11 +39,12 @@ def sweep_report(directory: Path, *, long_s: float = 0.0, draws: int = 0) -> Swe
     Raises
     ------
     UserError
-        Not a sweep directory, a damaged sweep.json or run, or no run started yet.
+        Not a sweep directory, a damaged sweep.json or run, no run started yet, or a bad
+        baseline file (:func:`pilco_cli.sweepreport.load_baseline`).
     """
     # 1) the report
     t0 = time.perf_counter()
-    rep = write_sweep_report(directory, long_s=long_s, draws=draws)
+    rep = write_sweep_report(directory, long_s=long_s, draws=draws, baselines=baselines)
     # 2) say so
     for p in rep.summary["points"]:
         med = p["interaction_s"]["median"]
@@ -43,6 +52,12 @@ def sweep_report(directory: Path, *, long_s: float = 0.0, draws: int = 0) -> Swe
             f"{p['slug']}: {p['successes']}/{p['runs']} run(s) with a successful trial"
             + (f", median {med:.1f} s of interaction to the first" if med is not None else "")
             + f"; solved {p['solved']}/{p['runs']}"
+        )
+    for b in rep.summary["baselines"]:
+        med = b["interaction_s"]["median"]
+        typer.echo(
+            f"{b['method']}: {b['successes']}/{b['runs']} seed(s) solved"
+            + (f", median {med:.0f} s of interaction" if med is not None else "")
         )
     typer.echo(
         f"wrote {rep.files[-1]} (and {', '.join(f.name for f in rep.files[:-1])}) in "

@@ -205,5 +205,6 @@ def test_the_model_free_results_file(tmp_path):
         4,
     )
     assert doc["overrides"] == ["system.horizon=1.0"]
+    assert (doc["system"], doc["dt"], doc["horizon"]) == ("pendulum", 0.1, 1.0)
     assert doc["seeds"][0]["evals"] == [[1000, 1], [2000, 4]] and doc["seeds"][1] == unsolved
     assert [p.name for p in tmp_path.iterdir()] == ["sac.json"]

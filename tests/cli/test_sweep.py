@@ -459,6 +459,94 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     assert grey.std() > 10 and (grey < 128).mean() > 0.01
 
 
+def _baseline(path, **changes):
+    """A baseline file of the pendulum (the sweep's system): seeds 0 and 2 solved after 300
+    and 500 s, seed 1 not within its 10000 steps."""
+    doc = {
+        "format": "pilco-model-free-baseline",
+        "format_version": 1,
+        "method": "SAC (test)",
+        "config": str(PENDULUM),
+        "overrides": [],
+        "system": "pendulum",
+        "dt": 0.1,
+        "horizon": 3.0,
+        "max_steps": 10000,
+        "eval_every": 1000,
+        "eval_episodes": 5,
+        "need": 4,
+        "seeds": [
+            {"seed": 0, "steps": 3000, "interaction_s": 300.0, "wall_s": 10.0, "evals": []},
+            {"seed": 1, "steps": None, "interaction_s": None, "wall_s": 30.0, "evals": []},
+            {"seed": 2, "steps": 5000, "interaction_s": 500.0, "wall_s": 20.0, "evals": []},
+        ],
+    }
+    doc.update(changes)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_report_with_a_model_free_baseline(cli, reference, tmp_path):
+    """--baseline: the baseline's figures and its ratio to each grid point in summary.json, its
+    table on the page, its line on the curve (a log time axis)."""
+    from tests.cli.test_report import _parse
+
+    ref, _ = reference
+    out = tmp_path / "S"
+    shutil.copytree(ref, out)
+    plain = ok(cli("sweep-report", out))
+    curve_plain = (out / "solved_curve.png").read_bytes()
+    result = ok(cli("sweep-report", out, "--baseline", _baseline(tmp_path / "sac.json")))
+    assert result.stdout.splitlines()[:2] == plain.stdout.splitlines()[:2]
+    assert "SAC (test): 2/3 seed(s) solved, median 400 s of interaction" in result.stdout
+    (b,) = json.loads((out / "summary.json").read_text())["baselines"]
+    assert (b["method"], b["runs"], b["successes"], b["seeds"]) == ("SAC (test)", 3, 2, [0, 1, 2])
+    assert b["interaction_s"] == {
+        "median": 400.0,
+        "q1": 350.0,
+        "q3": 450.0,
+        "best": 300.0,
+        "worst": 500.0,
+    }
+    assert b["wall_s_median"] == 20.0 and b["budget_s"] == 1000.0
+    # the grid point solved after 2 s, the other never
+    assert b["ratio_to_points"] == {"threshold-2.0": 200.0, "threshold-1e-09": None}
+    assert b["curve"] == {"interaction_s": [300.0, 500.0], "fraction_solved": [1 / 3, 2 / 3]}
+    assert (out / "solved_curve.png").read_bytes() != curve_plain
+    page = _parse(out / "report.html")
+    assert page.errors == [] and page.stack == []
+    (row,) = [r for r in page.rows if r and r[0] == "SAC (test)"]
+    assert row == ["SAC (test)", "sac.json", "3", "3", "2/3", "400", "300", "500", "20", "200×", ""]
+
+
+def test_report_refuses_a_bad_baseline(cli, reference, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "S"
+    shutil.copytree(ref, out)
+    ok(cli("sweep-report", out))
+    before = {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()}
+    bad = tmp_path / "bad.json"
+    cases = [
+        (tmp_path / "none.json", "no such file"),
+        (bad, "cannot be read as JSON"),
+        (_baseline(tmp_path / "other.json", format="something"), "not a model-free baseline"),
+        (_baseline(tmp_path / "v2.json", format_version=2), "format version 2"),
+        (_baseline(tmp_path / "seeds.json", seeds=[]), "seeds: List should have at least 1"),
+        (_baseline(tmp_path / "neg.json", dt=-1.0), "dt: Input should be greater than 0"),
+        (
+            _baseline(tmp_path / "cp.json", system="cartpole"),
+            "its system cartpole (dt 0.1 s) is not the sweep's pendulum (dt 0.1 s)",
+        ),
+        (_baseline(tmp_path / "dt.json", dt=0.05), "(dt 0.05 s) is not the sweep's pendulum"),
+    ]
+    bad.write_text("{")
+    for path, needle in cases:
+        err = user_error(cli("sweep-report", out, "--baseline", path), needle)
+        assert err.count("\n") == 1 and f"--baseline {path}" in err
+    # nothing of the report was rewritten
+    assert {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()} == before
+
+
 def test_report_errors(cli, tmp_path, reference):
     user_error(cli("sweep-report", tmp_path), "is not a sweep directory")
     ref, _ = reference
