@@ -417,9 +417,10 @@ class ModelConfig(_Section):
     )
     inducing_max_iter: int = Field(
         20,
-        ge=1,
+        ge=0,
         description="L-BFGS-B iterations of the sparse GP's FITC training (20: on held-out "
-        "cart-pole transitions more were no more accurate, README)",
+        "cart-pole transitions more were no more accurate, README; 0: the first pseudo-inputs "
+        "are kept untrained, which was more accurate there in mean squared error, README)",
     )
     hyp_subset: int = Field(
         1000,
@@ -434,6 +435,15 @@ class ModelConfig(_Section):
         if v is not None and (not v or len(set(v)) != len(v)):
             raise ValueError("must be a non-empty list of distinct state names")
         return v
+
+    @model_validator(mode="after")
+    def _joint_needs_training(self) -> ModelConfig:
+        if self.inducing_train == "joint" and self.inducing_max_iter == 0:
+            raise ValueError(
+                "model.inducing_train = 'joint' trains the hyperparameters with the "
+                "pseudo-inputs: it needs model.inducing_max_iter >= 1"
+            )
+        return self
 
 
 class PolicyConfig(_Section):

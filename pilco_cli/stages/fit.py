@@ -565,24 +565,33 @@ def _fit_sparse(
        over the outputs; warm if given); with
        M = n the training inputs themselves, and no training (step 2 skipped: the sparse
        model is then the full GP up to the ridge);
-    2) :func:`core.sparse.fit_sparse`;
+    2) :func:`core.sparse.fit_sparse`, unless ``model.inducing_max_iter`` is 0 (the first
+       pseudo-inputs kept as they are);
     3) the full GP's NLL on all n points and the gap.
     """
     label = f"  pseudo-inputs: {M} shared by {Y.shape[1]} output(s)"
     n, D = X.shape
-    if M == n:
-        # 1-2) as many pseudo-inputs as points: the training inputs themselves, not trained
+
+    def untrained(U: np.ndarray) -> tuple[SparseGP, SparseFitInfo]:
         t0 = time.perf_counter()
-        gp = SparseGP(X, Y, X, H[:, :D], H[:, D], H[:, D + 1])
+        gp = SparseGP(X, Y, U, H[:, :D], H[:, D], H[:, D + 1])
         nll = gp.neg_log_likelihoods()
         info = SparseFitInfo(nll, float(nll.sum()), float(nll.sum()), 0, 0.0, False)
-        info = replace(info, time=time.perf_counter() - t0)
+        return gp, replace(info, time=time.perf_counter() - t0)
+
+    if M == n:
+        # 1-2) as many pseudo-inputs as points: the training inputs themselves, not trained
+        gp, info = untrained(X)
         init = "training_inputs"
     else:
         # 1) first pseudo-inputs
         scale = np.exp(H[:, :D].min(axis=0))  # the shortest length scale of each input
         U0 = initial_inducing(X, M, rng, warm=warm_U, method=mc.inducing_init, scale=scale)
         init = "warm" if warm_U is not None else mc.inducing_init
+    if M < n and mc.inducing_max_iter == 0:
+        # 2) no training asked: the first pseudo-inputs as they are
+        gp, info = untrained(U0)
+    elif M < n:
         # 2) FITC training
         kw = {
             "max_iter": mc.inducing_max_iter,

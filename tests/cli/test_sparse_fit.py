@@ -17,7 +17,7 @@ from core.gp import GP, neg_log_likelihood, predict
 from core.sparse import SparseGP
 from pilco_cli.artifacts import load_model
 from pilco_cli.rundir import RunDir
-from tests.cli.conftest import PENDULUM
+from tests.cli.conftest import PENDULUM, user_error
 from tests.cli.test_fit import add_policy_trial, make_run, model_doc
 from tests.cli.test_run import DRIVER, check_intact, env, killed_at, npz, ok, stage_state, tiny
 
@@ -237,6 +237,47 @@ def test_benchmark_excess_locates_the_extra_error():
     assert np.allclose(ratio_sure, [98.0 / 98.0, 0.5])
     # the excess is 40 + 0.5 - 0.5 = 40, and point 99 alone carries it
     assert carriers.tolist() == [1, 0]
+
+
+def test_untrained_pseudo_inputs(cli, tmp_path):
+    """model.inducing_max_iter = 0: the farthest-point pseudo-inputs (training inputs) are
+    kept as chosen, no FITC evaluation; the same run with training moves them. 'joint' with
+    no iterations is refused."""
+    docs, models = {}, {}
+    for its in (0, 20):
+        run = make_run(
+            cli,
+            tmp_path,
+            "model.kind=sparse",
+            "model.inducing=6",
+            f"model.inducing_max_iter={its}",
+            name=f"R{its}",
+        )
+        ok(cli("fit", run))
+        docs[its] = model_doc(run, 1)["fit"]["sparse"]
+        models[its] = load_model(run / "iter-001" / "model.npz")
+    d0, sp = docs[0], models[0]
+    assert (d0["n_evals"], d0["max_iter"], d0["init"]) == (0, 0, "farthest")
+    assert d0["objective"] == d0["objective_start"]
+    assert isinstance(sp, SparseGP) and sp.M == 6
+    rows = {tuple(x) for x in sp.X}
+    assert all(tuple(u) in rows for u in sp.U)  # training inputs, as selected
+    assert docs[20]["n_evals"] >= 1 and docs[20]["objective"] < docs[20]["objective_start"]
+    assert np.array_equal(models[20].X, sp.X) and not np.array_equal(models[20].U, sp.U)
+    err = user_error(
+        cli(
+            "init",
+            PENDULUM,
+            "--run",
+            tmp_path / "J",
+            "--set",
+            "model.inducing_train=joint",
+            "--set",
+            "model.inducing_max_iter=0",
+        ),
+        "model.inducing_train = 'joint' trains the hyperparameters",
+    )
+    assert "needs model.inducing_max_iter >= 1" in err and not (tmp_path / "J").exists()
 
 
 def test_joint_training_of_pseudo_inputs_and_hyperparameters(cli, tmp_path):
