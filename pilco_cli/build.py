@@ -39,6 +39,8 @@ it is ``d² / width²``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from core.cost import (
@@ -54,6 +56,7 @@ from core.gp import GP, GPBlock
 from core.learn import PolicyProblem, augmented_gaussian
 from core.parallel import Workers
 from core.policy import LinearPolicy, RBFPolicy, init_rbf_policy
+from core.rollout import random_controller
 from core.safety import BoxConstraints
 from core.systems.base import System
 from pilco_cli.config import Config
@@ -63,11 +66,13 @@ __all__ = [
     "POLICY_INIT_STAGE",
     "build_cost",
     "check_compatible",
+    "feedback_law",
     "initial_policy",
     "initial_state",
     "input_map",
     "particle_numbers",
     "policy_problem",
+    "random_exploration",
     "require_deep",
     "safety_constraints",
 ]
@@ -328,6 +333,37 @@ def initial_policy(
         )
     A = pc.init_target_std * rng.standard_normal((imap.F, imap.D_aug))
     return LinearPolicy(A, np.zeros(imap.F))
+
+
+def feedback_law(system: System, terms) -> Callable[[np.ndarray], np.ndarray]:
+    """``x -> -Σ gain · x[state]`` over ``terms`` (:class:`pilco_cli.config.DampingTerm`),
+    the same value on every control, of shape (F,): the guard's damping backup and the
+    feedback of random exploration (``safety.random_feedback``)."""
+    F = len(system.control_names)
+    pairs = [(list(system.state_names).index(d.state), d.gain) for d in terms]
+
+    def law(x: np.ndarray) -> np.ndarray:
+        return np.full(F, -sum(g * x[i] for i, g in pairs), dtype=float)
+
+    return law
+
+
+def random_exploration(
+    config: Config, system: System, rng: np.random.Generator
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The controller of a random trial: uniform controls in [-u_max, u_max] from ``rng``
+    (:func:`core.rollout.random_controller`, one draw per step), plus, with
+    ``safety.random_feedback``, that state feedback, the sum clipped to the bounds."""
+    u_max = np.asarray(system.u_max, dtype=np.float64)
+    controller = random_controller(rng, u_max)
+    if not (config.safety.enabled and config.safety.random_feedback):
+        return controller
+    feedback = feedback_law(system, config.safety.random_feedback)
+
+    def with_feedback(x: np.ndarray) -> np.ndarray:
+        return np.clip(controller(x) + feedback(x), -u_max, u_max)
+
+    return with_feedback
 
 
 def safety_constraints(config: Config, system: System) -> BoxConstraints | None:

@@ -686,7 +686,8 @@ class SafetyConstraint(_Section):
 
 
 class DampingTerm(_Section):
-    """One term of safety.guard.damping: u -= gain * x[state] on every control."""
+    """One feedback term (safety.guard.damping, safety.random_feedback): u -= gain * x[state]
+    on every control."""
 
     state: str = Field(description="name of the state fed back")
     gain: float = Field(description="feedback gain, control units per state unit")
@@ -777,6 +778,15 @@ class SafetyConfig(_Section):
         description="what leaving the box means for a trial: 'stop' ends it at the first state "
         "outside (as a real end-stop would) and flags it, 'flag' only flags it",
     )
+    random_feedback: list[DampingTerm] = Field(
+        [],
+        description="state feedback added to every random control (the random trials and the "
+        "rollout's random fallback): u = u_random - sum gain * state, clipped to the control "
+        "bounds, so that random exploration stays inside the box longer, e.g. "
+        "[{state = 'x', gain = 20.0}, {state = 'x_dot', gain = 5.0}] keeps the cart near the "
+        "middle of its track while the random forces swing the pole ([]: pure random "
+        "controls)",
+    )
     guard: GuardConfig = GuardConfig()
 
     @model_validator(mode="after")
@@ -785,6 +795,8 @@ class SafetyConfig(_Section):
             raise ValueError("enabled = true needs safety.constraints (at least one)")
         if self.guard.enabled and not self.enabled:
             raise ValueError("safety.guard.enabled needs safety.enabled = true")
+        if self.random_feedback and not self.enabled:
+            raise ValueError("safety.random_feedback needs safety.enabled = true")
         return self
 
 

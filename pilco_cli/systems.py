@@ -288,12 +288,14 @@ def check_config_against_system(config: Config, system: System, source: str) -> 
                 f"safety.constraints[{k}].tip = {c.tip!r} needs cost.form 'cartpole_tip' or "
                 f"'pendulum_tip' (the tip is the cost's), not {config.cost.form!r}"
             )
-    for k, term in enumerate(config.safety.guard.damping):
-        if term.state not in names:
-            problems.append(
-                f"safety.guard.damping[{k}].state = {term.state!r} is not a state "
-                f"[{', '.join(names)}]"
-            )
+    feedback = [("safety.guard.damping", config.safety.guard.damping)]
+    feedback.append(("safety.random_feedback", config.safety.random_feedback))
+    for key, terms in feedback:
+        for k, term in enumerate(terms):
+            if term.state not in names:
+                problems.append(
+                    f"{key}[{k}].state = {term.state!r} is not a state [{', '.join(names)}]"
+                )
     if problems:
         raise UserError(f"{source}: the config does not fit the system: " + "; ".join(problems))
 

@@ -8,10 +8,10 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from core.rollout import random_controller, run_safe_trial, run_trial
+from core.rollout import run_safe_trial, run_trial
 from core.safety import extended_state
 from core.systems.base import System
-from pilco_cli.build import safety_constraints
+from pilco_cli.build import random_exploration, safety_constraints
 from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.progress import StageLog
@@ -33,14 +33,16 @@ __all__ = [
 RANDOM_STAGE = "collect-random"
 
 
-def random_trial(rd: RunDir, system: System, steps: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+def random_trial(
+    rd: RunDir, config: Config, system: System, steps: int, k: int
+) -> tuple[np.ndarray, np.ndarray]:
     """The states (T+1, D) and controls (T, F) of random trial ``k`` (``collect`` step 3).
 
-    A function of the run seed, the system and ``k`` alone, so ``pilco repair`` re-creates a
-    lost random trial bit-identically.
+    A function of the run seed, the config, the system and ``k`` alone, so ``pilco repair``
+    re-creates a lost random trial bit-identically. The controls: uniform, plus
+    ``safety.random_feedback`` if set (:func:`pilco_cli.build.random_exploration`).
     """
-    u_max = np.asarray(system.u_max, dtype=np.float64)
-    controller = random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max)
+    controller = random_exploration(config, system, rd.rng(RANDOM_STAGE, k, 1))
     return run_trial(system, controller, steps, rd.rng(RANDOM_STAGE, k, 0))
 
 
@@ -49,9 +51,9 @@ def end_stopped_random_trial(
 ) -> tuple[np.ndarray, np.ndarray, int | None]:
     """Random trial ``k`` ended at the safe box (``[safety]`` with ``on_violation = 'stop'``).
 
-    The same generators as :func:`random_trial`, consumed in the same order, so the stopped
-    trial is the first steps of the unstopped one and ``random_trial(rd, system, steps', k)``
-    with its own length re-creates it (``pilco repair``).
+    The same generators and controller as :func:`random_trial`, consumed in the same order,
+    so the stopped trial is the first steps of the unstopped one and ``random_trial(rd,
+    config, system, steps', k)`` with its own length re-creates it (``pilco repair``).
 
     Returns
     -------
@@ -60,10 +62,9 @@ def end_stopped_random_trial(
     """
     box = safety_constraints(config, system)
     angles = tuple(system.angle_indices)
-    u_max = np.asarray(system.u_max, dtype=np.float64)
     trial = run_safe_trial(
         system,
-        random_controller(rd.rng(RANDOM_STAGE, k, 1), u_max),
+        random_exploration(config, system, rd.rng(RANDOM_STAGE, k, 1)),
         steps,
         rd.rng(RANDOM_STAGE, k, 0),
         inside=lambda x: bool(box.inside(extended_state(x, angles)).all()),
@@ -104,7 +105,8 @@ def collect(
     3. Per trial k: controls uniform in [-u_max, u_max], drawn once per step and held for dt,
        from ``rng("collect-random", k, 1)``; the system's reset from
        ``rng("collect-random", k, 0)`` (:func:`random_trial`; with ``[safety]`` on and
-       ``on_violation = 'stop'`` ended at the safe box, :func:`end_stopped_random_trial`);
+       ``on_violation = 'stop'`` ended at the safe box, :func:`end_stopped_random_trial`;
+       with ``safety.random_feedback``, that state feedback added to the controls);
        write trials/trial-KKK.mcap, then record it with its SHA-256.
 
     Before the first trial (either kind) it refuses if the estimated peak memory
@@ -171,7 +173,7 @@ def collect(
                 if v is not None and v > 0:
                     stop_text = f"; LEFT the safe box at step {v}, stopped there (end-stop)"
             else:
-                states, controls = random_trial(rd, system, T, k)
+                states, controls = random_trial(rd, config, system, T, k)
             path = rd.trial_path(k)
             write_trial(path, states, controls, info)
             n = controls.shape[0]

@@ -106,7 +106,7 @@ def _trial_arrays(
     """The states, controls and info of a random or policy trial, from its generators."""
     T = record.steps
     if record.source == "random":
-        states, controls = random_trial(rd, system, T, record.index)
+        states, controls = random_trial(rd, config, system, T, record.index)
         return states, controls, random_trial_info(rd, config, system)
     it = record.iteration
     if rollout_trial_iteration(rd, record) is not None:

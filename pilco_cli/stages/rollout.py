@@ -72,7 +72,6 @@ from core.policy import LinearPolicy, RBFPolicy
 from core.rollout import (
     SafeTrial,
     policy_controller,
-    random_controller,
     run_safe_trial,
     run_trial,
 )
@@ -85,7 +84,13 @@ from pilco_cli.artifacts import (
     load_rollout,
     save_rollout,
 )
-from pilco_cli.build import build_cost, input_map, safety_constraints
+from pilco_cli.build import (
+    build_cost,
+    feedback_law,
+    input_map,
+    random_exploration,
+    safety_constraints,
+)
 from pilco_cli.config import Config, SuccessConfig
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
@@ -495,7 +500,7 @@ def _safe_trial(
 
     # 2) controller
     if risk["applied"] == "random":
-        controller = random_controller(rd.rng(RANDOM_FALLBACK_STAGE, it), u_max)
+        controller = random_exploration(config, system, rd.rng(RANDOM_FALLBACK_STAGE, it))
     else:
         controller = policy_controller(policy, u_max, angles)
     # 3) guard
@@ -538,14 +543,9 @@ def rollout_trial(
 
 
 def backup_controller(config: Config, system: System):
-    """The guard's backup law: zero force, or ``u = -Σ gain · x[state]`` on every control."""
-    F = len(system.control_names)
-    terms = [(list(system.state_names).index(d.state), d.gain) for d in config.safety.guard.damping]
-
-    def backup(x: np.ndarray) -> np.ndarray:
-        return np.full(F, -sum(g * x[i] for i, g in terms), dtype=float)
-
-    return backup
+    """The guard's backup law: zero force, or ``u = -Σ gain · x[state]`` on every control
+    (:func:`pilco_cli.build.feedback_law`; no terms give zero force)."""
+    return feedback_law(system, config.safety.guard.damping)
 
 
 def _show_prediction(

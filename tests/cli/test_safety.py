@@ -89,6 +89,18 @@ def test_safety_is_off_by_default_and_leaves_existing_configs_unchanged():
             ],
             ["safety.guard.damping[0].state = 'v'", "not a state"],
         ),
+        (
+            ['safety.random_feedback=[{state = "x", gain = 1.0}]'],
+            ["safety.random_feedback needs safety.enabled = true"],
+        ),
+        (
+            [
+                "safety.enabled=true",
+                'safety.constraints=[{state = "x", low = -1.0}]',
+                'safety.random_feedback=[{state = "v", gain = 1.0}]',
+            ],
+            ["safety.random_feedback[0].state = 'v'", "not a state"],
+        ),
     ],
 )
 def test_config_errors_name_the_key(cli, tmp_path, items, needles):
@@ -383,6 +395,60 @@ def test_the_random_trials_are_end_stopped_too_and_repair_recreates_them(cli, tm
     (run / trial.file).unlink()
     ok(cli("repair", run))
     assert (run / trial.file).read_bytes() == before
+
+
+#: Random exploration with state feedback on the pendulum's rate (its only state fed back).
+FEEDBACK = 'safety.random_feedback=[{state = "theta_dot", gain = 2.0}]'
+
+
+def _feedback_controls(rng, states, u_max, gain=2.0):
+    """The controls random exploration with FEEDBACK gives on these measured states."""
+    return np.array(
+        [np.clip(rng.uniform(-u_max, u_max) - gain * x[0], -u_max, u_max) for x in states]
+    )
+
+
+def test_random_feedback_keeps_the_random_trials_inside_longer_and_repair_recreates_them(
+    cli, tmp_path
+):
+    """|theta_dot| <= 1: pure random controls leave the box before the trial's 10 steps; with
+    the feedback u = u_random - 2 theta_dot (clipped) the trial stays inside to its end, its
+    controls are exactly that law on the measured states, and repair re-creates it."""
+    box = 'safety.constraints=[{state = "theta_dot", low = -1.0, high = 1.0}]'
+    steps = {}
+    for name, extra in (("plain", ()), ("feedback", (FEEDBACK,))):
+        run = tmp_path / name
+        ok(cli("init", PENDULUM, "--run", run, *sets(box, *extra)))
+        ok(cli("collect", run, "--random"))
+        (trial,) = RunDir.open(run).ledger.trials
+        steps[name] = trial.steps
+    assert steps["plain"] < 10 and steps["feedback"] == 10
+    rd = RunDir.open(run)
+    data = read_trial(run / trial.file)
+    u_max = np.asarray(data.info.u_max)
+    T = data.controls.shape[0]
+    want = _feedback_controls(rd.rng("collect-random", 0, 1), data.states[:T], u_max)
+    assert np.array_equal(data.controls, want)
+    before = (run / trial.file).read_bytes()
+    (run / trial.file).unlink()
+    ok(cli("repair", run))
+    assert (run / trial.file).read_bytes() == before
+
+
+def test_the_random_fallback_of_an_unsafe_policy_uses_the_feedback(cli, tmp_path):
+    run = tmp_path / "R"
+    tight = 'safety.constraints=[{state = "theta_dot", low = -0.05, high = 0.05}]'
+    init_and_fit(cli, run, tight, FEEDBACK, "safety.epsilon=0.999", "safety.xi_raises=0")
+    ok(cli("optimize", run))
+    assert figures(run, 1)["applied"] == "random"
+    ok(cli("rollout", run))
+    rd = RunDir.open(run)
+    trial = rd.ledger.trials[-1]
+    data = read_trial(run / trial.file)
+    u_max = np.asarray(data.info.u_max)
+    T = data.controls.shape[0]
+    want = _feedback_controls(rd.rng("rollout-random", 1), data.states[:T], u_max)
+    assert np.array_equal(data.controls, want)
 
 
 def test_the_log_penalty_is_the_objective_optimised(cli, tmp_path):
