@@ -164,6 +164,14 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     }
 
 
+def _curve(interaction_s: list[float], runs: int) -> dict[str, list[float]]:
+    """The steps of the solved curve: after the k-th sorted time, (k + 1) / runs solved."""
+    return {
+        "interaction_s": interaction_s,
+        "fraction_solved": [(k + 1) / runs for k in range(len(interaction_s))],
+    }
+
+
 def summarize_sweep(
     directory: str | Path,
     *,
@@ -232,10 +240,7 @@ def summarize_sweep(
                 "wall_first_s_median": _stats(
                     [row["wall_first_s"] for row in done if row.get("wall_first_s") is not None]
                 )["median"],
-                "curve": {
-                    "interaction_s": inter,
-                    "fraction_solved": [(k + 1) / n for k in range(len(inter))],
-                },
+                "curve": _curve(inter, n),
             }
         )
     # 3) baselines
@@ -270,10 +275,7 @@ def summarize_sweep(
                     )
                     for p in points
                 },
-                "curve": {
-                    "interaction_s": inter,
-                    "fraction_solved": [(k + 1) / n for k in range(len(inter))],
-                },
+                "curve": _curve(inter, n),
             }
         )
     return {
