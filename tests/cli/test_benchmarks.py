@@ -208,3 +208,28 @@ def test_the_model_free_results_file(tmp_path):
     assert (doc["system"], doc["dt"], doc["horizon"]) == ("pendulum", 0.1, 1.0)
     assert doc["seeds"][0]["evals"] == [[1000, 1], [2000, 4]] and doc["seeds"][1] == unsolved
     assert [p.name for p in tmp_path.iterdir()] == ["sac.json"]
+
+
+def test_reach_finds_the_first_step_at_a_threshold(runs):
+    """benchmarks/reach.py on a 2-iteration pendulum run (a random trial, then two learned
+    ones of 10 steps): the first step at a threshold per learned trial, from the trial files."""
+    from pilco_cli.trials import read_trial
+
+    rb = bench("reach")
+    assert rb.first_reach(np.array([0.0, 0.5, 0.2, 0.7]), 0.5, True) == 1
+    assert rb.first_reach(np.array([0.0, 0.5]), 0.6, True) is None
+    assert rb.first_reach(np.array([0.0, -0.5, -0.9]), -0.6, False) == 2
+    run = runs["ok"]
+    trials = [read_trial(run / t["file"]) for t in ledger(run)["trials"]]
+    theta = [t.states[:, 1] for t in trials[1:]]  # the learned trials' theta
+    # a threshold the second learned trial reaches first (or both, the first earlier)
+    level = float(max(theta[1]))
+    r = rb.reach(run, "theta", level, True, within=2)
+    k1 = rb.first_reach(theta[0], level, True)
+    assert r["trials"] == [(k1, float(theta[0].max())), (int(np.argmax(theta[1])), level)]
+    first = 0 if k1 is not None else 1
+    assert r["reached"] and r["interaction"] == pytest.approx(0.1 * 10 * (first + 2))
+    assert not rb.reach(run, "theta", level + 10.0, True, within=2)["reached"]
+    # within 1: only the first learned trial counts
+    assert rb.reach(run, "theta", level, True, within=1)["reached"] == (k1 is not None)
+    assert rb.run_dirs([run]) == [run]
