@@ -15,7 +15,10 @@ N(0, diag(0.1, 0.5, 2, 2)²) (fixed seed), each timed alone (``time.perf_counter
 printed: median, 99th percentile, mean and maximum in µs.
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/guard_latency.py [--calls N]
-[--n-train N]``
+[--n-train N] [--lookahead K]``
+
+``--lookahead K`` times the guard that also checks K - 1 states along the model's mean path
+under the braking backup u = -5 ẋ (``safety.guard.lookahead``): K point predictions a step.
 """
 
 from __future__ import annotations
@@ -47,6 +50,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=CALLS)
     parser.add_argument("--n-train", type=int, default=N_TRAIN)
+    parser.add_argument(
+        "--lookahead", type=int, default=1, help="states checked (safety.guard.lookahead)"
+    )
     args = parser.parse_args()
     # 1) a GP of the cart-pole's size on random-control transitions
     config = load_config(CONFIG)
@@ -68,8 +74,12 @@ def main() -> None:
     A[0, 0] = 1.0
     A[1, D + 1] = -config.cost.length
     box = BoxConstraints(A, [-0.4, -0.45], [0.4, np.inf], ("x", "tip_y"))
-    guard = OnlineGuard(gp, imap, box, 0.05)
     u_max = np.asarray(system.u_max, dtype=np.float64)
+
+    def backup(x: np.ndarray) -> np.ndarray:  # the braking law of configs/cartpole_track.toml
+        return np.array([-5.0 * x[1]])
+
+    guard = OnlineGuard(gp, imap, box, 0.05, lookahead=args.lookahead, backup=backup, u_max=u_max)
     controller = policy_controller(initial_policy(config, system, rng), u_max, imap.angle_indices)
     # 3) states, timing
     xs = np.random.default_rng(1).normal(size=(args.calls + WARMUP, 4))
@@ -86,7 +96,8 @@ def main() -> None:
     p = np.array([guard.violation_probability(xs[i], us[i]) for i in range(WARMUP)])
     print(
         f"guard on a cart-pole GP of n = {gp.n} training points, E = {gp.E} outputs, "
-        f"D = {gp.D} inputs; box |x| <= 0.4 m, tip height >= -0.45 m"
+        f"D = {gp.D} inputs; box |x| <= 0.4 m, tip height >= -0.45 m; lookahead "
+        f"{args.lookahead} (backup u = -5 x_dot)"
     )
     print(
         f"numpy {np.__version__}, Python {platform.python_version()}, {platform.machine()}, "

@@ -31,6 +31,7 @@ Derivatives are with respect to ``(m, s)`` in the symmetric convention of
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -262,7 +263,12 @@ def extended_state(x: np.ndarray, angle_indices) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class OnlineGuard:
-    """One-step risk of a control from a measured state, under the GP model (README "Safety").
+    """Risk of a control from a measured state, under the GP model (README "Safety").
+
+    With ``lookahead`` = 1 the risk is that of the next state; with k > 1 also that of the
+    k - 1 states after it if the backup controller took over from the next step on: "can the
+    backup still keep the system inside after this control?", so that a takeover comes while
+    there is room to brake (:meth:`violation_probability`).
 
     Attributes
     ----------
@@ -273,14 +279,27 @@ class OnlineGuard:
         On the extended state ``[x, sin/cos]`` (N = D + 2 A).
     threshold : float
         Violation probability above which :meth:`unsafe` says so.
+    lookahead : int
+        Number of future states checked (>= 1).
+    backup : callable, optional
+        The backup controller, state (D,) -> control (F,) (needed when ``lookahead`` > 1).
+    u_max : ndarray of shape (F,), optional
+        Bounds the backup's controls are clipped to, as the trial clips them (None: none).
     """
 
     gp: GP
     imap: InputMap
     box: BoxConstraints
     threshold: float
+    lookahead: int = 1
+    backup: Callable[[np.ndarray], np.ndarray] | None = None
+    u_max: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if int(self.lookahead) != self.lookahead or self.lookahead < 1:
+            raise ValueError(f"lookahead must be an integer >= 1, got {self.lookahead}")
+        if self.lookahead > 1 and self.backup is None:
+            raise ValueError("a lookahead beyond the next state needs the backup controller")
         # derived arrays of the point prediction, computed once per guard (not a cache: a
         # function of the fields alone): per output the centred training inputs scaled by
         # the inverse length scales and their squared norms
@@ -305,19 +324,18 @@ class OnlineGuard:
         var = np.maximum(gp.sf2 - np.einsum("en,en->e", ik, k), 0.0)
         return mean, var
 
-    def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
-        """``1 - P(x_{t+1} in box)`` for the control ``u`` applied at the measured state ``x``.
+    def _step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """The mean next state from ``x`` under ``u`` and ``1 - P(next state in box)``.
 
         Steps
         -----
         1) the GP at the deterministic input ``[augment(x), u]``: the change Δ has mean
            ``μ_a`` and variance ``var_a + σ²_ε,a`` per state, independent across states
            (independent GPs at a deterministic input);
-        2) ``x_{t+1} ~ N(x + μ, diag(var))``; its trig features by exact moments
+        2) ``x' ~ N(x + μ, diag(var))``; its trig features by exact moments
            (:class:`core.trig.TrigBlock`);
         3) ``log P`` of the box (:class:`BoxConstraints`) and ``1 - P = -expm1(log P)``.
         """
-        x = np.asarray(x, dtype=float)
         # 1) the model at a point
         q = np.concatenate([augment(x, self.imap.angle_indices), np.asarray(u, float)])
         mean, var = self._point(q)
@@ -327,7 +345,35 @@ class OnlineGuard:
         if self.imap.angle_indices:
             joint, _ = append(joint, TrigBlock(), np.asarray(self.imap.angle_indices))
         # 3) the box
-        return float(-np.expm1(self.box(joint.m, joint.s).log_p))
+        return x + mean, float(-np.expm1(self.box(joint.m, joint.s).log_p))
+
+    def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The risk of applying the control ``u`` at the measured state ``x``.
+
+        ``lookahead`` = 1: ``1 - P(x_{t+1} in box)``, exact under the model's one-step
+        predictive at a point. k > 1: the largest of ``1 - P(x_{t+j} in box)``, j = 1..k, where
+        ``x_{t+j}`` (j >= 2) is predicted one step from the model's mean path: ``x_{t+1}``'s
+        mean, then the mean under the backup's (clipped) control, step after step. Each term
+        is a one-step predictive probability: the uncertainty accumulated along the path is
+        not propagated (a rollout check, not a k-step risk; README "Safety").
+
+        Steps
+        -----
+        1) the next state under ``u`` (:meth:`_step`);
+        2) j = 2..k: the backup's control at the mean path's state, the next step from it;
+           the largest violation probability.
+        """
+        x = np.asarray(x, dtype=float)
+        # 1) the control asked for
+        x, p = self._step(x, u)
+        # 2) then the backup along the mean path
+        for _ in range(self.lookahead - 1):
+            ub = np.asarray(self.backup(x), dtype=float).reshape(-1)
+            if self.u_max is not None:
+                ub = np.clip(ub, -self.u_max, self.u_max)
+            x, pj = self._step(x, ub)
+            p = max(p, pj)
+        return p
 
     def unsafe(self, x: np.ndarray, u: np.ndarray) -> tuple[bool, float]:
         """Whether the violation probability exceeds the threshold, and that probability."""

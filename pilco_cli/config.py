@@ -719,6 +719,15 @@ class GuardConfig(_Section):
         description="the feedback terms of backup = 'damping', e.g. "
         "[{state = 'x_dot', gain = 5.0}]",
     )
+    lookahead: int = Field(
+        1,
+        ge=1,
+        le=50,
+        description="future states the guard checks (count): 1 the next one; k > 1 also the "
+        "k - 1 after it along the model's mean path with the backup in control from the "
+        "next step on, each by its one-step predictive, the largest risk counting (a "
+        "takeover while the backup still has room to brake)",
+    )
 
     @model_validator(mode="after")
     def _backup_terms(self) -> GuardConfig:

@@ -509,8 +509,16 @@ def _safe_trial(
         from pilco_cli.stages.fit import MODEL_FILE
 
         gp = load_model(rd.iter_dir(it) / MODEL_FILE)
-        guard = OnlineGuard(gp, input_map(system), box, sc.guard.threshold).unsafe
         backup = backup_controller(config, system)
+        guard = OnlineGuard(
+            gp,
+            input_map(system),
+            box,
+            sc.guard.threshold,
+            lookahead=sc.guard.lookahead,
+            backup=backup,
+            u_max=u_max,
+        ).unsafe
     # 4) run
     return run_safe_trial(
         system,

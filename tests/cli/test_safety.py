@@ -263,6 +263,56 @@ def test_the_guard_takes_over_and_marks_the_trial(cli, tmp_path):
     assert g < 5 and np.all(controls[g:] == 0.0) and np.all(controls[:g] != 0.0)
 
 
+def test_the_guard_looks_ahead_with_the_backup(cli, tmp_path):
+    """safety.guard.lookahead = 3: the recorded takeover probability is the lookahead guard's
+    (core.safety.OnlineGuard with the run's model, box, backup and bounds) at that step, not
+    the one-step guard's."""
+    from core.rollout import policy_controller
+    from core.safety import OnlineGuard
+    from pilco_cli.artifacts import load_model
+    from pilco_cli.build import input_map, safety_constraints
+    from pilco_cli.stages.rollout import backup_controller
+    from pilco_cli.systems import build_system
+
+    run = tmp_path / "R"
+    wide = 'safety.constraints=[{state = "theta_dot", low = -5.0, high = 5.0}]'
+    init_and_fit(
+        cli,
+        run,
+        wide,
+        "safety.guard.enabled=true",
+        "safety.guard.threshold=1e-300",
+        'safety.guard.backup="damping"',
+        # a backup that speeds the pendulum up: the risk grows along the lookahead
+        'safety.guard.damping=[{state = "theta_dot", gain = -2.0}]',
+        "safety.guard.lookahead=3",
+    )
+    ok(cli("optimize", run))
+    ok(cli("rollout", run))
+    f = figures(run, 1, "rollout")
+    g = f["guard_step"]
+    assert f["guarded"] and g is not None
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    trial = read_trial(run / rd.ledger.trials[-1].file)
+    policy, _ = load_policy(run / "iter-001" / "policy.npz")
+    u_max = np.asarray(trial.info.u_max)
+    x0 = trial.states[g]  # the policy's control there is what the guard judged
+    u0 = policy_controller(policy, u_max, system.angle_indices)(x0)
+    args = (load_model(run / "iter-001" / "model.npz"), input_map(system))
+    box = safety_constraints(config, system)
+    backup = backup_controller(config, system)
+    g3 = OnlineGuard(*args, box, 1e-300, lookahead=3, backup=backup, u_max=u_max)
+    g1 = OnlineGuard(*args, box, 1e-300)
+    assert f["guard_probability"] == g3.violation_probability(x0, u0)
+    assert g3.violation_probability(x0, u0) > g1.violation_probability(x0, u0)  # it matters here
+    user_error(
+        cli("init", PENDULUM, "--run", tmp_path / "B", *sets(wide, "safety.guard.lookahead=0")),
+        "safety.guard.lookahead",
+    )
+
+
 def test_a_trial_leaving_the_box_is_end_stopped_and_flagged(cli, tmp_path):
     run = tmp_path / "R"
     box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'

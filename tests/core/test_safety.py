@@ -286,6 +286,46 @@ def test_guard_takeover_hands_the_rest_of_the_trial_to_the_backup():
     assert trial.states.shape == (21, 1) and np.allclose(trial.states[2:, 0], 0.2)
 
 
+def test_guard_lookahead_is_the_largest_one_step_risk_along_the_backups_mean_path():
+    """lookahead k: the next state under the control, then k - 1 steps of the backup from the
+    mean path, each by its one-step predictive; checked against a loop of core.gp.predict."""
+    from core.dataset import augment
+    from core.gp import predict
+    from core.safety import OnlineGuard
+
+    system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=5)
+    A = np.zeros((1, imap.D + 2))
+    A[0, 0] = 1.0
+    box = BoxConstraints(A, [-0.2], [0.2])
+    u_max = np.array([10.0])
+
+    def backup(x):
+        return np.array([-40.0 * x[1]])  # clipped to 10 N by the guard
+
+    x, u = np.array([0.1, 0.8, 0.2, 0.3]), np.array([6.0])
+    one = OnlineGuard(gp, imap, box, 0.05)
+    g = OnlineGuard(gp, imap, box, 0.05, lookahead=4, backup=backup, u_max=u_max)
+    # the independent loop
+    risks, z, uj = [], x, u
+    for _ in range(4):
+        pr = predict(gp, np.concatenate([augment(z, imap.angle_indices), uj]))
+        m, sd = z + pr.mean, np.sqrt(pr.var + gp.sn2)
+        risks.append(float(norm.cdf((-0.2 - m[0]) / sd[0]) + norm.sf((0.2 - m[0]) / sd[0])))
+        z, uj = m, np.clip(backup(m), -u_max, u_max)
+    p = g.violation_probability(x, u)
+    assert p == pytest.approx(max(risks), rel=1e-9, abs=1e-15)
+    assert one.violation_probability(x, u) == pytest.approx(risks[0], rel=1e-9, abs=1e-15)
+    assert p >= one.violation_probability(x, u)
+    assert max(risks[1:]) > risks[0]  # the case tested: the risk lies beyond the next step
+    # lookahead 1 with a backup given is the one-step guard
+    same = OnlineGuard(gp, imap, box, 0.05, lookahead=1, backup=backup, u_max=u_max)
+    assert same.violation_probability(x, u) == one.violation_probability(x, u)
+    with pytest.raises(ValueError, match="needs the backup controller"):
+        OnlineGuard(gp, imap, box, 0.05, lookahead=2)
+    with pytest.raises(ValueError, match="integer >= 1"):
+        OnlineGuard(gp, imap, box, 0.05, lookahead=0, backup=backup)
+
+
 def test_guard_point_prediction_equals_the_gp_prediction():
     from core.gp import predict
     from core.safety import OnlineGuard
