@@ -59,7 +59,7 @@ from core.policy import LinearPolicy, RBFPolicy, init_rbf_policy
 from core.rollout import random_controller
 from core.safety import BoxConstraints
 from core.systems.base import System
-from pilco_cli.config import Config
+from pilco_cli.config import Config, DampingTerm
 from pilco_cli.errors import UserError
 
 __all__ = [
@@ -335,7 +335,7 @@ def initial_policy(
     return LinearPolicy(A, np.zeros(imap.F))
 
 
-def feedback_law(system: System, terms) -> Callable[[np.ndarray], np.ndarray]:
+def feedback_law(system: System, terms: list[DampingTerm]) -> Callable[[np.ndarray], np.ndarray]:
     """``x -> -Σ gain · x[state]`` over ``terms`` (:class:`pilco_cli.config.DampingTerm`),
     the same value on every control, of shape (F,): the guard's damping backup and the
     feedback of random exploration (``safety.random_feedback``)."""
