@@ -3,7 +3,7 @@ goal where it differs from pilco's success criterion (issue 16: MountainCarConti
 "reaches the goal", position >= 0.45 at some step of a trial, against pilco's stricter
 "stays beyond 0.45 for the last 20 steps").
 
-Per run (a run directory, or every run of a sweep directory): per learned trial (source
+Per run (a run directory, or every done run of a sweep directory): per learned trial (source
 ``policy``, in order) the first step at which the state is at least ``--at-least`` (or at most
 ``--at-most``), or ``-`` with the extreme reached; then whether one of the first ``--within``
 learned trials reached it, and the interaction time (steps × dt, random trials included) up
@@ -24,15 +24,18 @@ from pilco_cli.sweep import LEDGER, load_sweep
 from pilco_cli.trials import read_trial
 
 
-def run_dirs(paths: list[Path]) -> list[Path]:
-    """The run directories named, with a sweep directory standing for its runs."""
-    out = []
+def run_dirs(paths: list[Path]) -> tuple[list[Path], int]:
+    """The run directories named, with a sweep directory standing for its done runs; and the
+    number of a sweep's runs left out (not done)."""
+    out, left = [], 0
     for p in paths:
         if (p / LEDGER).is_file():
-            out += [p / r.id for r in load_sweep(p).runs if (p / r.id / "run.json").is_file()]
+            runs = load_sweep(p).runs
+            out += [p / r.id for r in runs if r.state == "done"]
+            left += sum(r.state != "done" for r in runs)
         else:
             out.append(p)
-    return out
+    return out, left
 
 
 def first_reach(values: np.ndarray, threshold: float, above: bool) -> int | None:
@@ -72,7 +75,7 @@ def main() -> None:
     above = args.at_least is not None
     threshold = args.at_least if above else args.at_most
     sign = ">=" if above else "<="
-    runs = run_dirs(args.dirs)
+    runs, left = run_dirs(args.dirs)
     reached = 0
     for run in runs:
         r = reach(run, args.state, threshold, above, args.within)
@@ -86,7 +89,8 @@ def main() -> None:
             f"{run}: {args.state} {sign} {threshold:g} first at step "
             f"{', '.join(cells) or '(no learned trial)'}; within {args.within}: {when}"
         )
-    print(f"reached within {args.within} learned trials: {reached} of {len(runs)} runs")
+    print(f"reached within {args.within} learned trials: {reached} of {len(runs)} runs", end="")
+    print(f" ({left} run(s) of the sweep(s) not done, left out)" if left else "")
 
 
 if __name__ == "__main__":

@@ -232,4 +232,4 @@ def test_reach_finds_the_first_step_at_a_threshold(runs):
     assert not rb.reach(run, "theta", level + 10.0, True, within=2)["reached"]
     # within 1: only the first learned trial counts
     assert rb.reach(run, "theta", level, True, within=1)["reached"] == (k1 is not None)
-    assert rb.run_dirs([run]) == [run]
+    assert rb.run_dirs([run]) == ([run], 0)
