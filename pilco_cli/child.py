@@ -6,6 +6,12 @@ ends (``prctl(PR_SET_PDEATHSIG)``), and exits at once if that parent (``PARENT_P
 already gone: so a worker that is killed mid-run takes its run with it, and the retry of the
 task on another worker finds the run's lock free (the run resumes from its files, as after
 any kill). Elsewhere the run outlives a killed worker; the retry then waits for its lock.
+
+``python -m pilco_cli.child PARENT_PID --exec SIGNAL PROGRAM ARGS...`` does the same for any
+program: it asks for SIGNAL (a number) on the parent's end, then replaces itself with
+PROGRAM (``os.execvp``; the request survives the exec). ``pilco view`` starts the rerun
+server this way (:func:`exec_argv`), instead of a ``preexec_fn``, which would run Python in
+the forked child of a process that may have threads (JAX's).
 """
 
 from __future__ import annotations
@@ -19,18 +25,36 @@ import sys
 PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent(parent: int) -> None:
-    """Arrange SIGKILL on the parent's end (Linux); exit now if ``parent`` is gone already."""
+def die_with_parent(parent: int, sig: int = signal.SIGKILL) -> None:
+    """Arrange ``sig`` on the parent's end (Linux); exit now if ``parent`` is gone already."""
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
     if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(128 + signal.SIGKILL)
+        os._exit(128 + int(sig))
+
+
+def exec_argv(argv: list[str], sig: int) -> list[str]:
+    """The command line that runs ``argv`` as a program ending with this process (by ``sig``)
+    on Linux; ``argv`` itself elsewhere (no parent-death signal there)."""
+    if not sys.platform.startswith("linux"):
+        return list(argv)
+    head = [sys.executable, "-m", "pilco_cli.child", str(os.getpid()), "--exec", str(int(sig))]
+    return [*head, *argv]
 
 
 def main() -> None:
-    """Entry point: the parent's pid, then the pilco command line."""
-    die_with_parent(int(sys.argv[1]))
+    """Entry point: the parent's pid, then the pilco command line (or ``--exec``)."""
+    parent = int(sys.argv[1])
+    if sys.argv[2:3] == ["--exec"]:
+        sig, argv = int(sys.argv[3]), sys.argv[4:]
+        die_with_parent(parent, sig)
+        try:
+            os.execvp(argv[0], argv)
+        except OSError as e:
+            sys.stderr.write(f"error: cannot start {argv[0]}: {e}\n")
+            os._exit(127)
+    die_with_parent(parent)
     from pilco_cli.app import main as pilco
 
     sys.argv = ["pilco", *sys.argv[2:]]

@@ -43,12 +43,13 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import typer
 
+from pilco_cli.child import exec_argv
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.recording import (
@@ -170,14 +171,18 @@ def web_url(web_port: int, grpc_port: int) -> str:
     return f"http://{HOST}:{web_port}/?url=rerun%2Bhttp%3A%2F%2F{HOST}%3A{grpc_port}%2Fproxy"
 
 
+def _cannot_start(program: str, why: object) -> UserError:
+    return UserError(
+        f"cannot start the rerun viewer {program} ({why}); reinstall it with "
+        "`pip install --force-reinstall rerun-sdk`, or point RERUN_CLI_PATH at one"
+    )
+
+
 def _popen(argv: Sequence[str], **kwargs) -> subprocess.Popen:
     try:
         return subprocess.Popen(list(argv), env=viewer_env(), **kwargs)
     except OSError as e:
-        raise UserError(
-            f"cannot start the rerun viewer {argv[0]} ({e}); reinstall it with "
-            "`pip install --force-reinstall rerun-sdk`, or point RERUN_CLI_PATH at one"
-        ) from None
+        raise _cannot_start(argv[0], e) from None
 
 
 def _spawn(argv: Sequence[str]) -> None:
@@ -209,24 +214,6 @@ def _listening(port: int) -> bool:
             return True
     except OSError:
         return False
-
-
-def _die_with_parent() -> Callable[[], None] | None:
-    """On Linux, a ``preexec_fn`` that has the child get SIGTERM when pilco dies (even by
-    SIGKILL): ``prctl(PR_SET_PDEATHSIG)``. None elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return None
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    parent = os.getpid()
-
-    def preexec() -> None:
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
-        if os.getppid() != parent:  # pilco died before the prctl
-            os._exit(1)
-
-    return preexec
 
 
 class _Stop(Exception):
@@ -294,7 +281,9 @@ def serve_web(argv: Sequence[str], grpc_port: int, web_port: int) -> int:
         old = {}
     proc: subprocess.Popen | None = None
     try:
-        proc = _popen(argv, preexec_fn=_die_with_parent())
+        if shutil.which(argv[0]) is None:  # the trampoline would only fail after starting
+            raise _cannot_start(argv[0], "not found or not executable")
+        proc = _popen(exec_argv(list(argv), signal.SIGTERM))
         # 3) ready: both ports listen
         deadline = time.monotonic() + READY_TIMEOUT_S
         while not (_listening(grpc_port) and _listening(web_port)):

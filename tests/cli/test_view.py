@@ -309,3 +309,59 @@ def test_the_viewer_environment_turns_rerun_analytics_off_unless_opted_in():
     assert viewer_env(opted) == {**opted, "RUST_LOG": "warn"}  # rerun's own setting decides
     assert viewer_env({"RUST_LOG": "info"})["RUST_LOG"] == "info"
     assert base == {"PATH": "/bin", "FORCE_RERUN_ANALYTICS": "1"}  # not changed in place
+
+
+def test_the_exec_trampoline_runs_the_program_and_passes_its_exit_status():
+    """``python -m pilco_cli.child PID --exec SIG PROGRAM ...``: PROGRAM replaces it (same
+    pid), with its arguments and exit status; a program that cannot start is exit 127 with
+    one error line."""
+    from pilco_cli.child import exec_argv
+
+    argv = exec_argv(["/bin/sh", "-c", 'echo "$0 $1"; exit 3', "a", "b"], signal.SIGTERM)
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=30)
+    assert (r.returncode, r.stdout, r.stderr) == (3, "a b\n", "")
+    r = subprocess.run(
+        exec_argv(["/no/such/program"], signal.SIGTERM), capture_output=True, text=True
+    )
+    assert r.returncode == 127
+    assert r.stderr == "error: cannot start /no/such/program: [Errno 2] No such file or directory\n"
+
+
+def test_the_exec_trampolines_program_ends_with_its_parent(tmp_path):
+    """The parent-death signal survives the exec: a parent killed by SIGKILL takes the
+    program with it (SIGTERM here), as the rerun server goes with a killed `pilco view`."""
+    pidfile = tmp_path / "pid"
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import signal, subprocess, sys, time\n"
+            "from pilco_cli.child import exec_argv\n"
+            "p = subprocess.Popen(exec_argv(['sleep', '120'], signal.SIGTERM))\n"
+            f"open({str(pidfile)!r}, 'w').write(str(p.pid))\n"
+            "time.sleep(120)\n",
+        ]
+    )
+    deadline = time.monotonic() + 30
+    while not pidfile.exists() or not pidfile.read_text():
+        assert time.monotonic() < deadline and parent.poll() is None
+        time.sleep(0.05)
+    child = int(pidfile.read_text())
+    while b"sleep" not in Path(f"/proc/{child}/cmdline").read_bytes():  # exec'd
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    parent.kill()
+    parent.wait(timeout=30)
+    while not gone(child):
+        assert time.monotonic() < deadline, "the program outlived its parent"
+        time.sleep(0.05)
+
+
+def test_a_viewer_that_is_not_there_is_an_error_before_anything_starts(cli, run, monkeypatch):
+    def refuse(argv, **kwargs):
+        raise AssertionError(f"a server was started: {argv}")
+
+    monkeypatch.setattr(view_stage, "_popen", refuse)
+    monkeypatch.setenv("RERUN_CLI_PATH", "/no/such/rerun")
+    result = cli("view", run, "--web", "--port", free_port(), "--web-port", free_port())
+    user_error(result, "cannot start the rerun viewer /no/such/rerun", "RERUN_CLI_PATH")
