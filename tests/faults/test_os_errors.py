@@ -1,22 +1,21 @@
-"""Faults of the machine while pilco writes: a file-size limit (EFBIG), a directory not writable
-(EACCES), a full disk (ENOSPC).
+"""Faults of the machine while pilco writes: a file-size limit (EFBIG), a directory not
+writable (EACCES), a full disk (ENOSPC).
 
-Each fault is provoked in a ``pilco`` subprocess (:data:`CHILD`): EFBIG with
-``RLIMIT_FSIZE`` (SIGXFSZ ignored, so the write fails instead of killing the process) at sizes
-that make different files fail first; EACCES with a directory of mode 0o555, the child
-running without the capabilities that let root write anyway (``CAP_DAC_OVERRIDE``, ...:
-dropped from its bounding set before exec, see :func:`_unprivileged`) when the tests run as
-root; ENOSPC on a tiny tmpfs where this process may mount one. Each time: exit code 2, no
-traceback, exactly one ``error:`` line naming the path, the errno and the fix, no stage left
-``running`` in run.json (unless run.json itself could not be saved: then the error names
-run.json and ``pilco status`` shows the stage as ``interrupted``), no partial file; then,
-with the fault removed, ``pilco run`` finishes with the trials (bytes) and arrays of an
-uninterrupted run made once per module.
+Each fault is provoked in a ``pilco`` subprocess (:data:`CHILD`): EFBIG with ``RLIMIT_FSIZE``
+(SIGXFSZ ignored, so the write fails instead of killing the process) at sizes that make
+different files fail first; EACCES with a directory of mode 0o555, the child running without
+the capabilities that let root write anyway (``CAP_DAC_OVERRIDE``, ...: dropped from its
+bounding set before it executes itself again, see :data:`CHILD`) when the tests run as root;
+ENOSPC on a tiny tmpfs where this process may mount one. Each time: exit code 2, no traceback,
+exactly one ``error:`` line naming the path, the errno and the fix, no stage left ``running``
+in run.json (unless run.json itself could not be saved: then the error names run.json and
+``pilco status`` shows the stage as ``interrupted``), no partial file; then, with the fault
+removed, ``pilco run`` finishes with the trials (bytes) and arrays of an uninterrupted run
+made once per module.
 """
 
 from __future__ import annotations
 
-import ctypes
 import errno
 import json
 import os
@@ -40,9 +39,22 @@ from tests.cli.test_run import npz, tiny
 
 REPO = Path(__file__).resolve().parents[2]
 
-#: ``python -c CHILD ARGS...`` runs ``pilco ARGS...`` with the file-size limit FAULT_FSIZE.
+#: ``python -c CHILD ARGS...`` runs ``pilco ARGS...`` with the file-size limit FAULT_FSIZE;
+#: with FAULT_UNPRIVILEGED=1 (and root) it first drops root's power over file modes
+#: (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH, CAP_FOWNER) from its bounding set and executes
+#: itself again, so that mode 0o555 means read-only: the bounding set limits what the next
+#: program gets (no ``preexec_fn``: that would run Python in a fork of the test process,
+#: which has JAX's threads).
 CHILD = r"""
 import faulthandler, os, resource, signal, sys
+if os.environ.get("FAULT_UNPRIVILEGED") == "1" and os.geteuid() == 0:
+    import ctypes
+    libc = ctypes.CDLL(None, use_errno=True)
+    for cap in (1, 2, 3):  # PR_CAPBSET_DROP = 24
+        if libc.prctl(24, cap, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
+    os.environ["FAULT_UNPRIVILEGED"] = "dropped"
+    os.execv(sys.executable, sys.orig_argv)
 faulthandler.dump_traceback_later(90, exit=True)  # a hang shows where
 n = os.environ.get("FAULT_FSIZE")
 if n:
@@ -53,27 +65,16 @@ sys.argv = ["pilco", *sys.argv[1:]]
 main()
 """
 
-_PR_CAPBSET_DROP = 24
-#: CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH, CAP_FOWNER: what lets root ignore file modes.
-_DAC_CAPS = (1, 2, 3)
-
-
-def _unprivileged() -> None:
-    """preexec_fn: drop root's power over file modes, so that mode 0o555 means read-only."""
-    if os.geteuid() != 0:
-        return
-    libc = ctypes.CDLL(None, use_errno=True)
-    for cap in _DAC_CAPS:
-        if libc.prctl(_PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
-            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
-
 
 def pilco(*args, fsize: int | None = None, unprivileged: bool = False):
     """Run ``pilco ARGS`` in a subprocess, with a file-size limit or without DAC power."""
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     env.pop("FAULT_FSIZE", None)
+    env.pop("FAULT_UNPRIVILEGED", None)
     if fsize is not None:
         env["FAULT_FSIZE"] = str(fsize)
+    if unprivileged:
+        env["FAULT_UNPRIVILEGED"] = "1"
     return subprocess.run(
         [sys.executable, "-c", CHILD, *map(str, args)],
         env=env,
@@ -81,7 +82,6 @@ def pilco(*args, fsize: int | None = None, unprivileged: bool = False):
         capture_output=True,
         text=True,
         timeout=120,
-        preexec_fn=_unprivileged if unprivileged else None,
     )
 
 
