@@ -84,6 +84,27 @@ def predicted_successes(run_dir: Path, ledger: dict) -> tuple[int, int]:
     return failed, false_ok
 
 
+def stage_seconds(ledger: dict[str, Any]) -> float:
+    """The summed durations (finished - started) of a run's finished stages, s.
+
+    ``ledger`` is run.json's content. Every stage record with both times counts once (the
+    run-wide ``run`` stage, which spans the others, does not): the time the run's work took,
+    over however many calls and interruptions made it, without the time between them (a
+    stage interrupted and redone counts its last attempt only).
+    """
+    records = [r for name, r in ledger["stages"].items() if name != "run"]
+    records += [r for it in ledger["iterations"].values() for r in it["stages"].values()]
+    return float(
+        sum(
+            (
+                datetime.fromisoformat(r["finished"]) - datetime.fromisoformat(r["started"])
+            ).total_seconds()
+            for r in records
+            if r.get("started") and r.get("finished")
+        )
+    )
+
+
 def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0) -> dict[str, Any]:
     """The figures of one run (module docstring).
 
@@ -95,14 +116,15 @@ def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0)
     3. The model bias: the median of predicted J / actual cost over the learned trials up to
        the first success (all when none succeeded); the failed learned trials and those the
        model predicted to succeed (:func:`predicted_successes`).
-    4. The wall time from ``pilco init`` to the end of the first successful trial's rollout.
+    4. The wall time from ``pilco init`` to the end of the first successful trial's rollout;
+       the stage time (:func:`stage_seconds`).
 
     Returns
     -------
     dict
         ``trials``, ``first_success``, ``interaction_s``, ``total_interaction_s``,
         ``last_success``, ``solved``, ``long_success``, ``long_robust``, ``bias``, ``failed``,
-        ``false_ok``, ``wall_first_s`` (None where it does not apply).
+        ``false_ok``, ``wall_first_s`` (None where it does not apply), ``stage_s``.
     """
     from pilco_cli.config import load_config
 
@@ -134,7 +156,8 @@ def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0)
     ]
     row["bias"] = statistics.median(ratios) if ratios else None
     row["failed"], row["false_ok"] = predicted_successes(run_dir, ledger)
-    # 4) wall time to the first success
+    # 4) wall time to the first success; the time the stages took
+    row["stage_s"] = stage_seconds(ledger)
     row["wall_first_s"] = None
     for it in ledger["iterations"].values():
         rollout = it["stages"].get("rollout", {})

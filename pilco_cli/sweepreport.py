@@ -8,17 +8,19 @@ no scripts).
 Contents
 --------
 Per grid point: the runs done and failed, the success rate (runs with a successful trial),
-the interaction time to the first success over the successful runs (median, quartiles,
-best, worst), how many runs met the stopping rule (``solved``: the last
+the interaction time to the first success over the successful runs (median, quartiles, best,
+worst), how many runs met the stopping rule (``solved``: the last
 ``loop.success.consecutive`` trials succeeded), the wall time (median per run, and to the
-first success). The curve the PILCO papers show: the fraction of a grid point's runs that
-had a successful trial against the total interaction time, one line per grid point. A table
-per grid point with one row per seed (:func:`pilco_cli.runsummary.summarise_run`). With
-``long_s`` > 0 the final policies also run longer trials on the system (off by default: the
-report then only reads files). With baselines (the ``--json`` files of
-``benchmarks/model_free.py``, :class:`Baseline`): per baseline the same figures over its
-seeds, the ratio of its median interaction time to each grid point's, and its line on the
-curve (then drawn on a logarithmic time axis).
+first success) and the stage time (the summed durations of a run's stages,
+:func:`pilco_cli.runsummary.stage_seconds`: unlike the wall time of the call that finished
+it, it counts a run resumed across calls whole). The curve the PILCO papers show: the
+fraction of a grid point's runs that had a successful trial against the total interaction
+time, one line per grid point. A table per grid point with one row per seed
+(:func:`pilco_cli.runsummary.summarise_run`). With ``long_s`` > 0 the final policies also
+run longer trials on the system (off by default: the report then only reads files). With
+baselines (the ``--json`` files of ``benchmarks/model_free.py``, :class:`Baseline`): per
+baseline the same figures over its seeds, the ratio of its median interaction time to each
+grid point's, and its line on the curve (then drawn on a logarithmic time axis).
 
 summary.json (:data:`SUMMARY_VERSION`): ``sweep`` (path, config source and hash, ``--set``
 items, grid, seeds, runs per state), ``points`` (the figures above and the curve's steps),
@@ -237,6 +239,9 @@ def summarize_sweep(
                 "interaction_s": _stats(inter),
                 "solved": sum(bool(row.get("solved")) for row in done),
                 "wall_s_median": _stats([row["wall_s"] for row in done if row["wall_s"]])["median"],
+                "stage_s_median": _stats(
+                    [row["stage_s"] for row in done if row.get("stage_s") is not None]
+                )["median"],
                 "wall_first_s_median": _stats(
                     [row["wall_first_s"] for row in done if row.get("wall_first_s") is not None]
                 )["median"],
@@ -361,7 +366,8 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
         "<h2>Grid points</h2>\n",
     ]
     header = ["grid point", "runs", "done", "failed", "success rate", "median s", "q1 s", "q3 s"]
-    header += ["best s", "worst s", "solved", "median wall s", "median wall to success s"]
+    header += ["best s", "worst s", "solved", "median wall s", "median stage s"]
+    header += ["median wall to success s"]
     rows = []
     for p in summary["points"]:
         st = p["interaction_s"]
@@ -369,13 +375,16 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
         rows.append(
             [p["slug"], p["runs"], p["done"], p["failed"], rate]
             + [_seconds(st[k]) for k in ("median", "q1", "q3", "best", "worst")]
-            + [f"{p['solved']}/{p['runs']}", p["wall_s_median"], p["wall_first_s_median"]]
+            + [f"{p['solved']}/{p['runs']}", p["wall_s_median"], p["stage_s_median"]]
+            + [p["wall_first_s_median"]]
         )
     parts.append(_table(header, rows))
     parts.append(
         "<p>Interaction time to the first successful trial, over the runs that had one (random "
         "trials included); solved: the run met its stopping rule (its last trials in a row "
-        "succeeded).</p>\n"
+        "succeeded). Wall s: the <code>pilco sweep</code> call that finished the run (a run "
+        "resumed across calls counts its last call); stage s: the summed durations of the "
+        "run's stages from its run.json, over every call that ran it.</p>\n"
     )
     if summary.get("baselines"):
         parts.append("<h2>Model-free baselines</h2>\n")
@@ -413,9 +422,10 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
     if long_s:
         header += [f"{long_s:g} s ok", f"{long_s:g} s robust"]
         keys += ["long_success", "long_robust"]
-    header += ["J/cost", "failed trials", "predicted ok", "wall s", "wall to success s"]
-    header += ["attempts", "error"]
-    keys += ["bias", "failed", "false_ok", "wall_s", "wall_first_s", "attempts", "error"]
+    header += ["J/cost", "failed trials", "predicted ok", "wall s", "stage s"]
+    header += ["wall to success s", "attempts", "error"]
+    keys += ["bias", "failed", "false_ok", "wall_s", "stage_s", "wall_first_s", "attempts"]
+    keys += ["error"]
     for p in summary["points"]:
         parts.append(f"<h2>Per seed: {e(p['slug'])}</h2>\n")
         parts.append(f"<p>{e(', '.join(p['point']) or 'the base config')}</p>\n")

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 import warnings
+from datetime import datetime
 
 import numpy as np
 import psutil
@@ -395,6 +396,8 @@ def test_report_figures(report):
     )
     assert good["interaction_s"] == dict.fromkeys(("median", "q1", "q3", "best", "worst"), 2.0)
     assert good["curve"] == {"interaction_s": [2.0, 2.0], "fraction_solved": [0.5, 1.0]}
+    stage = [r["stage_s"] for r in s["runs"] if r["slug"] == "threshold-2.0"]
+    assert good["stage_s_median"] == pytest.approx(float(np.median(stage)))
     assert (bad["successes"], bad["success_rate"], bad["interaction_s"]["median"]) == (0, 0.0, None)
     assert bad["curve"] == {"interaction_s": [], "fraction_solved": []}
     ledger = load_sweep(out)
@@ -406,6 +409,17 @@ def test_report_figures(report):
             r.wall_s,
         )
         assert row["trials"] == 3 and row["first_success"] == r.figures["first_success"]
+        # stage time: the run's stage records (init, collect, 2 x fit/optimize/rollout)
+        led = json.loads((out / r.id / "run.json").read_text())
+        recs = [v for k, v in led["stages"].items() if k != "run"]
+        recs += [v for it in led["iterations"].values() for v in it["stages"].values()]
+        assert len(recs) == 8
+        dur = [
+            (datetime.fromisoformat(v["finished"]) - datetime.fromisoformat(v["started"]))
+            for v in recs
+        ]
+        assert row["stage_s"] == pytest.approx(sum(d.total_seconds() for d in dur), abs=1e-9)
+        assert 0.0 <= row["stage_s"] <= 600.0
         # the longer trials ran for the successful runs only (judged by their own threshold)
         assert (row["long_success"], row["long_robust"]) == (
             (True, 3) if r.point["loop.success.threshold"] == 2.0 else (None, None)
