@@ -259,21 +259,36 @@ def test_web_prints_the_address_and_a_signal_stops_the_server(run, tmp_path, sig
     assert not list(xdg.rglob("*analytics*"))  # rerun wrote no analytics config or data
 
 
+def wait_until(done, seconds: float, message: str) -> None:
+    """Poll ``done()`` until it is true; fail with ``message`` after ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while not done():
+        assert time.monotonic() < deadline, message
+        time.sleep(0.05)
+
+
 def test_the_server_does_not_outlive_a_killed_pilco(run, tmp_path):
     p, child, grpc, web, _ = web_viewer(run, tmp_path)
     p.kill()  # SIGKILL: pilco cannot forward it; the kernel tells the server (PDEATHSIG)
     p.communicate(timeout=30)
-    deadline = time.monotonic() + 20
-    while not (gone(child) and port_free(grpc) and port_free(web)):
-        assert time.monotonic() < deadline, "the rerun server outlived pilco"
-        time.sleep(0.1)
+    wait_until(
+        lambda: gone(child) and port_free(grpc) and port_free(web),
+        20,
+        "the rerun server outlived pilco",
+    )
 
 
-def test_a_busy_port_is_an_error_before_anything_starts(cli, run, monkeypatch):
+@pytest.fixture
+def no_server(monkeypatch):
+    """Fail the test if `pilco view` starts a process (the error must come before)."""
+
     def refuse(argv, **kwargs):
         raise AssertionError(f"a server was started: {argv}")
 
     monkeypatch.setattr(view_stage, "_popen", refuse)
+
+
+def test_a_busy_port_is_an_error_before_anything_starts(cli, run, no_server):
     with socket.socket() as held:
         held.bind(("127.0.0.1", 0))
         held.listen()
@@ -342,26 +357,18 @@ def test_the_exec_trampolines_program_ends_with_its_parent(tmp_path):
             "time.sleep(120)\n",
         ]
     )
-    deadline = time.monotonic() + 30
-    while not pidfile.exists() or not pidfile.read_text():
-        assert time.monotonic() < deadline and parent.poll() is None
-        time.sleep(0.05)
+    wait_until(lambda: pidfile.exists() and pidfile.read_text(), 30, "no child started")
     child = int(pidfile.read_text())
-    while b"sleep" not in Path(f"/proc/{child}/cmdline").read_bytes():  # exec'd
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+    cmdline = Path(f"/proc/{child}/cmdline")
+    wait_until(lambda: b"sleep" in cmdline.read_bytes(), 30, "the child did not exec")
     parent.kill()
     parent.wait(timeout=30)
-    while not gone(child):
-        assert time.monotonic() < deadline, "the program outlived its parent"
-        time.sleep(0.05)
+    wait_until(lambda: gone(child), 30, "the program outlived its parent")
 
 
-def test_a_viewer_that_is_not_there_is_an_error_before_anything_starts(cli, run, monkeypatch):
-    def refuse(argv, **kwargs):
-        raise AssertionError(f"a server was started: {argv}")
-
-    monkeypatch.setattr(view_stage, "_popen", refuse)
+def test_a_viewer_that_is_not_there_is_an_error_before_anything_starts(
+    cli, run, no_server, monkeypatch
+):
     monkeypatch.setenv("RERUN_CLI_PATH", "/no/such/rerun")
     result = cli("view", run, "--web", "--port", free_port(), "--web-port", free_port())
     user_error(result, "cannot start the rerun viewer /no/such/rerun", "RERUN_CLI_PATH")
