@@ -400,7 +400,7 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
                 + [f"{b['successes']}/{b['runs']}"]
                 + [_seconds(st[k]) for k in ("median", "best", "worst")]
                 + [b["wall_s_median"]]
-                + [None if r is None else f"{r:.0f}×" for r in ratios]
+                + [None if r is None else f"{r:.3g}×" for r in ratios]
             )
         parts.append(_table(header, rows))
         parts.append(
