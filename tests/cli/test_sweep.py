@@ -531,6 +531,11 @@ def test_report_with_a_model_free_baseline(cli, reference, tmp_path):
     assert page.errors == [] and page.stack == []
     (row,) = [r for r in page.rows if r and r[0] == "SAC (test)"]
     assert row == ["SAC (test)", "sac.json", "3", "3", "2/3", "400", "300", "500", "20", "200×", ""]
+    # a baseline faster than a grid point: its ratio below 1 is still shown
+    fast = [{"seed": 0, "steps": 10, "interaction_s": 1.0, "wall_s": 1.0, "evals": []}]
+    ok(cli("sweep-report", out, "--baseline", _baseline(tmp_path / "fast.json", seeds=fast)))
+    (row,) = [r for r in _parse(out / "report.html").rows if r and r[0] == "SAC (test)"]
+    assert row[-2:] == ["0.5×", ""]
 
 
 def test_report_refuses_a_bad_baseline(cli, reference, tmp_path):
