@@ -7,15 +7,16 @@ no scripts).
 
 Contents
 --------
-Per grid point: the runs done and failed, the success rate (runs with a successful trial),
-the interaction time to the first success over the successful runs (median, quartiles, best,
-worst), how many runs met the stopping rule (``solved``: the last
-``loop.success.consecutive`` trials succeeded), the wall time (median per run, and to the
-first success) and the stage time (the summed durations of a run's stages,
-:func:`pilco_cli.runsummary.stage_seconds`: unlike the wall time of the call that finished
-it, it counts a run resumed across calls whole). The curve the PILCO papers show: the
-fraction of a grid point's runs that had a successful trial against the total interaction
-time, one line per grid point. A table per grid point with one row per seed
+Per grid point: the runs done and failed, the success rate (the done runs with a successful
+trial, over the done runs: a sweep still under way, or with failed runs, is judged on the runs
+that finished; the runs not done are counted beside it), the interaction time to the first
+success over the successful runs (median, quartiles, best, worst), how many runs met the
+stopping rule (``solved``: the last ``loop.success.consecutive`` trials succeeded), the wall
+time (median per run, and to the first success) and the stage time (the summed durations of
+a run's stages, :func:`pilco_cli.runsummary.stage_seconds`: unlike the wall time of the call
+that finished it, it counts a run resumed across calls whole). The curve the PILCO papers show: the
+fraction of a grid point's done runs that had a successful trial against the total
+interaction time, one line per grid point. A table per grid point with one row per seed
 (:func:`pilco_cli.runsummary.summarise_run`). With ``long_s`` > 0 the final policies also
 run longer trials on the system (off by default: the report then only reads files). With
 baselines (the ``--json`` files of ``benchmarks/model_free.py``, :class:`Baseline`): per
@@ -167,7 +168,8 @@ def _stats(values: list[float]) -> dict[str, float | None]:
 
 
 def _curve(interaction_s: list[float], runs: int) -> dict[str, list[float]]:
-    """The steps of the solved curve: after the k-th sorted time, (k + 1) / runs solved."""
+    """The steps of the solved curve: after the k-th sorted time, (k + 1) / runs solved
+    (``runs``: the runs the fraction is of, the done ones for a grid point)."""
     return {
         "interaction_s": interaction_s,
         "fraction_solved": [(k + 1) / runs for k in range(len(interaction_s))],
@@ -227,6 +229,7 @@ def summarize_sweep(
         done = [row for row in mine if row["state"] == "done"]
         inter = sorted(row["interaction_s"] for row in done if row.get("interaction_s") is not None)
         n = len(mine)
+        finished = len(done)
         points.append(
             {
                 "slug": slug,
@@ -234,8 +237,9 @@ def summarize_sweep(
                 "runs": n,
                 "done": len(done),
                 "failed": sum(row["state"] == "failed" for row in mine),
+                "not_done": n - finished,
                 "successes": len(inter),
-                "success_rate": len(inter) / n if n else None,
+                "success_rate": len(inter) / finished if finished else None,
                 "interaction_s": _stats(inter),
                 "solved": sum(bool(row.get("solved")) for row in done),
                 "wall_s_median": _stats([row["wall_s"] for row in done if row["wall_s"]])["median"],
@@ -245,7 +249,7 @@ def summarize_sweep(
                 "wall_first_s_median": _stats(
                     [row["wall_first_s"] for row in done if row.get("wall_first_s") is not None]
                 )["median"],
-                "curve": _curve(inter, n),
+                "curve": _curve(inter, finished),
             }
         )
     # 3) baselines
@@ -305,7 +309,7 @@ def summarize_sweep(
 
 
 def solved_curve_png(summary: dict[str, Any]) -> bytes:
-    """Fraction of each grid point's runs with a successful trial against interaction time;
+    """Fraction of each grid point's done runs with a successful trial against interaction time;
     with baselines, their fraction of seeds solved too (dashed), on a logarithmic time axis
     from the first control period."""
     fig = Figure(figsize=(8, 4.5), layout="constrained")
@@ -325,7 +329,9 @@ def solved_curve_png(summary: dict[str, Any]) -> bytes:
         xs = [x0, *p["curve"]["interaction_s"], x_end]
         ys = [0.0, *p["curve"]["fraction_solved"]]
         ys.append(ys[-1])
-        ax.step(xs, ys, where="post", lw=2, label=f"{p['slug']} ({p['successes']}/{p['runs']})")
+        label = f"{p['slug']} ({p['successes']}/{p['done']}"
+        label += f", {p['not_done']} not done)" if p["not_done"] else ")"
+        ax.step(xs, ys, where="post", lw=2, label=label)
     for b in baselines:
         xs = [x0, *b["curve"]["interaction_s"], x_end]
         ys = [0.0, *b["curve"]["fraction_solved"]]
@@ -337,7 +343,7 @@ def solved_curve_png(summary: dict[str, Any]) -> bytes:
     ax.set_xlim(x0, x_end)
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("total interaction time, s (random trials included)")
-    ax.set_ylabel("fraction of runs with a successful trial")
+    ax.set_ylabel("fraction of done runs with a successful trial")
     ax.set_title("runs solved against interaction time")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
@@ -371,19 +377,21 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
     rows = []
     for p in summary["points"]:
         st = p["interaction_s"]
-        rate = None if p["success_rate"] is None else f"{p['successes']}/{p['runs']}"
+        rate = None if p["success_rate"] is None else f"{p['successes']}/{p['done']}"
         rows.append(
             [p["slug"], p["runs"], p["done"], p["failed"], rate]
             + [_seconds(st[k]) for k in ("median", "q1", "q3", "best", "worst")]
-            + [f"{p['solved']}/{p['runs']}", p["wall_s_median"], p["stage_s_median"]]
+            + [f"{p['solved']}/{p['done']}", p["wall_s_median"], p["stage_s_median"]]
             + [p["wall_first_s_median"]]
         )
     parts.append(_table(header, rows))
     parts.append(
-        "<p>Interaction time to the first successful trial, over the runs that had one (random "
-        "trials included); solved: the run met its stopping rule (its last trials in a row "
-        "succeeded). Wall s: the <code>pilco sweep</code> call that finished the run (a run "
-        "resumed across calls counts its last call); stage s: the summed durations of the "
+        "<p>Success rate and solved: of the done runs (a run still pending, running or failed "
+        "is in the runs column but not in these). Interaction time to the first successful "
+        "trial, over the runs that had one (random trials included); solved: the run met its "
+        "stopping rule (its last trials in a row succeeded). Wall s: the <code>pilco "
+        "sweep</code> call that finished the run (a run resumed across calls counts its last "
+        "call); stage s: the summed durations of the "
         "run's stages from its run.json, over every call that ran it.</p>\n"
     )
     if summary.get("baselines"):

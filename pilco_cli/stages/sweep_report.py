@@ -49,9 +49,10 @@ def sweep_report(
     for p in rep.summary["points"]:
         med = p["interaction_s"]["median"]
         typer.echo(
-            f"{p['slug']}: {p['successes']}/{p['runs']} run(s) with a successful trial"
+            f"{p['slug']}: {p['successes']}/{p['done']} done run(s) with a successful trial"
             + (f", median {med:.1f} s of interaction to the first" if med is not None else "")
-            + f"; solved {p['solved']}/{p['runs']}"
+            + f"; solved {p['solved']}/{p['done']}"
+            + (f"; {p['not_done']} of {p['runs']} run(s) not done" if p["not_done"] else "")
         )
     for b in rep.summary["baselines"]:
         med = b["interaction_s"]["median"]

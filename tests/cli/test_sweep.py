@@ -380,9 +380,9 @@ def report(reference, tmp_path_factory):
 def test_report_figures(report):
     result, out = report
     assert result.stdout.splitlines()[:2] == [
-        "threshold-2.0: 2/2 run(s) with a successful trial, median 2.0 s of interaction to the "
-        "first; solved 0/2",
-        "threshold-1e-09: 0/2 run(s) with a successful trial; solved 0/2",
+        "threshold-2.0: 2/2 done run(s) with a successful trial, median 2.0 s of interaction "
+        "to the first; solved 0/2",
+        "threshold-1e-09: 0/2 done run(s) with a successful trial; solved 0/2",
     ]
     s = json.loads((out / "summary.json").read_text())
     assert s["format_version"] == 1 and s["sweep"]["seeds"] == [0, 1]
@@ -396,6 +396,7 @@ def test_report_figures(report):
     )
     assert good["interaction_s"] == dict.fromkeys(("median", "q1", "q3", "best", "worst"), 2.0)
     assert good["curve"] == {"interaction_s": [2.0, 2.0], "fraction_solved": [0.5, 1.0]}
+    assert good["not_done"] == bad["not_done"] == 0
     stage = [r["stage_s"] for r in s["runs"] if r["slug"] == "threshold-2.0"]
     assert good["stage_s_median"] == pytest.approx(float(np.median(stage)))
     assert (bad["successes"], bad["success_rate"], bad["interaction_s"]["median"]) == (0, 0.0, None)
@@ -427,6 +428,32 @@ def test_report_figures(report):
     for name in ("report.html", "summary.json", "solved_curve.png"):
         assert (out / name).is_file()
     assert not list(out.glob(".*.tmp"))
+
+
+def test_report_of_a_sweep_under_way_judges_the_done_runs(cli, reference, tmp_path):
+    """A run still pending (its directory half made) is not a failure: the success rate, the
+    solved count and the curve are of the done runs, and the runs not done are said."""
+    ref, _ = reference
+    out = tmp_path / "U"
+    shutil.copytree(ref, out)
+    ledger = load_sweep(out)
+    ledger.runs[0].state = "pending"  # threshold-2.0/seed-000, a success when done
+    ledger.runs[0].wall_s = None
+    save_sweep(out, ledger)
+    result = ok(cli("sweep-report", out))
+    assert result.stdout.splitlines()[0] == (
+        "threshold-2.0: 1/1 done run(s) with a successful trial, median 2.0 s of interaction "
+        "to the first; solved 0/1; 1 of 2 run(s) not done"
+    )
+    good = json.loads((out / "summary.json").read_text())["points"][0]
+    assert (good["runs"], good["done"], good["not_done"], good["successes"]) == (2, 1, 1, 1)
+    assert good["success_rate"] == 1.0
+    assert good["curve"] == {"interaction_s": [2.0], "fraction_solved": [1.0]}
+    from tests.cli.test_report import _parse
+
+    rows = _parse(out / "report.html").rows
+    (row,) = [r for r in rows if r and r[0] == "threshold-2.0"]
+    assert row[:5] == ["threshold-2.0", "2", "1", "0", "1/1"] and row[10] == "0/1"
 
 
 def test_report_page_has_the_curve_and_the_tables(report):
