@@ -38,6 +38,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError
 from typing_extensions import TypedDict
 
+from pilco_cli import __code_id__
 from pilco_cli.config import Config, config_hash, load_config
 from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
@@ -255,6 +256,9 @@ class StageRecord(_Record):
     #: SHA-256 of each artifact the stage wrote, by path relative to the run directory
     #: (empty in runs made before it was recorded).
     files: dict[str, str] = Field(default_factory=dict)
+    #: :data:`pilco_cli.__code_id__` of the process that last started the stage (None in runs
+    #: made before it was recorded).
+    code: str | None = None
 
 
 class TrialRecord(_Record):
@@ -303,6 +307,11 @@ class Ledger(_Record):
     stages: dict[str, StageRecord] = Field(default_factory=dict)
     trials: list[TrialRecord] = Field(default_factory=list)
     iterations: dict[Annotated[int, Field(ge=1)], IterationRecord] = Field(default_factory=dict)
+
+    def stage_records(self) -> list[StageRecord]:
+        """Every stage record: the run-level ones, then each iteration's, in order."""
+        recs = list(self.stages.values())
+        return recs + [r for _, it in sorted(self.iterations.items()) for r in it.stages.values()]
 
 
 def ledger_problems(err: ValidationError) -> str:
@@ -537,11 +546,12 @@ class RunDir:
         """
         rec = self.stage_record(name, iteration)
         before = rec.model_copy()
-        rec.state, rec.started, rec.finished = "running", now(), None
+        rec.state, rec.started, rec.finished, rec.code = "running", now(), None, __code_id__
         try:
             self.save_ledger()
         except BaseException:
             rec.state, rec.started, rec.finished = before.state, before.started, before.finished
+            rec.code = before.code
             raise
         try:
             yield rec

@@ -117,14 +117,16 @@ def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0)
        the first success (all when none succeeded); the failed learned trials and those the
        model predicted to succeed (:func:`predicted_successes`).
     4. The wall time from ``pilco init`` to the end of the first successful trial's rollout;
-       the stage time (:func:`stage_seconds`).
+       the stage time (:func:`stage_seconds`); the code ids its stages recorded
+       (:data:`pilco_cli.__code_id__`).
 
     Returns
     -------
     dict
         ``trials``, ``first_success``, ``interaction_s``, ``total_interaction_s``,
         ``last_success``, ``solved``, ``long_success``, ``long_robust``, ``bias``, ``failed``,
-        ``false_ok``, ``wall_first_s`` (None where it does not apply), ``stage_s``.
+        ``false_ok``, ``wall_first_s`` (None where it does not apply), ``stage_s``, ``code``
+        (sorted list, empty for a run made before stages recorded it).
     """
     from pilco_cli.config import load_config
 
@@ -156,8 +158,11 @@ def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0)
     ]
     row["bias"] = statistics.median(ratios) if ratios else None
     row["failed"], row["false_ok"] = predicted_successes(run_dir, ledger)
-    # 4) wall time to the first success; the time the stages took
+    # 4) wall time to the first success; the time the stages took; the code that ran them
     row["stage_s"] = stage_seconds(ledger)
+    records = list(ledger["stages"].values())
+    records += [r for it in ledger["iterations"].values() for r in it["stages"].values()]
+    row["code"] = sorted({r["code"] for r in records if r.get("code")})
     row["wall_first_s"] = None
     for it in ledger["iterations"].values():
         rollout = it["stages"].get("rollout", {})

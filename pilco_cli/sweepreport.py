@@ -24,9 +24,10 @@ baseline the same figures over its seeds, the ratio of its median interaction ti
 grid point's, and its line on the curve (then drawn on a logarithmic time axis).
 
 summary.json (:data:`SUMMARY_VERSION`): ``sweep`` (path, config source and hash, ``--set``
-items, grid, seeds, runs per state), ``points`` (the figures above and the curve's steps),
-``runs`` (one row per run), ``baselines`` (one entry per baseline file), ``images``. NaN is
-written as null.
+items, grid, seeds, runs per state, ``code``: the runs made by each version of pilco's code,
+:data:`pilco_cli.__code_id__`, the page warning when there are several), ``points`` (the
+figures above and the curve's steps), ``runs`` (one row per run), ``baselines`` (one entry
+per baseline file), ``images``. NaN is written as null.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ __all__ = [
     "BASELINE_FORMAT",
     "CURVE_PNG",
     "Baseline",
+    "code_warning",
     "load_baseline",
     "SUMMARY_VERSION",
     "SweepReport",
@@ -174,6 +176,29 @@ def _curve(interaction_s: list[float], runs: int) -> dict[str, list[float]]:
         "interaction_s": interaction_s,
         "fraction_solved": [(k + 1) / runs for k in range(len(interaction_s))],
     }
+
+
+def _code_runs(rows: list[dict[str, Any]]) -> dict[str, list[str]]:
+    """``{code id: the runs whose stages it made}`` over the sweep's runs (a run resumed by
+    other code is under each id); more than one id: the runs were not all made by one code."""
+    out: dict[str, list[str]] = {}
+    for row in rows:
+        for code in row.get("code", []):
+            out.setdefault(code, []).append(row["id"])
+    return dict(sorted(out.items()))
+
+
+def code_warning(summary: dict[str, Any]) -> str | None:
+    """One sentence when the sweep's runs were made by more than one version of pilco's code
+    (``summary["sweep"]["code"]``), naming how many runs each made; else None."""
+    code = summary["sweep"]["code"]
+    if len(code) < 2:
+        return None
+    each = "; ".join(f"{k}: {len(v)} run(s), the first {v[0]}" for k, v in code.items())
+    return (
+        f"the runs were made by {len(code)} versions of pilco's code ({each}); figures of "
+        "different code need not be comparable: `pilco status RUN` shows each stage's code"
+    )
 
 
 def summarize_sweep(
@@ -298,6 +323,7 @@ def summarize_sweep(
             "grid": [a.model_dump() for a in ledger.grid],
             "seeds": ledger.seeds,
             "counts": ledger.counts(),
+            "code": _code_runs(rows),
             "long_s": long_s,
             "long_draws": draws,
         },
@@ -369,6 +395,7 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
         f"grid: {e(grid)}; seeds {e(', '.join(map(str, s['seeds'])))}<br>",
         f"runs: {c['done']} done, {c['failed']} failed, {c['running']} running, "
         f"{c['pending']} pending; report generated {e(summary['generated'])}</p>\n",
+        *([f"<p><b>Warning</b>: {e(w)}.</p>\n"] if (w := code_warning(summary)) else []),
         "<h2>Grid points</h2>\n",
     ]
     header = ["grid point", "runs", "done", "failed", "success rate", "median s", "q1 s", "q3 s"]

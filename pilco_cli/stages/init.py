@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from pilco_cli import __code_id__
 from pilco_cli.config import config_hash, load_config, to_toml
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import Ledger, RunDir, StageRecord, atomic_write_text, now, package_versions
@@ -84,7 +85,10 @@ def init_run(
         config_hash=digest,
         seed=config.run.seed,
         versions=package_versions(),
-        stages={"init": StageRecord(state="done", started=t, finished=t), "collect": StageRecord()},
+        stages={
+            "init": StageRecord(state="done", started=t, finished=t, code=__code_id__),
+            "collect": StageRecord(),
+        },
     )
     rd.save_ledger()
     typer.echo(f"initialised {rd.path} from {config_path} (seed {config.run.seed})")

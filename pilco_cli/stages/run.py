@@ -52,6 +52,7 @@ from typing import Any
 import typer
 from rich.console import Console
 
+from pilco_cli import __code_id__
 from pilco_cli.errors import UserError
 from pilco_cli.health import refuse_damage
 from pilco_cli.hints import arg
@@ -381,7 +382,8 @@ def run(
        than it has.
     4. If the run has already stopped (solved, or N iterations done): show its table, say so
        (for a solved run: how to continue).
-    5. Record the call as running (:func:`_call`); record the missing random trials.
+    5. Record the call as running (:func:`_call`), with a note when stages done so far were
+       made by other code (:data:`pilco_cli.__code_id__`); record the missing random trials.
     6. For III = 1..N until the last K trials succeeded (no success stop inside a
        continuation): fit, optimize, rollout; print the iteration's line. Record the call done.
 
@@ -475,7 +477,16 @@ def run(
             with status, _quiet(verbose):
                 return fn(*args, **kwargs)
 
-        # 5) the call, the random trials
+        # 5) the call (saying so when done stages were made by other code), the random trials
+        other = {r.code for r in ledger.stage_records() if r.state == "done" and r.code}
+        other.discard(__code_id__)
+        if other:
+            typer.echo(
+                f"note: {path}: stages done so far were made by other code "
+                f"({', '.join(sorted(other))}); this pilco is {__code_id__} and makes the rest "
+                f"(`pilco status {arg(path)}` shows each stage's)",
+                err=True,
+            )
         with _call(path, N, continue_to):
             if continued:
                 out(

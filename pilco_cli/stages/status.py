@@ -11,23 +11,25 @@ can test a run with ``pilco status RUN``; a damaged run.json is reported the sam
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from pilco_cli import __code_id__
 from pilco_cli.config import Config
 from pilco_cli.errors import EXIT_USER_ERROR, UserError
 from pilco_cli.health import Problem, check_run
 from pilco_cli.hints import arg
 from pilco_cli.lock import lock_holder
-from pilco_cli.rundir import RunDir, StageRecord
+from pilco_cli.rundir import Ledger, RunDir, StageRecord
 from pilco_cli.stages.fit import default_iteration
 from pilco_cli.stages.optimize import done
 from pilco_cli.stages.run import success_streak
 
-__all__ = ["EXIT_DAMAGED", "progress", "status"]
+__all__ = ["EXIT_DAMAGED", "code_line", "progress", "status"]
 
 #: Exit code of ``pilco status`` when it finds damage (that of every user error).
 EXIT_DAMAGED = EXIT_USER_ERROR
@@ -51,6 +53,27 @@ def _figure(value: object) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
     return value if isinstance(value, str) else json.dumps(value)
+
+
+def code_line(ledger: Ledger) -> str:
+    """Which code made the run's stages (:data:`pilco_cli.__code_id__`), against this pilco's.
+
+    One id: ``ID`` (and whether it is this pilco's); several: each id with its stages counted,
+    and a warning that a run resumed by other code need not give what an uninterrupted one
+    gives; none recorded (a run made before stages recorded it): said so.
+    """
+    ids = Counter(rec.code for rec in ledger.stage_records() if rec.code)
+    if not ids:
+        return f"not recorded by the run's stages; this pilco is {__code_id__}"
+    if len(ids) == 1:
+        (only,) = ids
+        return only + (" (this pilco)" if only == __code_id__ else f"; this pilco is {__code_id__}")
+    each = ", ".join(f"{k} ({n} stage(s))" for k, n in ids.items())
+    return (
+        f"the stages were made by {len(ids)} versions of pilco's code: {each}; this pilco is "
+        f"{__code_id__}. A run resumed by other code need not give what an uninterrupted one "
+        "gives"
+    )
 
 
 #: What a stage recorded as running is, by whether a process holds the run's lock.
@@ -108,7 +131,8 @@ def status(run_path: Path, console: Console | None = None) -> list[Problem]:
 
     Steps
     -----
-    1. Open the run and print its summary (config hash, seed, versions).
+    1. Open the run and print its summary (config hash, seed, versions, the code that made
+       its stages: :func:`code_line`).
     2. One table of the run-level stages and the per-iteration stages.
     3. One table of the trials, with any key figures recorded for them.
     4. One table of the iterations' key figures, if any.
@@ -138,12 +162,13 @@ def status(run_path: Path, console: Console | None = None) -> list[Problem]:
         f"sha256 {ledger.config_hash[:12]}\n"
         f"  seed     {ledger.seed}\n"
         f"  created  {_time(ledger.created)} UTC\n"
-        f"  versions {versions}",
+        f"  versions {versions}\n"
+        f"  code     {escape(code_line(ledger))}",
         soft_wrap=True,
     )
     # 2) stages
     table = Table(title="stages (UTC)", title_justify="left")
-    for col in ("stage", "iteration", "state", "started", "finished"):
+    for col in ("stage", "iteration", "state", "started", "finished", "code"):
         table.add_column(col)
     rows = [("", name, rec) for name, rec in ledger.stages.items()] + [
         (str(i), name, rec)
@@ -152,7 +177,8 @@ def status(run_path: Path, console: Console | None = None) -> list[Problem]:
     ]
     busy = lock_holder(rd.path) is not None
     for it, name, rec in rows:
-        table.add_row(name, it, _state(rec, busy), _time(rec.started), _time(rec.finished))
+        code = rec.code or ""
+        table.add_row(name, it, _state(rec, busy), _time(rec.started), _time(rec.finished), code)
     console.print(table)
     # 3) trials
     if not ledger.trials:

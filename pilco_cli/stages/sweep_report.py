@@ -16,7 +16,7 @@ from pathlib import Path
 
 import typer
 
-from pilco_cli.sweepreport import SweepReport, write_sweep_report
+from pilco_cli.sweepreport import SweepReport, code_warning, write_sweep_report
 
 __all__ = ["sweep_report"]
 
@@ -33,8 +33,9 @@ def sweep_report(
     Steps
     -----
     1. Write the report (:func:`pilco_cli.sweepreport.write_sweep_report`).
-    2. Print one line per grid point (success rate, median interaction to the first success)
-       and the files.
+    2. Print one line per grid point (success rate, median interaction to the first success),
+       a warning if the runs were made by more than one version of pilco's code
+       (:func:`pilco_cli.sweepreport.code_warning`), and the files.
 
     Raises
     ------
@@ -54,6 +55,8 @@ def sweep_report(
             + f"; solved {p['solved']}/{p['done']}"
             + (f"; {p['not_done']} of {p['runs']} run(s) not done" if p["not_done"] else "")
         )
+    if (warning := code_warning(rep.summary)) is not None:
+        typer.echo(f"warning: {warning}", err=True)
     for b in rep.summary["baselines"]:
         med = b["interaction_s"]["median"]
         typer.echo(

@@ -110,6 +110,28 @@ def tiny(*extra):
     return out
 
 
+def test_a_run_resumed_by_other_code_says_so(cli, tmp_path):
+    """Stages done by another version of the code: the call that makes the rest says so on
+    stderr, once; each stage it runs records this code."""
+    from pilco_cli import __code_id__
+
+    run = tmp_path / "R"
+    first = ok(cli("run", PENDULUM, "--run", run, *tiny(), "--iterations", "1"))
+    assert "note:" not in first
+    rd = RunDir.open(run)
+    rd.ledger.iterations[1].stages["fit"].code = "0123456789abcdef"
+    rd.save_ledger()
+    result = cli("run", run, "--iterations", "2")
+    ok(result)
+    (note,) = [x for x in result.stderr.splitlines() if x.startswith("note: ")]
+    assert note == (
+        f"note: {run}: stages done so far were made by other code (0123456789abcdef); this "
+        f"pilco is {__code_id__} and makes the rest (`pilco status {run}` shows each stage's)"
+    )
+    ledger = RunDir.open(run).ledger
+    assert {r.code for r in ledger.iterations[2].stages.values()} == {__code_id__}
+
+
 def test_run_end_to_end_and_again(cli, tmp_path):
     run = tmp_path / "R"
     out = ok(cli("run", PENDULUM, "--run", run, *tiny()))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pilco_cli import __code_id__, code_id
 from pilco_cli.app import app
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import RunDir
@@ -33,6 +34,58 @@ def test_status_tables(cli, tmp_path):
         "mujoco",
     ):
         assert needle in out, (needle, out)
+
+
+def test_status_says_which_code_made_the_stages(cli, tmp_path):
+    """Each stage records the code id of the process that ran it; status shows it per stage
+    and warns when a run's stages were made by more than one version of the code."""
+    run = tmp_path / "R"
+    cli("init", CARTPOLE, "--run", run)
+    cli("collect", run, "--random")
+    rd = RunDir.open(run)
+    assert [rec.code for rec in rd.ledger.stages.values()] == [__code_id__] * 2
+    out = cli("status", run).stdout
+    assert f"code     {__code_id__} (this pilco)" in out
+    assert out.count(__code_id__) == 3  # the summary line and the two stages' rows
+    # a stage resumed by other code
+    rd.ledger.stages["collect"].code = "0123456789abcdef"
+    rd.save_ledger()
+    out = cli("status", run).stdout
+    assert (
+        "the stages were made by 2 versions of pilco's code: "
+        f"{__code_id__} (1 stage(s)), 0123456789abcdef (1 stage(s)); this pilco is {__code_id__}"
+    ) in out.replace("\n", " ")
+    # a run made before stages recorded it
+    for rec in rd.ledger.stages.values():
+        rec.code = None
+    rd.save_ledger()
+    out = cli("status", run).stdout
+    assert f"not recorded by the run's stages; this pilco is {__code_id__}" in out
+
+
+def test_code_id_follows_the_code_files(tmp_path):
+    """The fingerprint changes with a .py or .xml file's bytes, a new or renamed file, and
+    not with anything else (bytecode caches, data files)."""
+    root = tmp_path / "pkg"
+    (root / "sub").mkdir(parents=True)
+    (root / "a.py").write_text("x = 1\n")
+    (root / "sub" / "m.xml").write_text("<mujoco/>")
+    first = code_id([root])
+    assert len(first) == 16 and int(first, 16) >= 0
+    assert code_id([root]) == first
+    (root / "sub" / "c.pyc").write_bytes(b"\0cache")
+    (root / "notes.txt").write_text("not code")
+    assert code_id([root]) == first
+    (root / "a.py").write_text("x = 2\n")
+    assert code_id([root]) != first
+    (root / "a.py").write_text("x = 1\n")
+    assert code_id([root]) == first
+    (root / "sub" / "m.xml").rename(root / "sub" / "n.xml")
+    assert code_id([root]) != first
+    (root / "sub" / "n.xml").rename(root / "sub" / "m.xml")
+    (root / "b.py").write_text("")
+    assert code_id([root]) != first
+    assert __code_id__ == code_id()  # the tests run the code on disk
 
 
 def test_status_errors(cli, tmp_path):

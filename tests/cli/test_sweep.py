@@ -456,6 +456,35 @@ def test_report_of_a_sweep_under_way_judges_the_done_runs(cli, reference, tmp_pa
     assert row[:5] == ["threshold-2.0", "2", "1", "0", "1/1"] and row[10] == "0/1"
 
 
+def test_report_warns_when_the_runs_were_made_by_different_code(cli, reference, tmp_path):
+    """One run resumed by other code (a stage's recorded code id differs): the summary lists
+    the runs per id, and the command and the page warn once; one code: no warning."""
+    from pilco_cli import __code_id__
+    from tests.cli.test_report import _parse
+
+    ref, _ = reference
+    out = tmp_path / "C"
+    shutil.copytree(ref, out)
+    result = ok(cli("sweep-report", out))
+    assert "warning" not in result.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sweep"]["code"] == {__code_id__: RUNS}
+    assert all(row["code"] == [__code_id__] for row in s["runs"])
+    led = json.loads((out / RUNS[2] / "run.json").read_text())
+    led["iterations"]["2"]["stages"]["optimize"]["code"] = "0123456789abcdef"
+    (out / RUNS[2] / "run.json").write_text(json.dumps(led))
+    result = ok(cli("sweep-report", out))
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sweep"]["code"] == {"0123456789abcdef": [RUNS[2]], __code_id__: RUNS}
+    assert s["runs"][2]["code"] == sorted(["0123456789abcdef", __code_id__])
+    (line,) = [x for x in result.stderr.splitlines() if x.startswith("warning: ")]
+    assert line.startswith("warning: the runs were made by 2 versions of pilco's code (")
+    assert f"0123456789abcdef: 1 run(s), the first {RUNS[2]}" in line
+    page = (out / "report.html").read_text()
+    assert page.count("<b>Warning</b>: the runs were made by 2 versions") == 1
+    assert _parse(out / "report.html").errors == []
+
+
 def test_report_page_has_the_curve_and_the_tables(report):
     from PIL import Image
 
