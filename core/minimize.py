@@ -226,22 +226,29 @@ def minimize_cg(
     n_ls = 0
     reason = ""
 
+    Hinv = np.eye(x.size) if directions == "bfgs" else None
+    fresh_H = True
+
     def result(why: str) -> MinimizeResult:
         return MinimizeResult(f.best_x.copy(), float(f.best_f), history, f.n, n_ls, why)
+
+    def steepest(df: np.ndarray) -> tuple[np.ndarray, float]:
+        """The steepest-descent direction and its slope; BFGS forgets its curvature."""
+        nonlocal Hinv, fresh_H
+        if Hinv is not None:
+            Hinv, fresh_H = np.eye(x.size), True
+        return -df, float(-(df @ df))
 
     # 1) the start
     f0, df0 = f(x)
     if not np.isfinite(f0):
         raise ValueError("f (or its gradient) is not finite at x0")
     history.append((f.n, f0))
-    s = -df0
-    d0 = float(-s @ s)
+    s, d0 = steepest(df0)
     if d0 == 0.0:
         return result("zero gradient")
     x3 = 1.0 / (1.0 - d0)
     failed = False
-    Hinv = np.eye(x.size) if directions == "bfgs" else None
-    fresh_H = True
     try:
         while n_ls < searches_cap and f.left() > 0:
             n_ls += 1
@@ -306,10 +313,7 @@ def minimize_cg(
                 d_prev = d0
                 d0 = float(df0 @ s)
                 if d0 >= 0:  # not a descent direction: steepest descent
-                    s = -df0
-                    d0 = float(-s @ s)
-                    if Hinv is not None:
-                        Hinv, fresh_H = np.eye(x.size), True
+                    s, d0 = steepest(df0)
                 if d0 == 0.0:
                     return result("zero gradient")
                 if Hinv is None:
@@ -325,14 +329,11 @@ def minimize_cg(
                     callback(n_ls, f.n, f.best_f)
                 if failed:
                     return result("two line searches in a row failed")
-                s = -df0
-                d0 = float(-s @ s)
+                s, d0 = steepest(df0)
                 if d0 == 0.0:
                     return result("zero gradient")
                 x3 = 1.0 / (1.0 - d0)
                 failed = True
-                if Hinv is not None:
-                    Hinv, fresh_H = np.eye(x.size), True
     except _Budget:  # only when the cap is hit mid-search, which M prevents; kept as a guard
         pass
     except KeyboardInterrupt:
