@@ -107,6 +107,32 @@ def test_objective_gradient_fd_with_active_penalty():
     assert max_rel_err(g, num) <= TOL
 
 
+@pytest.mark.parametrize(
+    "u, v, kw",
+    [
+        ([1.02, -0.97, 0.95], 1.0, {}),  # at both upper walls and the lower ℓ wall
+        ([-1.3, 0.7, 1.2], -0.8, {"ls_max": 5.0, "snr_max": 50.0, "power": 8}),  # lower walls
+    ],
+)
+def test_penalty_gradient_fd(u, v, kw):
+    """Every component of the penalty's gradient, on both sides of each range.
+
+    The objective's test above resolves only the components where the penalty is a sizeable
+    part of the gradient, so here the penalty alone: every scaled distance u_d, v is of order
+    1 (each component of the gradient within 2 orders of magnitude of the largest).
+    """
+    x_std = np.array([0.5, 2.0, 1.3])
+    a_ell, a_snr = np.log(kw.get("ls_max", 100.0)), np.log(kw.get("snr_max", 500.0))
+    log_sn = -2.0
+    h = np.r_[np.log(x_std) + np.array(u) * a_ell, log_sn + v * a_snr, log_sn]
+    value, g = penalty(h, x_std, **kw)
+    assert value > 1.0  # at or beyond the walls: the penalty is active
+    num = _fd_grad(lambda q: penalty(q, x_std, **kw)[0], h, h=1e-5)
+    assert np.abs(num).min() > 1e-2 * np.abs(num).max()
+    assert max_rel_err(g, num) <= TOL, (g, num)
+    np.testing.assert_array_equal(g[-1], -g[-2])  # α / σ_ε: opposite signs
+
+
 def test_penalty_edges():
     x_std = np.array([0.5, 2.0])
     h = np.r_[np.log(100 * x_std), np.log(500.0), 0.0]  # every term at the edge of its range
