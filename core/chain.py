@@ -44,7 +44,16 @@ import numpy as np
 
 from core.moments import Block, Moments
 
-__all__ = ["Joint", "append", "chain_append", "chain_linear", "grow", "linear", "scalar_grad"]
+__all__ = [
+    "Joint",
+    "append",
+    "chain_append",
+    "chain_linear",
+    "chain_scalar",
+    "grow",
+    "linear",
+    "scalar_grad",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -404,8 +413,30 @@ def scalar_grad(joint: Joint, idx, g_m: np.ndarray, g_s: np.ndarray) -> np.ndarr
     -------
     ndarray of shape (P,)
     """
-    idx = np.asarray(idx, dtype=int).reshape(-1)
     if joint.dm is None:
         raise ValueError("scalar_grad needs a Joint that carries derivatives (Joint.start P)")
-    ds_II = joint.ds[np.ix_(idx, idx)]
-    return np.asarray(g_m, float) @ joint.dm[idx] + _contract(np.asarray(g_s, float), ds_II, 2)
+    return chain_scalar(joint.dm, joint.ds, idx, g_m, g_s)
+
+
+def chain_scalar(
+    dm: np.ndarray, ds: np.ndarray, idx, g_m: np.ndarray, g_s: np.ndarray
+) -> np.ndarray:
+    """The derivative half of :func:`scalar_grad`: ``g_m^T dm_I + g_s : ds_II`` per column.
+
+    Parameters
+    ----------
+    dm : ndarray of shape (N, K)
+    ds : ndarray of shape (N, N, K)
+    idx : array_like of int, of shape (D,)
+    g_m : ndarray of shape (D,)
+    g_s : ndarray of shape (D, D)
+        Symmetric.
+
+    Returns
+    -------
+    ndarray of shape (K,)
+    """
+    idx = np.asarray(idx, dtype=int).reshape(-1)
+    g_s = np.asarray(g_s, float)
+    k = g_s.size  # g_s : ds_II as one matrix-vector product over the (i, j) pairs
+    return np.asarray(g_m, float) @ dm[idx] + g_s.reshape(k) @ ds[np.ix_(idx, idx)].reshape(k, -1)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.chain import chain_append, chain_linear, grow
+from core.chain import chain_append, chain_linear, chain_scalar, grow
 from core.dataset import InputMap
 from core.moments import Block
 from core.parallel import Workers, column_blocks, run_tasks
@@ -72,12 +72,6 @@ class Prediction:
         return None if self.log_q is None else float(np.exp(self.log_q))
 
 
-def _contract_ss(g_s: np.ndarray, ds_II: np.ndarray) -> np.ndarray:
-    """``sum_ij g_s[i, j] ds_II[i, j, :]`` as one matrix product."""
-    k = g_s.size
-    return g_s.reshape(k) @ ds_II.reshape(k, -1)
-
-
 @dataclass(slots=True)
 class _Tangent:
     """The joint's derivatives along one block of parameter columns (one task's state)."""
@@ -95,7 +89,8 @@ def _replay(tan: _Tangent, ops: list, P: int, dJdp: np.ndarray, dlogq: np.ndarra
     * ``("append", idx, s_I, mom, n_params, param_slice)`` -- :func:`core.chain.chain_append`;
     * ``("linear", A)`` -- :func:`core.chain.chain_linear`;
     * ``("cost", c, w_s)`` -- ``dJ/dθ += dm[c] + w_s ds[c, c]`` on these columns;
-    * ``("risk", ext, g_m, g_s)`` -- ``d log Q/dθ += g_m dm_ext + g_s : ds_ext,ext``.
+    * ``("risk", ext, g_m, g_s)`` -- ``d log Q/dθ += g_m dm_ext + g_s : ds_ext,ext``
+      (:func:`core.chain.chain_scalar`).
 
     Writes only the columns ``tan.cols`` of ``dJdp`` and ``dlogq``, and ``tan`` itself.
     """
@@ -124,7 +119,7 @@ def _replay(tan: _Tangent, ops: list, P: int, dJdp: np.ndarray, dlogq: np.ndarra
                 dJdp[cols] += w_s * tan.ds[c, c]
         else:  # risk
             _, ext, g_m, g_s = op
-            dlogq[cols] += g_m @ tan.dm[ext] + _contract_ss(g_s, tan.ds[np.ix_(ext, ext)])
+            dlogq[cols] += chain_scalar(tan.dm, tan.ds, ext, g_m, g_s)
 
 
 def predict_trajectory(

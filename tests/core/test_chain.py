@@ -10,9 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from core.chain import Joint, append, linear
+from core.chain import Joint, append, linear, scalar_grad
 from core.cost import cartpole_tip_cost
 from core.moments import Derivatives, Moments
+from core.safety import BoxConstraints
 from core.squash import SinSquash
 from core.trig import TrigBlock
 from tests.blockcheck import (
@@ -202,6 +203,38 @@ def test_linear_moments_and_derivatives():
     np.testing.assert_array_equal(plain.m, m0[[2, 0]])
     np.testing.assert_array_equal(plain.s, s0[np.ix_([2, 0], [2, 0])])
     assert plain.dm is None
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_scalar_grad_matches_end_to_end_fd(seed):
+    """dF/dp of a scalar function of marginal moments, F = log P(box) on entries read out of
+    order (a risk on [u1, y1[0], lin2 out[0], cost]), against central differences of F(joint(p)).
+
+    The box's own derivatives in (m, s) are checked in tests/core/test_safety.py; the box mixes
+    the entries (two rows of A) so that g_s has off-diagonal terms.
+    """
+    m0, s0, lin1, lin2 = _problem(seed)
+    p = np.concatenate([lin1.params, lin2.params])
+    idx = np.array([9, 3, 11, 13])
+    joint = _chain(m0, s0, lin1, lin2, p, grad=True)
+    A = np.array([[1.0, 0.5, 0.0, 0.0], [0.0, -0.3, 1.0, 0.7]])
+    mu = A @ joint.m[idx]
+    sd = np.sqrt(np.diag(A @ joint.s[np.ix_(idx, idx)] @ A.T))
+    box = BoxConstraints(A, mu - [0.7, 1.5] * sd, mu + [1.2, 0.4] * sd)  # fixed, not centred
+
+    def F(q):
+        j = _chain(m0, s0, lin1, lin2, q, grad=False)
+        return box(j.m[idx], j.s[np.ix_(idx, idx)]).log_p
+
+    rv = box(joint.m[idx], joint.s[np.ix_(idx, idx)], grad=True)
+    g = scalar_grad(joint, idx, rv.dm, rv.ds)
+    assert g.shape == (p.size,)
+    h = 1e-5
+    num = np.array([(F(p + h * e) - F(p - h * e)) / (2 * h) for e in np.eye(p.size)])
+    assert np.abs(num).max() > 1e-2  # a gradient worth checking
+    assert max_rel_err(g, num) <= 1e-6, (g, num)
+    with pytest.raises(ValueError, match="carries derivatives"):
+        scalar_grad(_chain(m0, s0, lin1, lin2, p, grad=False), idx, rv.dm, rv.ds)
 
 
 def test_next_state_from_joint_like_propagation():
