@@ -15,6 +15,9 @@ from core.moments import Moments
 __all__ = [
     "assert_psd",
     "fd_block",
+    "fd_block_5pt",
+    "fd_params",
+    "fd_params_5pt",
     "max_rel_err",
     "mc_check",
     "random_gaussian",
