@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["long_trials", "predicted_successes", "summarise_run"]
+__all__ = ["code_ids", "long_trials", "predicted_successes", "summarise_run"]
 
 
 def long_trials(run_dir: Path, long_s: float, seed: int, draws: int) -> tuple[bool, int] | None:
@@ -105,6 +105,14 @@ def stage_seconds(ledger: dict[str, Any]) -> float:
     )
 
 
+def code_ids(ledger: dict[str, Any]) -> list[str]:
+    """The code ids (:data:`pilco_cli.__code_id__`) that the run's stage records carry, sorted
+    (empty for a run made before stages recorded them). ``ledger`` is run.json's content."""
+    records = list(ledger["stages"].values())
+    records += [r for it in ledger["iterations"].values() for r in it["stages"].values()]
+    return sorted({r["code"] for r in records if r.get("code")})
+
+
 def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0) -> dict[str, Any]:
     """The figures of one run (module docstring).
 
@@ -118,7 +126,7 @@ def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0)
        model predicted to succeed (:func:`predicted_successes`).
     4. The wall time from ``pilco init`` to the end of the first successful trial's rollout;
        the stage time (:func:`stage_seconds`); the code ids its stages recorded
-       (:data:`pilco_cli.__code_id__`).
+       (:func:`code_ids`).
 
     Returns
     -------
@@ -160,9 +168,7 @@ def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0)
     row["failed"], row["false_ok"] = predicted_successes(run_dir, ledger)
     # 4) wall time to the first success; the time the stages took; the code that ran them
     row["stage_s"] = stage_seconds(ledger)
-    records = list(ledger["stages"].values())
-    records += [r for it in ledger["iterations"].values() for r in it["stages"].values()]
-    row["code"] = sorted({r["code"] for r in records if r.get("code")})
+    row["code"] = code_ids(ledger)
     row["wall_first_s"] = None
     for it in ledger["iterations"].values():
         rollout = it["stages"].get("rollout", {})

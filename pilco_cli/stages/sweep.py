@@ -35,6 +35,7 @@ done runs; a final table per grid point goes to stdout.
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import statistics
@@ -49,12 +50,14 @@ from typing import Any
 import typer
 from rich.console import Console
 
+from pilco_cli import __code_id__
 from pilco_cli.config import config_hash, load_config, to_toml
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.lock import RunLock, lock_holder
 from pilco_cli.progress import progress_console, timestamp
 from pilco_cli.rundir import RunDir, atomic_write_text, now
+from pilco_cli.runsummary import code_ids
 from pilco_cli.sweep import (
     BASE_CONFIG,
     LEDGER,
@@ -456,7 +459,8 @@ def sweep(
        grid and sets with more seeds) that it lacks are added, every grid point's run of
        each pending (:func:`extend_seeds`); save.
     2. Mark the runs that are not done ``pending`` (a killed call's ``running`` ones, and
-       the failed ones, are tried again); save.
+       the failed ones, are tried again); save. With runs to do, a note when done runs were
+       made by other code (:func:`_other_code`).
     3. Connect to the cluster (:func:`_client`), subscribe to the tasks' start events,
        submit one :func:`run_task` per run that is not done (``retries`` for crashes).
     4. Until every task ended: on each start or end, update the run in sweep.json (atomic)
@@ -497,6 +501,21 @@ def sweep(
         lock.release()
 
 
+def _other_code(base: Path, ledger: SweepLedger) -> int:
+    """How many done runs carry a code id other than this process's (unreadable: not counted;
+    the report and ``pilco status`` say more)."""
+    n = 0
+    for r in ledger.runs:
+        if r.state != "done":
+            continue
+        try:
+            ids = code_ids(json.loads((base / r.id / "run.json").read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            continue
+        n += any(c != __code_id__ for c in ids)
+    return n
+
+
 def _sweep(
     path: Path,
     ledger: SweepLedger,
@@ -522,6 +541,12 @@ def _sweep(
         f"{len(ledger.runs)} run(s), {skipped} done already, {len(todo)} to run; "
         + progress_text(ledger)
     )
+    if todo and (other := _other_code(base, ledger)):
+        line(
+            f"note: {other} of the {skipped} done run(s) were made by other code than this "
+            f"pilco's ({__code_id__}), which makes the rest; `pilco sweep-report {arg(path)}` "
+            "names them"
+        )
     if todo:
         # 3) the cluster and the tasks
         events: queue.Queue = queue.Queue()

@@ -357,6 +357,31 @@ def test_a_run_that_fails_with_a_user_error_is_failed_with_its_message(cli, refe
     assert (out / RUNS[1] / "mine.txt").read_text() == "not a run"
 
 
+def test_resuming_a_sweep_whose_done_runs_other_code_made_says_so(cli, reference, tmp_path):
+    """Done runs made by other code: the call that runs the rest notes how many, once."""
+    from pilco_cli import __code_id__
+
+    ref, _ = reference
+    out = tmp_path / "O"
+    shutil.copytree(ref, out)
+    led = json.loads((out / RUNS[0] / "run.json").read_text())
+    led["iterations"]["1"]["stages"]["fit"]["code"] = "0123456789abcdef"
+    (out / RUNS[0] / "run.json").write_text(json.dumps(led))
+    ledger = load_sweep(out)
+    ledger.runs[3].state = "pending"  # a run to do, which fails at once (a taken directory)
+    save_sweep(out, ledger)
+    shutil.rmtree(out / RUNS[3])
+    (out / RUNS[3]).mkdir()
+    (out / RUNS[3] / "mine.txt").write_text("not a run")
+    result = cli("sweep", out, "--workers", 1)
+    assert result.exit_code == 2
+    notes = [x for x in result.stderr.splitlines() if ": note: " in x]
+    assert len(notes) == 1 and notes[0].endswith(
+        f"note: 1 of the 3 done run(s) were made by other code than this pilco's ({__code_id__}), "
+        f"which makes the rest; `pilco sweep-report {out}` names them"
+    )
+
+
 # ----------------------------------------------------------------------------- the report
 
 
