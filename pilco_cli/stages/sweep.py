@@ -25,7 +25,12 @@ Outcomes of a task: exit 0 → ``done`` with the run's key figures (:func:`run_f
 2 (a user error: the run's config, a run directory that is not one, a full disk) or 1 (a
 bug, its traceback in the log) → ``failed`` with the error line, not retried; any other end
 (a signal) raises, and Dask retries the task (``retries``). A worker that dies is Dask's to
-reschedule (up to ``distributed.scheduler.allowed-failures`` deaths per task).
+reschedule (up to ``distributed.scheduler.allowed-failures`` deaths per task). One code per
+sweep (:data:`pilco_cli.__code_id__`): a worker whose code is not the client's fails its runs
+before they start, and a run whose stages another code made (the checkout edited under a
+running sweep: the runs start new processes, the workers keep the code they loaded) is
+``failed`` saying so, its files kept, instead of being read by the worker's code; ``pilco
+sweep DIR`` with one code then reads it.
 
 Progress goes to stderr (:func:`pilco_cli.progress.progress_console`): one line per change
 (a run started or ended), led by the UTC time, with the runs done / running / failed /
@@ -148,17 +153,42 @@ def _wait_for_lock(run_path: Path) -> None:
         time.sleep(0.2)
 
 
-def run_task(sweep_dir: str, rid: str, seed: int, items: list[str]) -> dict[str, Any]:
+def _code_mismatch(run_path: Path, mine: str) -> str | None:
+    """The error when the run's stages carry a code id other than ``mine`` (run.json read as
+    plain JSON, so that other code's fields cannot stop it); None when they all match or it
+    cannot be read (the figures then say what is wrong)."""
+    try:
+        ids = code_ids(json.loads((run_path / "run.json").read_text(encoding="utf-8")))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    other = [c for c in ids if c != mine]
+    if not other:
+        return None
+    return (
+        f"{run_path} was made (in part) by pilco code {', '.join(other)}, but this sweep's "
+        f"worker runs code {mine}: the code changed under the running sweep, or the workers "
+        "do not run the pilco of the runs; `pilco sweep` again with one code (restarting the "
+        "workers) reads the run's figures or finishes it"
+    )
+
+
+def run_task(
+    sweep_dir: str, rid: str, seed: int, items: list[str], code: str | None = None
+) -> dict[str, Any]:
     """One run of the sweep, in a Dask worker: ``pilco run`` in a subprocess (module doc).
 
     Steps
     -----
-    1. Announce the start on the :data:`EVENTS` topic (the sweep's progress).
+    1. Announce the start on the :data:`EVENTS` topic (the sweep's progress). A worker
+       whose code (:data:`pilco_cli.__code_id__`) is not ``code``, the client's, fails the
+       run before it starts, naming both.
     2. Wait for the run's lock if a live process still holds it.
     3. ``pilco run DIR/config.toml --run DIR/RID --seed SEED --set ITEM ...`` through
        :mod:`pilco_cli.child`, one BLAS thread, output appended to ``DIR/RID.log``.
-    4. Exit 0: the run's figures; 1 or 2: failed with the error line; else raise
-       :class:`RunCrashed` (Dask retries).
+    4. Exit 0: the run's figures, unless its stages were made by code other than the
+       worker's (:func:`_code_mismatch`: failed, saying so, rather than figures read by other
+       code); 1 or 2: failed with the error line; else raise :class:`RunCrashed` (Dask
+       retries).
 
     Returns
     -------
@@ -168,11 +198,25 @@ def run_task(sweep_dir: str, rid: str, seed: int, items: list[str]) -> dict[str,
     base = Path(sweep_dir)
     run_path = base / rid
     log = base / f"{rid}.log"
-    # 1) started
+    # 1) started; the worker's code is the client's
     with suppress(Exception):  # outside a worker (a test calling it directly): no events
         from distributed import get_worker
 
         get_worker().log_event(EVENTS, {"id": rid, "pid": os.getpid(), "started": now()})
+    if code is not None and code != __code_id__:
+        error = (
+            f"this worker runs pilco code {__code_id__}, the sweep's client {code}: give every "
+            "worker the client's pilco (the same version and checkout), restart the workers, "
+            "and `pilco sweep` again"
+        )
+        return {
+            "id": rid,
+            "state": "failed",
+            "error": error,
+            "rc": None,
+            "wall_s": 0.0,
+            "figures": {},
+        }
     # 2) a killed attempt's process may still be ending
     _wait_for_lock(run_path)
     # 3) the run
@@ -192,6 +236,8 @@ def run_task(sweep_dir: str, rid: str, seed: int, items: list[str]) -> dict[str,
     # 4) outcome
     result: dict[str, Any] = {"id": rid, "rc": rc, "wall_s": wall, "error": None, "figures": {}}
     if rc == 0:
+        if (error := _code_mismatch(run_path, __code_id__)) is not None:
+            return {**result, "state": "failed", "error": error}
         try:
             result["figures"] = run_figures(run_path)
         except UserError as e:
@@ -560,6 +606,7 @@ def _sweep(
                     r.id,
                     r.seed,
                     point_items(r.point),
+                    __code_id__,
                     key=f"pilco-run-{r.id}-{os.getpid()}-{time.time_ns()}",
                     pure=False,
                     retries=retries,

@@ -357,6 +357,61 @@ def test_a_run_that_fails_with_a_user_error_is_failed_with_its_message(cli, refe
     assert (out / RUNS[1] / "mine.txt").read_text() == "not a run"
 
 
+def test_a_worker_with_other_code_than_the_client_fails_the_run_before_it_starts(
+    reference, tmp_path
+):
+    from pilco_cli import __code_id__
+    from pilco_cli.stages.sweep import run_task
+
+    ref, _ = reference
+    out = tmp_path / "W"
+    shutil.copytree(ref, out)
+    shutil.rmtree(out / RUNS[0])
+    res = run_task(str(out), RUNS[0], 0, point_items_of(out, 0), "0123456789abcdef")
+    assert res["state"] == "failed" and res["rc"] is None and res["figures"] == {}
+    assert res["error"] == (
+        f"this worker runs pilco code {__code_id__}, the sweep's client 0123456789abcdef: give "
+        "every worker the client's pilco (the same version and checkout), restart the workers, "
+        "and `pilco sweep` again"
+    )
+    assert not (out / RUNS[0]).exists()  # nothing was started
+
+
+def test_a_run_made_by_other_code_than_the_workers_is_failed_saying_so(
+    reference, tmp_path, monkeypatch
+):
+    """The code changed under a running sweep: the run (here, made by the code on disk) is
+    not read by the worker's older code but failed with why; its files stay, and the sweep
+    with one code reads it as done."""
+    import pilco_cli.stages.sweep as sweep_stage
+    from pilco_cli import __code_id__
+
+    ref, _ = reference
+    out = tmp_path / "M"
+    shutil.copytree(ref, out)
+    before = (out / RUNS[0] / "run.json").read_bytes()
+    monkeypatch.setattr(sweep_stage, "__code_id__", "0123456789abcdef")  # the worker's code
+    res = sweep_stage.run_task(str(out), RUNS[0], 0, point_items_of(out, 0))
+    assert res["rc"] == 0 and res["state"] == "failed" and res["figures"] == {}
+    assert res["error"] == (
+        f"{out / RUNS[0]} was made (in part) by pilco code {__code_id__}, but this sweep's "
+        "worker runs code 0123456789abcdef: the code changed under the running sweep, or the "
+        "workers do not run the pilco of the runs; `pilco sweep` again with one code "
+        "(restarting the workers) reads the run's figures or finishes it"
+    )
+    assert (out / RUNS[0] / "run.json").read_bytes() == before  # a done run: nothing redone
+    monkeypatch.undo()
+    res = sweep_stage.run_task(str(out), RUNS[0], 0, point_items_of(out, 0), __code_id__)
+    assert res["state"] == "done" and res["figures"] == load_sweep(ref).runs[0].figures
+
+
+def point_items_of(sweep_dir, k):
+    """The ``--set`` items of the sweep's k-th run."""
+    from pilco_cli.sweep import point_items
+
+    return point_items(load_sweep(sweep_dir).runs[k].point)
+
+
 def test_resuming_a_sweep_whose_done_runs_other_code_made_says_so(cli, reference, tmp_path):
     """Done runs made by other code: the call that runs the rest notes how many, once."""
     from pilco_cli import __code_id__
