@@ -153,15 +153,20 @@ def _wait_for_lock(run_path: Path) -> None:
         time.sleep(0.2)
 
 
-def _code_mismatch(run_path: Path, mine: str) -> str | None:
-    """The error when the run's stages carry a code id other than ``mine`` (run.json read as
-    plain JSON, so that other code's fields cannot stop it); None when they all match or it
-    cannot be read (the figures then say what is wrong)."""
+def _run_code_ids(run_path: Path) -> list[str]:
+    """The code ids of a run's stages (:func:`pilco_cli.runsummary.code_ids`), run.json read as
+    plain JSON so that another code's fields cannot stop it; empty when it cannot be read (the
+    run's figures or its report then say what is wrong)."""
     try:
-        ids = code_ids(json.loads((run_path / "run.json").read_text(encoding="utf-8")))
+        return code_ids(json.loads((run_path / "run.json").read_text(encoding="utf-8")))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return None
-    other = [c for c in ids if c != mine]
+        return []
+
+
+def _code_mismatch(run_path: Path, mine: str) -> str | None:
+    """The error when the run's stages carry a code id other than ``mine``; None when they
+    all match (or none can be read: :func:`_run_code_ids`)."""
+    other = [c for c in _run_code_ids(run_path) if c != mine]
     if not other:
         return None
     return (
@@ -548,18 +553,13 @@ def sweep(
 
 
 def _other_code(base: Path, ledger: SweepLedger) -> int:
-    """How many done runs carry a code id other than this process's (unreadable: not counted;
+    """How many done runs carry a code id other than this process's (:func:`_run_code_ids`;
     the report and ``pilco status`` say more)."""
-    n = 0
-    for r in ledger.runs:
-        if r.state != "done":
-            continue
-        try:
-            ids = code_ids(json.loads((base / r.id / "run.json").read_text(encoding="utf-8")))
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            continue
-        n += any(c != __code_id__ for c in ids)
-    return n
+    return sum(
+        any(c != __code_id__ for c in _run_code_ids(base / r.id))
+        for r in ledger.runs
+        if r.state == "done"
+    )
 
 
 def _sweep(
