@@ -84,6 +84,14 @@ def predicted_successes(run_dir: Path, ledger: dict) -> tuple[int, int]:
     return failed, false_ok
 
 
+def _records(ledger: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """(stage name, record) of every stage record in run.json's content: the run-level ones,
+    then each iteration's (the raw-JSON twin of :meth:`pilco_cli.rundir.Ledger.stage_records`,
+    for run.json files read without validating them)."""
+    out = list(ledger["stages"].items())
+    return out + [kv for it in ledger["iterations"].values() for kv in it["stages"].items()]
+
+
 def stage_seconds(ledger: dict[str, Any]) -> float:
     """The summed durations (finished - started) of a run's finished stages, s.
 
@@ -92,8 +100,7 @@ def stage_seconds(ledger: dict[str, Any]) -> float:
     over however many calls and interruptions made it, without the time between them (a
     stage interrupted and redone counts its last attempt only).
     """
-    records = [r for name, r in ledger["stages"].items() if name != "run"]
-    records += [r for it in ledger["iterations"].values() for r in it["stages"].values()]
+    records = [r for name, r in _records(ledger) if name != "run"]
     return float(
         sum(
             (
@@ -108,9 +115,7 @@ def stage_seconds(ledger: dict[str, Any]) -> float:
 def code_ids(ledger: dict[str, Any]) -> list[str]:
     """The code ids (:data:`pilco_cli.__code_id__`) that the run's stage records carry, sorted
     (empty for a run made before stages recorded them). ``ledger`` is run.json's content."""
-    records = list(ledger["stages"].values())
-    records += [r for it in ledger["iterations"].values() for r in it["stages"].values()]
-    return sorted({r["code"] for r in records if r.get("code")})
+    return sorted({r["code"] for _, r in _records(ledger) if r.get("code")})
 
 
 def summarise_run(run_dir: Path, seed: int, long_s: float = 0.0, draws: int = 0) -> dict[str, Any]:
