@@ -21,7 +21,11 @@ MC-PILCO) with the network as its model and the cloud refitted after every step:
 
 All random numbers -- masks, z0, ε, ζ -- are drawn once per optimisation (:func:`draw`):
 J(θ) is then a deterministic function (common random numbers) that :func:`adam_policy`
-minimises with Adam, DeepPILCO's optimiser.
+minimises with Adam, DeepPILCO's optimiser. With ``resample`` each Adam step takes its
+gradient on its own draw instead (:func:`step_numbers`: fresh masks and normals, a
+stochastic gradient of the expected J, as DeepPILCO's optimisation), so the K particles'
+particular model samples cannot be fitted by the policy; the draw of step k is a function of
+one seed and k.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-__all__ = ["adam_policy", "bnn_model", "bnn_sample", "deep_problem", "draw"]
+__all__ = ["adam_policy", "bnn_model", "bnn_sample", "deep_problem", "draw", "step_numbers"]
 
 
 def _sample(activation: str):
@@ -139,6 +143,26 @@ def draw(
     return masks, draw_numbers(rng, K, H, D, bnn.E, refit=True)
 
 
+def step_numbers(
+    seed: int, k: int, K: int, bnn: B.BNN, D: int, H: int
+) -> tuple[list[np.ndarray], ParticleNumbers]:
+    """The random numbers of Adam step k of a resampling optimisation (:func:`adam_policy`).
+
+    :func:`draw` from ``numpy.random.default_rng([seed, k])``: step k's masks and normals
+    depend on the seed and k only, not on how many optimisations (restarts) ran before.
+
+    Parameters
+    ----------
+    seed : int
+        Non-negative; drawn once per stage from the stage's generator.
+    k : int
+        The Adam step (1..steps).
+    K, bnn, D, H
+        As :func:`draw`.
+    """
+    return draw(np.random.default_rng([int(seed), int(k)]), K, bnn, D, H)
+
+
 def deep_problem(
     bnn: B.BNN,
     masks,
@@ -192,6 +216,7 @@ def adam_policy(
     learning_rate: float,
     lengthscale_range: tuple[float, float] | None = None,
     callback: Callable[[Evaluation], None] | None = None,
+    resample: Callable[[int], ParticleProblem] | None = None,
 ) -> tuple[Block, OptimizeResult]:
     """Minimise J(θ) by Adam on its gradient (DeepPILCO's policy optimisation).
 
@@ -209,17 +234,26 @@ def adam_policy(
         is projected onto them.
     callback : callable, optional
         Called with each :class:`core.optimize.Evaluation`.
+    resample : callable, optional
+        ``resample(k)`` is the problem whose gradient the k-th step (k = 1..steps - 1) takes,
+        each with its own random numbers (:func:`step_numbers`): stochastic gradient descent
+        on the expected J. J at θ0 (and the first step's gradient) and at the last θ are
+        evaluated on ``problem``, and the better of the two is returned (the J of the other
+        evaluations are each on their own draw, not comparable). Without it every evaluation
+        is on ``problem`` and the best evaluated θ is returned.
 
     Returns
     -------
     policy : Block
-        The policy with the best evaluated parameters (never worse than the start).
+        The policy with the best evaluated parameters (with ``resample``: the last
+        parameters or the start); never worse than the start on ``problem``.
     result : core.optimize.OptimizeResult
-        ``message`` says how many steps of which learning rate ran.
+        ``message`` says how many steps of which learning rate ran, and whether resampled.
 
     Steps
     -----
-    1) evaluate J and its gradient, record, keep the best;
+    1) evaluate J and its gradient on ``problem`` (on ``resample(k)`` for 0 < k < steps),
+       record, keep the best (with ``resample``: only the first and the last count);
     2) (not after the last evaluation) one Adam step (:func:`core.bnn.adam_update`),
        projected onto the bounds.
     """
@@ -234,13 +268,14 @@ def adam_policy(
         # 1) evaluate
         t0 = time.perf_counter()
         p = np.asarray(theta)
-        pred = problem.predict(policy.with_params(p), grad=True)
+        on_problem = resample is None or k in (0, steps)
+        pred = (problem if on_problem else resample(k)).predict(policy.with_params(p), grad=True)
         J, g = float(pred.J), np.asarray(pred.dJdp)
         if not (np.isfinite(J) and np.all(np.isfinite(g))):
             J, g = 1e10, np.zeros_like(p)
         ev = Evaluation(k, J, float(np.linalg.norm(g)), time.perf_counter() - t0)
         trace.append(ev)
-        if J < best_J:
+        if on_problem and J < best_J:
             best_J, best_p = J, p.copy()
         if callback is not None:
             callback(ev)
@@ -249,12 +284,13 @@ def adam_policy(
         # 2) one step
         theta, state = B.adam_update(theta, jnp.asarray(g), state, learning_rate)
         theta = jnp.clip(theta, bounds[:, 0], bounds[:, 1])
+    how = ", each on its own random numbers" if resample is not None else ""
     result = OptimizeResult(
         p=best_p,
         J=best_J,
         J0=trace[0].J,
         n_evals=len(trace),
-        message=f"Adam: {int(steps)} steps of learning rate {learning_rate:g}",
+        message=f"Adam: {int(steps)} steps of learning rate {learning_rate:g}{how}",
         trace=trace,
     )
     return policy.with_params(best_p), result

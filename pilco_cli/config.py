@@ -851,6 +851,12 @@ class BnnConfig(_Section):
     policy_learning_rate: PosFloat = Field(
         1e-2, description="Adam step size of the policy optimisation"
     )
+    resample: bool = Field(
+        False,
+        description="each Adam step of the policy optimisation on its own draw of masks and "
+        "particles (a stochastic gradient, as DeepPILCO); false: one draw for the whole "
+        "optimisation (a deterministic J)",
+    )
 
 
 class Config(_Section):

@@ -210,7 +210,7 @@ def fit_bnn(
 
 def bnn_problems(
     config: Config, system: Any, model_path: Path, rng: np.random.Generator
-) -> tuple[Any, Any, dict[str, Any]]:
+) -> tuple[Any, Any, dict[str, Any], Any]:
     """DeepPILCO's J(θ) for ``pilco optimize``: the problem predicted with and the one
     optimised on (the same unless ``optimizer.init_std_scale`` widens x0).
 
@@ -218,13 +218,20 @@ def bnn_problems(
     ``RunDir.rng("optimize", III)``): ``bnn.particles`` masks and particles, so J(θ) is
     deterministic, every start and restart of the stage sees the same J, and the prediction
     written is that of the J optimised. ``model.propagation = "moment_matching"`` refits
-    the cloud after every step (DeepPILCO), ``"particles"`` does not.
+    the cloud after every step (DeepPILCO), ``"particles"`` does not. With ``bnn.resample``
+    one seed is drawn from ``rng`` after those numbers, and Adam step k of every
+    optimisation of the stage takes its gradient on the plan's J under the numbers of
+    :func:`core.deep.step_numbers` (seed, k).
 
     Returns
     -------
     problem, plan : core.particles.ParticleProblem
     info : dict
-        ``n`` and ``E`` of the model, ``particles``, ``refit``, for the log and policy.json.
+        ``n`` and ``E`` of the model, ``particles``, ``refit``, ``resample``, for the log and
+        policy.json.
+    resample : callable or None
+        ``resample(k)``: the plan's problem for Adam step k (:func:`core.deep.adam_policy`);
+        None without ``bnn.resample``.
 
     Raises
     ------
@@ -233,7 +240,7 @@ def bnn_problems(
         predict every state's change from the GP's inputs.
     """
     require_deep(str(model_path), "model.kind = 'bnn' (DeepPILCO's dropout network)")
-    from core.deep import deep_problem, draw
+    from core.deep import deep_problem, draw, step_numbers
     from pilco_cli.artifacts import BNN_KIND, load_bnn, model_file_kind
     from pilco_cli.build import build_cost, initial_state, input_map
 
@@ -258,7 +265,7 @@ def bnn_problems(
     masks, numbers = draw(rng, config.bnn.particles, net, imap.D, H)
     refit = config.model.propagation != "particles"
 
-    def problem_for(std_scale: float):
+    def problem_for(std_scale: float, masks=masks, numbers=numbers):
         mu0, Sigma0 = initial_state(config, std_scale)
         return deep_problem(
             net,
@@ -277,5 +284,17 @@ def bnn_problems(
     problem = problem_for(1.0)
     scale = config.optimizer.init_std_scale
     plan = problem if scale == 1.0 else problem_for(scale)
-    info = {"E": net.E, "particles": config.bnn.particles, "refit": refit}
-    return problem, plan, info
+    resample = None
+    if config.bnn.resample:
+        seed = int(rng.integers(2**63))
+
+        def resample(k: int):
+            return problem_for(scale, *step_numbers(seed, k, config.bnn.particles, net, imap.D, H))
+
+    info = {
+        "E": net.E,
+        "particles": config.bnn.particles,
+        "refit": refit,
+        "resample": config.bnn.resample,
+    }
+    return problem, plan, info, resample

@@ -30,7 +30,8 @@ With ``model.kind = "bnn"`` (DeepPILCO, README "DeepPILCO") J is the mean cost o
 moment-matched after every step (:func:`pilco_cli.deepmodel.bnn_problems`; masks and numbers
 from ``RunDir.rng("optimize", III)``, shared by the start, the restarts and the prediction),
 and each optimisation is ``bnn.policy_steps`` Adam steps (:func:`core.deep.adam_policy`)
-instead of L-BFGS-B; no memory estimate is made (the cloud is small).
+instead of L-BFGS-B (with ``bnn.resample`` each step's gradient on its own draw); no memory
+estimate is made (the cloud is small).
 
 With ``safety.enabled`` (SafePILCO, README "Safety") the objective is J + ξ (1 - Q)
 (:func:`core.learn.safe_objective`; ``J0`` and ``J`` are that objective), and after the
@@ -473,8 +474,11 @@ def _optimize(
         check_memory(estimate, max_memory)
     oc = config.optimizer
     scale_text = ""
+    resample = None  # DeepPILCO's per-step draws (bnn.resample)
     if bnn:
-        problem, plan, bnn_info = bnn_problems(config, system, model_path, rd.rng(STAGE, it))
+        problem, plan, bnn_info, resample = bnn_problems(
+            config, system, model_path, rd.rng(STAGE, it)
+        )
     else:
         gp = load_model(model_path)
         # particles: one set of common random numbers for every optimisation of the stage
@@ -524,7 +528,7 @@ def _optimize(
         trace = _Trace(rd.iter_dir(it))
         t0 = time.perf_counter()
         try:
-            runner = _Optimizer(console, trace, config, budget, lengthscale_range)
+            runner = _Optimizer(console, trace, config, budget, lengthscale_range, resample)
             policy, result = runner(plan, policy0)
             restart_J = []
             for r in range(1, n_restarts + 1):
@@ -588,6 +592,7 @@ def _optimize(
             if bnn:
                 summary["particles"] = pred_extra["particles"] = config.bnn.particles
                 summary["refit"] = pred_extra["refit"] = bnn_info["refit"]
+                summary["resample"] = bnn_info["resample"]
                 summary["optimizer"].update(
                     method="Adam",
                     steps=config.bnn.policy_steps,
@@ -845,6 +850,9 @@ class _Optimizer:
         Evaluations per optimisation (:func:`max_evals`).
     lengthscale_range : tuple of float or None
         The RBF policy's length-scale bounds.
+    resample : callable or None
+        DeepPILCO's problem of each Adam step (``bnn.resample``,
+        :func:`pilco_cli.deepmodel.bnn_problems`).
     """
 
     console: Any
@@ -852,6 +860,7 @@ class _Optimizer:
     config: Config
     budget: int
     lengthscale_range: tuple[float, float] | None
+    resample: Any = None
 
     def __call__(self, problem, policy0: Block) -> tuple[Block, OptimizeResult]:
         """:func:`core.learn.improve_policy` of ``policy0`` on ``problem`` with the trace and,
@@ -880,6 +889,7 @@ class _Optimizer:
                     learning_rate=config.bnn.policy_learning_rate,
                     lengthscale_range=lengthscale_range,
                     callback=callback,
+                    resample=self.resample,
                 )
 
         if not console.is_terminal:

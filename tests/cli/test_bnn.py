@@ -77,6 +77,23 @@ def test_run_with_bnn_end_to_end_and_resumed(cli, tmp_path, monkeypatch):
     assert (ref / "recording.rrd").is_file()
 
 
+def test_resampled_policy_optimisation_is_recorded_and_reproducible(cli, tmp_path):
+    """``bnn.resample``: each Adam step on its own draw; policy.json says so, the policy differs
+    from the one-draw optimisation's and ``optimize --force`` rewrites it bit for bit."""
+    one, res = tmp_path / "one", tmp_path / "res"
+    for run, extra in ((one, ()), (res, ("bnn.resample=true",))):
+        ok(cli("run", PENDULUM, "--run", run, *tiny(*BNN, *extra), "--iterations", 1))
+    p_one, doc_one = load_policy(one / "iter-001" / "policy.npz")
+    p_res, doc = load_policy(res / "iter-001" / "policy.npz")
+    assert doc["resample"] is True and doc_one["resample"] is False
+    assert "own random numbers" in doc["message"] and doc["n_evals"] == 9
+    assert doc["J"] <= doc["J0"] and doc["J0"] == doc_one["J0"]
+    assert not np.array_equal(p_one.params, p_res.params)
+    before = (res / "iter-001" / "policy.npz").read_bytes()
+    ok(cli("optimize", res, "--iteration", 1, "--force"))
+    assert (res / "iter-001" / "policy.npz").read_bytes() == before
+
+
 def test_fit_writes_a_bnn_that_round_trips_and_lowers_held_out_error(cli, tmp_path):
     run = tmp_path / "F"
     sets = tiny(*BNN, "bnn.train_steps=400")

@@ -151,6 +151,76 @@ def test_adam_policy_lowers_J_and_keeps_the_best(nets):
     assert problem.predict(policy).J == pytest.approx(res.J, rel=1e-12)
 
 
+class _Spy:
+    """A problem that records the parameters it is asked to predict at."""
+
+    def __init__(self, problem):
+        self.problem, self.seen = problem, []
+
+    def predict(self, policy, *, grad=False):
+        self.seen.append(np.array(policy.params))
+        return self.problem.predict(policy, grad=grad)
+
+
+def test_adam_policy_resampled_steps_use_their_own_draws(nets):
+    """With ``resample`` step k's gradient is on resample(k) (k = 1..steps - 1), J0 and the
+    last J on the problem, and the policy returned is the last one or the start, whichever has
+    the lower J on the problem."""
+    net = nets["relu"]
+    problem, _ = _problem(net)
+    draws = {}
+
+    def resample(k):
+        draws[k] = _Spy(_problem(net, seed=1000 + k)[0])
+        return draws[k]
+
+    steps = 30
+    policy, res = deep.adam_policy(
+        problem, POLICY, steps=steps, learning_rate=0.05, resample=resample
+    )
+    assert sorted(draws) == list(range(1, steps)) and all(len(d.seen) == 1 for d in draws.values())
+    assert res.n_evals == steps + 1 and "own random numbers" in res.message
+    assert res.J0 == pytest.approx(problem.predict(POLICY).J, rel=1e-12)
+    assert problem.predict(policy).J == pytest.approx(res.J, rel=1e-12)
+    assert res.J == min(res.J0, res.trace[-1].J)
+    # step k's J is its own draw's J at θ_k, not the problem's
+    theta5 = draws[5].seen[0]
+    assert res.trace[5].J == pytest.approx(draws[5].problem.predict(POLICY.with_params(theta5)).J)
+    assert res.trace[5].J != pytest.approx(problem.predict(POLICY.with_params(theta5)).J, rel=1e-6)
+    # the same draws give the same optimisation
+    _, again = deep.adam_policy(problem, POLICY, steps=steps, learning_rate=0.05, resample=resample)
+    assert [e.J for e in again.trace] == [e.J for e in res.trace]
+
+
+def test_resampled_adam_lowers_J_on_fresh_draws(nets):
+    """Stochastic gradients on fresh draws lower the J of draws the optimisation never saw."""
+    net = nets["relu"]
+    problem, _ = _problem(net)
+    policy, _ = deep.adam_policy(
+        problem,
+        POLICY,
+        steps=40,
+        learning_rate=0.05,
+        resample=lambda k: _problem(net, seed=2000 + k)[0],
+    )
+    unseen = [_problem(net, seed=9000 + i)[0] for i in range(5)]
+    before = np.mean([u.predict(POLICY).J for u in unseen])
+    after = np.mean([u.predict(policy).J for u in unseen])
+    assert after < before
+
+
+def test_step_numbers_depend_on_seed_and_step_only(nets):
+    net = nets["relu"]
+    a = deep.step_numbers(7, 3, 10, net, 2, H)
+    b = deep.step_numbers(7, 3, 10, net, 2, H)
+    c = deep.step_numbers(7, 4, 10, net, 2, H)
+    for x, y in zip(a[0], b[0], strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a[1].eps, b[1].eps)
+    assert not np.array_equal(a[1].eps, c[1].eps) and not np.array_equal(a[1].z0, c[1].z0)
+    assert a[1].refit.shape == (H, 10, 2)
+
+
 def test_masks_and_particles_are_checked(nets):
     net = nets["relu"]
     with pytest.raises(ValueError, match="full-rank"):
