@@ -457,6 +457,25 @@ def report(reference, tmp_path_factory):
     return result, out
 
 
+def test_sweep_report_is_also_spelled_as_two_words(report, tmp_path, monkeypatch):
+    """``pilco sweep report DIR`` writes the same summary as ``pilco sweep-report DIR``."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    _, ref = report
+    out = tmp_path / "copy"
+    shutil.copytree(ref, out)
+    (out / "summary.json").unlink()
+    monkeypatch.chdir(tmp_path)  # no ./report here
+    ok(CliRunner().invoke(app, ["sweep", "report", str(out)]))
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (ref, out))
+    assert a["points"] == b["points"] and a["sweep"]["counts"] == b["sweep"]["counts"]
+    # without DIR: the report's own message about the missing argument
+    result = CliRunner().invoke(app, ["sweep", "report"])
+    assert result.exit_code == 2 and "DIR" in result.output
+
+
 def test_report_figures(report):
     result, out = report
     assert result.stdout.splitlines()[:2] == [
