@@ -452,7 +452,9 @@ def particle_numbers(config: Config, system: System, rng: np.random.Generator):
     """The common random numbers of one optimisation in particle mode.
 
     :func:`core.particles.draw_numbers` of ``model.particles`` particles, ``system.steps``
-    steps and one model output per state, from ``rng`` (``RunDir.rng("optimize", III)``).
+    steps and one model output per state, from ``rng`` (``RunDir.rng("optimize", III)``);
+    with ``model.particle_refit`` also the normals of the refitted clouds (drawn after the
+    others, so z0 and eps are those of the same run without it).
 
     Returns
     -------
@@ -461,7 +463,9 @@ def particle_numbers(config: Config, system: System, rng: np.random.Generator):
     from core.particles import draw_numbers
 
     D = len(system.state_names)
-    return draw_numbers(rng, config.model.particles, config.system.steps, D, D)
+    return draw_numbers(
+        rng, config.model.particles, config.system.steps, D, D, refit=config.model.particle_refit
+    )
 
 
 def policy_problem(
@@ -491,7 +495,8 @@ def policy_problem(
         The common random numbers (:func:`particle_numbers`); needed with
         ``model.propagation = "particles"``, which then gives a
         :class:`core.particles.ParticleProblem` (same interface; ``policy.variance_jitter``
-        does not apply to its deterministic policy, ``model.particle_noise`` does).
+        does not apply to its deterministic policy, ``model.particle_noise`` and
+        ``model.particle_refit`` do).
     workers : core.parallel.Workers, optional
         Threads for J and dJ/dθ under moment matching, linearisation or the mean (the GP
         block's output pairs and the chain rule's blocks of columns); the stage that made them
@@ -528,6 +533,7 @@ def policy_problem(
             H=config.system.steps,
             numbers=numbers,
             exploration=config.cost.exploration,
+            refit=config.model.particle_refit,
         )
     return PolicyProblem(
         u_max=np.asarray(system.u_max, dtype=np.float64),

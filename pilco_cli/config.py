@@ -366,6 +366,13 @@ class ModelConfig(_Section):
         "GP's observation noise added to its latent variance (true) or from the latent "
         "variance alone (false: MC-PILCO's choice, and what moment matching propagates)",
     )
+    particle_refit: bool = Field(
+        False,
+        description="model.propagation = 'particles': after every step fit a Gaussian to the "
+        "cloud (sample mean and covariance) and resample the particles from it with fixed "
+        "normals (DeepPILCO's moment matching of the particles; keeps dJ/dθ from exploding "
+        "with the horizon, README 'Particles') or let every particle go on (false: MC-PILCO)",
+    )
     restarts: int = Field(
         2,
         ge=0,

@@ -589,6 +589,7 @@ def _optimize(
             if particles:
                 summary["particles"] = pred_extra["particles"] = config.model.particles
                 summary["particle_noise"] = config.model.particle_noise
+                summary["refit"] = pred_extra["refit"] = config.model.particle_refit
             if bnn:
                 summary["particles"] = pred_extra["particles"] = config.bnn.particles
                 summary["refit"] = pred_extra["refit"] = bnn_info["refit"]

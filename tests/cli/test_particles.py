@@ -82,6 +82,27 @@ def test_run_with_particles_on_the_sparse_gp_and_a_wider_start(cli, tmp_path):
     assert RunDir.open(run).ledger.iterations[1].stages["fit"].figures.get("M") == 6
 
 
+def test_refitted_particles_are_recorded_and_reproducible(cli, tmp_path):
+    """``model.particle_refit``: the cloud refitted every step (its own draw of normals after
+    the particles' z0 and eps); policy.json and prediction.json say so, the prediction
+    differs from the free particles' and ``optimize --force`` rewrites it bit for bit."""
+    free, refit = tmp_path / "free", tmp_path / "refit"
+    one = ("loop.iterations=1",)
+    ok(cli("run", PENDULUM, "--run", free, *tiny(*PARTICLES, *one)))
+    ok(cli("run", PENDULUM, "--run", refit, *tiny(*PARTICLES, *one, "model.particle_refit=true")))
+    a_free, d_free = load_prediction(free / "iter-001" / "prediction.npz")
+    a, d = load_prediction(refit / "iter-001" / "prediction.npz")
+    assert d["refit"] is True and d_free["refit"] is False
+    _, pdoc = load_policy(refit / "iter-001" / "policy.npz")
+    assert pdoc["refit"] is True and pdoc["J"] <= pdoc["J0"]
+    # the same start: the first particles are the same draw, the later clouds are not
+    np.testing.assert_array_equal(a["mu"][0], a_free["mu"][0])
+    assert not np.allclose(a["mu"][-1], a_free["mu"][-1])
+    before = (refit / "iter-001" / "policy.npz").read_bytes()
+    ok(cli("optimize", refit, "--iteration", 1, "--force"))
+    assert (refit / "iter-001" / "policy.npz").read_bytes() == before
+
+
 def test_particles_with_safety_is_refused(cli, tmp_path):
     res = cli(
         "init",
