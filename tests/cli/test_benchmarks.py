@@ -233,3 +233,21 @@ def test_reach_finds_the_first_step_at_a_threshold(runs):
     # within 1: only the first learned trial counts
     assert rb.reach(run, "theta", level, True, within=1)["reached"] == (k1 is not None)
     assert rb.run_dirs([run]) == ([run], 0)
+
+
+def test_particle_gradient_rows_cut_the_horizon_and_difference_J():
+    """benchmarks/particle_gradient.py's rows: the cut problem's J is the first H steps' J, and
+    on a smooth problem the autodiff slope equals the central differences."""
+    from tests.core.test_particles import _pendulum_problem
+
+    pg = bench("particle_gradient")
+    problem, policy = _pendulum_problem(refit=True, H=10)
+    v = np.random.default_rng(0).standard_normal(policy.n_params)
+    v /= np.linalg.norm(v)
+    out = pg.rows(problem, policy, v, [3, 10])
+    (H3, J3, g3, gv3, fd3), (H10, J10, _, gv10, fd10) = out
+    full = problem.predict(policy)
+    assert (H3, H10) == (3, 10) and J10 == pytest.approx(full.J, rel=1e-12)
+    assert J3 == pytest.approx(full.cost_mean[1:4].sum(), rel=1e-9)
+    assert g3 > 0 and len(fd3) == len(pg.STEPS)
+    assert fd10[1] == pytest.approx(gv10, rel=1e-5) and fd3[1] == pytest.approx(gv3, rel=1e-5)
