@@ -23,9 +23,9 @@ All random numbers -- masks, z0, ε, ζ -- are drawn once per optimisation (:fun
 J(θ) is then a deterministic function (common random numbers) that :func:`adam_policy`
 minimises with Adam, DeepPILCO's optimiser. With ``resample`` each Adam step takes its
 gradient on its own draw instead (:func:`step_numbers`: fresh masks and normals, a
-stochastic gradient of the expected J, as DeepPILCO's optimisation), so the K particles'
-particular model samples cannot be fitted by the policy; the draw of step k is a function of
-one seed and k.
+stochastic gradient of the expected J, as the public PyTorch port of DeepPILCO optimises),
+so the policy cannot fit the K particles' particular model samples; the draw of step k is a
+function of one seed and k.
 """
 
 from __future__ import annotations

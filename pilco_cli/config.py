@@ -861,8 +861,8 @@ class BnnConfig(_Section):
     resample: bool = Field(
         False,
         description="each Adam step of the policy optimisation on its own draw of masks and "
-        "particles (a stochastic gradient, as DeepPILCO); false: one draw for the whole "
-        "optimisation (a deterministic J)",
+        "particles (a stochastic gradient, as DeepPILCO's public port); false: one draw for "
+        "the whole optimisation (a deterministic J)",
     )
 
 
