@@ -237,23 +237,25 @@ def adam_policy(
     resample : callable, optional
         ``resample(k)`` is the problem whose gradient the k-th step (k = 1..steps - 1) takes,
         each with its own random numbers (:func:`step_numbers`): stochastic gradient descent
-        on the expected J. J at θ0 (and the first step's gradient) and at the last θ are
-        evaluated on ``problem``, and the better of the two is returned (the J of the other
-        evaluations are each on their own draw, not comparable). Without it every evaluation
-        is on ``problem`` and the best evaluated θ is returned.
+        on the expected J, and the last θ is returned (SGD's iterate). J at θ0 (with the first
+        step's gradient) and at the last θ are evaluated on ``problem``; the J of the other
+        evaluations are each on their own draw, not comparable, and choosing between θ0 and
+        the last θ by one draw of K particles would keep θ0 by the draw's noise alone
+        wherever J is flat. Without it every evaluation is on ``problem`` and the best
+        evaluated θ is returned.
 
     Returns
     -------
     policy : Block
-        The policy with the best evaluated parameters (with ``resample``: the last
-        parameters or the start); never worse than the start on ``problem``.
+        The policy with the best evaluated parameters, never worse than the start on
+        ``problem`` (with ``resample``: the last parameters).
     result : core.optimize.OptimizeResult
         ``message`` says how many steps of which learning rate ran, and whether resampled.
 
     Steps
     -----
     1) evaluate J and its gradient on ``problem`` (on ``resample(k)`` for 0 < k < steps),
-       record, keep the best (with ``resample``: only the first and the last count);
+       record, keep the best (with ``resample``: keep the last);
     2) (not after the last evaluation) one Adam step (:func:`core.bnn.adam_update`),
        projected onto the bounds.
     """
@@ -275,7 +277,7 @@ def adam_policy(
             J, g = 1e10, np.zeros_like(p)
         ev = Evaluation(k, J, float(np.linalg.norm(g)), time.perf_counter() - t0)
         trace.append(ev)
-        if on_problem and J < best_J:
+        if (J < best_J) if resample is None else (k == steps):
             best_J, best_p = J, p.copy()
         if callback is not None:
             callback(ev)

@@ -78,8 +78,9 @@ def test_run_with_bnn_end_to_end_and_resumed(cli, tmp_path, monkeypatch):
 
 
 def test_resampled_policy_optimisation_is_recorded_and_reproducible(cli, tmp_path):
-    """``bnn.resample``: each Adam step on its own draw; policy.json says so, the policy differs
-    from the one-draw optimisation's and ``optimize --force`` rewrites it bit for bit."""
+    """``bnn.resample``: each Adam step on its own draw and the last parameters kept;
+    policy.json says so, the policy differs from the one-draw optimisation's and
+    ``optimize --force`` rewrites it bit for bit."""
     one, res = tmp_path / "one", tmp_path / "res"
     for run, extra in ((one, ()), (res, ("bnn.resample=true",))):
         ok(cli("run", PENDULUM, "--run", run, *tiny(*BNN, *extra), "--iterations", 1))
@@ -87,7 +88,7 @@ def test_resampled_policy_optimisation_is_recorded_and_reproducible(cli, tmp_pat
     p_res, doc = load_policy(res / "iter-001" / "policy.npz")
     assert doc["resample"] is True and doc_one["resample"] is False
     assert "own random numbers" in doc["message"] and doc["n_evals"] == 9
-    assert doc["J"] <= doc["J0"] and doc["J0"] == doc_one["J0"]
+    assert doc["J0"] == doc_one["J0"]  # the same start on the same fixed draw
     assert not np.array_equal(p_one.params, p_res.params)
     before = (res / "iter-001" / "policy.npz").read_bytes()
     ok(cli("optimize", res, "--iteration", 1, "--force"))

@@ -164,8 +164,7 @@ class _Spy:
 
 def test_adam_policy_resampled_steps_use_their_own_draws(nets):
     """With ``resample`` step k's gradient is on resample(k) (k = 1..steps - 1), J0 and the
-    last J on the problem, and the policy returned is the last one or the start, whichever has
-    the lower J on the problem."""
+    last J on the problem, and the policy returned is the last one."""
     net = nets["relu"]
     problem, _ = _problem(net)
     draws = {}
@@ -182,7 +181,7 @@ def test_adam_policy_resampled_steps_use_their_own_draws(nets):
     assert res.n_evals == steps + 1 and "own random numbers" in res.message
     assert res.J0 == pytest.approx(problem.predict(POLICY).J, rel=1e-12)
     assert problem.predict(policy).J == pytest.approx(res.J, rel=1e-12)
-    assert res.J == min(res.J0, res.trace[-1].J)
+    assert res.J == res.trace[-1].J and res.J != res.J0
     # step k's J is its own draw's J at θ_k, not the problem's
     theta5 = draws[5].seen[0]
     assert res.trace[5].J == pytest.approx(draws[5].problem.predict(POLICY.with_params(theta5)).J)
