@@ -108,16 +108,6 @@ class _Command(TyperCommand):
         option = super().get_help_option(ctx)
         return None if option is None else _plain(option)
 
-    def resolve_command(self, ctx: Any, args: list[str]) -> Any:
-        """``pilco sweep report DIR ...`` is ``pilco sweep-report DIR ...``: ``sweep`` takes one
-        CONFIG|DIR, so a second argument after ``report`` can only mean the report (a sweep
-        directory named ``report`` is still resumed by ``pilco sweep report``)."""
-        if args[:2] == ["sweep", "report"] and (
-            (len(args) > 2 and not args[2].startswith("-")) or not Path("report").exists()
-        ):
-            args = ["sweep-report", *args[2:]]
-        return super().resolve_command(ctx, args)
-
 
 class _Typer(typer.Typer):
     """The app: its commands are :class:`_Command` unless a command names its own class."""
