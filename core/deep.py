@@ -248,7 +248,8 @@ def adam_policy(
     -------
     policy : Block
         The policy with the best evaluated parameters, never worse than the start on
-        ``problem`` (with ``resample``: the last parameters).
+        ``problem`` (with ``resample``: the last parameters, or the start where the last J
+        or gradient is not finite).
     result : core.optimize.OptimizeResult
         ``message`` says how many steps of which learning rate ran, and whether resampled.
 
@@ -273,11 +274,16 @@ def adam_policy(
         on_problem = resample is None or k in (0, steps)
         pred = (problem if on_problem else resample(k)).predict(policy.with_params(p), grad=True)
         J, g = float(pred.J), np.asarray(pred.dJdp)
-        if not (np.isfinite(J) and np.all(np.isfinite(g))):
+        finite = bool(np.isfinite(J) and np.all(np.isfinite(g)))
+        if not finite:
             J, g = 1e10, np.zeros_like(p)
         ev = Evaluation(k, J, float(np.linalg.norm(g)), time.perf_counter() - t0)
         trace.append(ev)
-        if (J < best_J) if resample is None else (k == steps):
+        if resample is None:
+            keep = J < best_J
+        else:  # the start, then the last iterate unless its J is not finite
+            keep = k == 0 or (k == steps and finite)
+        if keep:
             best_J, best_p = J, p.copy()
         if callback is not None:
             callback(ev)

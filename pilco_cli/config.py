@@ -893,6 +893,12 @@ class Config(_Section):
             raise ValueError(
                 "safety.enabled needs the GP's Gaussian prediction; model.kind = 'bnn' has none"
             )
+        if self.model.particle_refit:
+            raise ValueError(
+                "model.particle_refit is the GP particles' switch; with model.kind = 'bnn' the "
+                "refit is chosen by model.propagation ('moment_matching': refitted, DeepPILCO; "
+                "'particles': not): leave model.particle_refit unset"
+            )
         return self
 
 

@@ -28,6 +28,7 @@ and after; the curve (the minibatch objective per Adam step) is in model.npz.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -240,7 +241,7 @@ def bnn_problems(
         predict every state's change from the GP's inputs.
     """
     require_deep(str(model_path), "model.kind = 'bnn' (DeepPILCO's dropout network)")
-    from core.deep import deep_problem, draw, step_numbers
+    from core.deep import bnn_model, deep_problem, draw, step_numbers
     from pilco_cli.artifacts import BNN_KIND, load_bnn, model_file_kind
     from pilco_cli.build import build_cost, initial_state, input_map
 
@@ -265,7 +266,7 @@ def bnn_problems(
     masks, numbers = draw(rng, config.bnn.particles, net, imap.D, H)
     refit = config.model.propagation != "particles"
 
-    def problem_for(std_scale: float, masks=masks, numbers=numbers):
+    def problem_for(std_scale: float):
         mu0, Sigma0 = initial_state(config, std_scale)
         return deep_problem(
             net,
@@ -289,7 +290,9 @@ def bnn_problems(
         seed = int(rng.integers(2**63))
 
         def resample(k: int):
-            return problem_for(scale, *step_numbers(seed, k, config.bnn.particles, net, imap.D, H))
+            # the plan with step k's masks and numbers (its cost and x0 are built once)
+            masks_k, numbers_k = step_numbers(seed, k, config.bnn.particles, net, imap.D, H)
+            return replace(plan, model=bnn_model(net, masks_k), numbers=numbers_k)
 
     info = {
         "E": net.E,

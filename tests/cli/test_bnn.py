@@ -157,6 +157,7 @@ def test_a_damaged_bnn_is_one_error_naming_it(cli, tmp_path):
             ("safety.enabled", "model.kind = 'bnn'"),
         ),
         (("bnn.particles=2",), ("bnn.particles = 2", "at least 3")),
+        (("model.particle_refit=true",), ("model.particle_refit", "model.propagation")),
         (("bnn.dropout=1.0",), ("bnn.dropout",)),
         (("bnn.hidden=[]",), ("bnn.hidden",)),
     ],

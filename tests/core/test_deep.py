@@ -191,6 +191,33 @@ def test_adam_policy_resampled_steps_use_their_own_draws(nets):
     assert [e.J for e in again.trace] == [e.J for e in res.trace]
 
 
+def test_resampled_adam_keeps_the_start_when_the_last_J_is_not_finite(nets):
+    from dataclasses import replace
+
+    net = nets["relu"]
+    problem, _ = _problem(net)
+
+    class LastIsNaN:
+        calls = 0
+
+        def predict(self, policy, *, grad=False):
+            self.calls += 1
+            pred = problem.predict(policy, grad=grad)
+            return replace(pred, J=np.nan) if self.calls == 2 else pred
+
+    fixed = LastIsNaN()
+    policy, res = deep.adam_policy(
+        fixed,
+        POLICY,
+        steps=5,
+        learning_rate=0.05,
+        resample=lambda k: _problem(net, seed=3000 + k)[0],
+    )
+    assert fixed.calls == 2 and res.trace[-1].J == 1e10
+    np.testing.assert_array_equal(policy.params, POLICY.params)
+    assert res.J == res.J0
+
+
 def test_resampled_adam_lowers_J_on_fresh_draws(nets):
     """Stochastic gradients on fresh draws lower the J of draws the optimisation never saw."""
     net = nets["relu"]
