@@ -546,7 +546,7 @@ def policy_problem(
         exploration=config.cost.exploration,
         variance_jitter=config.policy.variance_jitter,
         risk=safety_constraints(config, system),
-        xi=config.safety.xi,
+        xi=config.safety.xi if config.safety.enforce else 0.0,
         penalty=config.safety.penalty,
         workers=workers,
     )

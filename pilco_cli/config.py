@@ -757,6 +757,14 @@ class SafetyConfig(_Section):
         "[{state = 'x', low = -0.4, high = 0.4}]; the policy's Q is the product over steps "
         "and constraints of the predicted probability of each bound holding",
     )
+    enforce: bool = Field(
+        True,
+        description="true: SafePILCO (the objective's safety term, the xi raises, the "
+        "fallback, the pre-trial refusal); false: the box is only an end-stop (on_violation) "
+        "and a record: Q is predicted and recorded but xi, epsilon, xi_raises and fallback "
+        "play no part, as plain PILCO on a system with physical limits (the unconstrained "
+        "baseline of benchmarks/safety.py; the guard still works if enabled)",
+    )
     xi: NonNegFloat = Field(
         1.0, description="trade-off xi of the objective J + xi (1 - Q) (dimensionless)"
     )

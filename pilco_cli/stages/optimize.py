@@ -733,7 +733,8 @@ def _safe_loop(
 
     Steps
     -----
-    1. Q of the optimised policy (the trials' own start distribution, as the prediction).
+    1. Q of the optimised policy (the trials' own start distribution, as the prediction);
+       with ``safety.enforce = false`` it is only recorded and the policy applied.
     2. While Q <= epsilon and fewer than ``safety.xi_raises`` raises: xi *= xi_factor and
        re-optimise from the current policy (trace ``start`` continues after the restarts).
     3. Safe: apply it. Unsafe with fallback 'last_safe': the latest earlier applied safe
@@ -751,6 +752,22 @@ def _safe_loop(
     sc = runner.config.safety
     # 1) Q of the optimised policy
     Q = problem.predict(policy).Q
+    if not sc.enforce:  # the box is an end-stop only: plain PILCO, Q recorded
+        return (
+            policy,
+            result,
+            {
+                "Q": Q,
+                "xi": 0.0,
+                "xi_raises": 0,
+                "history": [{"xi": 0.0, "Q": Q, "J": result.J}],
+                "safe": Q > sc.epsilon,
+                "applied": "optimised",
+                "fallback_iteration": None,
+                "reason": "safety.enforce = false: Q is recorded, not enforced",
+                "applied_text": "the optimised policy",
+            },
+        )
     xi = sc.xi
     history = [{"xi": xi, "Q": Q, "J": result.J}]
     raises = 0

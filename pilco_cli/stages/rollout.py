@@ -424,7 +424,8 @@ def safety_check(
     -------
     dict or None
         ``Q``, ``epsilon``, ``applied`` ('optimised', 'fallback', 'random', 'unsafe'),
-        ``p_inside`` (per step t = 0..T) and ``constraints``.
+        ``enforce`` (``safety.enforce``), ``p_inside`` (per step t = 0..T) and
+        ``constraints``.
 
     Raises
     ------
@@ -441,7 +442,12 @@ def safety_check(
             f"iteration {it} was optimised without it (no predicted Q); remake it with "
             f"`pilco optimize {arg(rd.path)} --iteration {it} --force`"
         )
-    return {**risk, "epsilon": config.safety.epsilon, "applied": applied}
+    return {
+        **risk,
+        "epsilon": config.safety.epsilon,
+        "applied": applied,
+        "enforce": config.safety.enforce,
+    }
 
 
 def _risk_lines(risk: dict[str, Any], dt: float, top: int = 3) -> list[str]:
@@ -459,7 +465,7 @@ def _risk_lines(risk: dict[str, Any], dt: float, top: int = 3) -> list[str]:
 
 def _refuse_unsafe(rd: RunDir, it: int, risk: dict[str, Any] | None, accept_risk: bool) -> None:
     """The pre-trial check: refuse a policy whose predicted Q <= epsilon unless accepted."""
-    if risk is None or risk["applied"] == "random" or accept_risk:
+    if risk is None or risk["applied"] == "random" or not risk["enforce"] or accept_risk:
         return
     if risk["Q"] <= risk["epsilon"]:
         raise UserError(

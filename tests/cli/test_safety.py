@@ -241,6 +241,38 @@ def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, t
     assert figures(run, 1, "rollout")["predicted_Q"] == f["Q"]
 
 
+def test_with_enforce_off_the_box_is_only_recorded_and_end_stops(cli, tmp_path):
+    """safety.enforce = false: plain PILCO on a system with limits (the safety benchmark's
+    unconstrained arm): xi plays no part, an unsafe policy is applied and run unrefused."""
+    box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
+    params = []
+    for name, xi in (("A", "10.0"), ("B", "0.0")):
+        run = tmp_path / name
+        init_and_fit(
+            cli,
+            run,
+            box,
+            "safety.enforce=false",
+            f"safety.xi={xi}",
+            "safety.epsilon=0.999999999",
+            'safety.fallback="none"',
+            random_trials=3,
+        )
+        out = ok(cli("optimize", run))
+        f = figures(run, 1)
+        assert f["applied"] == "optimised" and f["xi"] == 0.0 and f["xi_raises"] == 0
+        assert not f["safe"] and f["Q"] <= 0.999999999  # predicted unsafe, applied all the same
+        assert "safety.enforce = false" in f["safety_reason"] and "Q = " in out
+        params.append(load_policy(run / "iter-001" / "policy.npz")[0].params)
+        out = ok(cli("rollout", run))  # not refused, and still end-stopped at the box
+        rf = figures(run, 1, "rollout")
+        assert rf["violation_step"] is not None
+        trial = RunDir.open(run).ledger.trials[-1]
+        assert trial.figures["violation_step"] == rf["violation_step"]
+        assert 0 < rf["violation_step"] == len(read_trial(run / trial.file).controls) < 10
+    assert np.array_equal(params[0], params[1])  # xi = 10 and xi = 0: the same policy
+
+
 # ----------------------------------------------------------------------------- the trial
 
 
@@ -397,7 +429,7 @@ def test_the_track_config_is_the_cartpole_with_a_safety_section():
     assert a.loop.initial_random_trials == 4
     assert a.safety.enabled and a.safety.guard.enabled and a.safety.on_violation == "stop"
     (c,) = a.safety.constraints
-    assert (c.state, c.low, c.high) == ("x", -0.4, 0.4)
+    assert (c.state, c.low, c.high) == ("x", -0.5, 0.5)
     lines = track.read_text().splitlines()
     for i, line in enumerate(lines):
         if "=" in line and not line.lstrip().startswith("#"):
