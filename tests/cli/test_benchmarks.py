@@ -251,3 +251,65 @@ def test_particle_gradient_rows_cut_the_horizon_and_difference_J():
     assert J3 == pytest.approx(full.cost_mean[1:4].sum(), rel=1e-9)
     assert g3 > 0 and len(fd3) == len(pg.STEPS)
     assert fd10[1] == pytest.approx(gv10, rel=1e-5) and fd3[1] == pytest.approx(gv3, rel=1e-5)
+
+
+def test_the_safety_benchmark_counts_track_hits_from_the_trials(tmp_path):
+    """benchmarks/safety.py's rows: a hit is a learned trial whose states leave the box
+    (checked here on the trial files themselves), the arms come from the grid points."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+    from pilco_cli.rundir import RunDir
+    from pilco_cli.sweep import SweepLedger, SweepRun, save_sweep
+    from pilco_cli.trials import read_trial
+
+    sb = bench("safety")
+    assert [sb.arm_of({"safety.enforce": e, "safety.guard.enabled": g}) for _, e, g in sb.ARMS] == [
+        name for name, _, _ in sb.ARMS
+    ]
+    out = tmp_path / "S"
+    box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
+    runs = []
+    for (name, enforce, guard), seed in zip(sb.ARMS[:2], (3, 4), strict=True):
+        point = {"safety.enforce": enforce, "safety.guard.enabled": guard}
+        run_id = f"{name}/seed-{seed:03d}"
+        args = ["run", str(PENDULUM), "--run", str(out / run_id), "--seed", str(seed)]
+        for item in (
+            *TINY,
+            "loop.initial_random_trials=3",
+            "safety.enabled=true",
+            box,
+            f"safety.enforce={str(enforce).lower()}",
+            f"safety.guard.enabled={str(guard).lower()}",
+            "safety.epsilon=0.5",
+        ):
+            args += ["--set", item]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        runs.append(SweepRun(id=run_id, point=point, seed=seed, state="done", rc=0, wall_s=1.0))
+    save_sweep(
+        out,
+        SweepLedger(
+            created="2026-01-01T00:00:00+00:00",
+            config_source="configs/pendulum.toml",
+            config_hash="0" * 64,
+            seeds=[3, 4],
+            runs=runs,
+        ),
+    )
+    per_arm = sb.rows(out)
+    assert list(per_arm) == [name for name, _, _ in sb.ARMS] and per_arm["safepilco"] == []
+    for name, seed in (("safepilco+guard", 3), ("unconstrained", 4)):
+        (row,) = per_arm[name]
+        run = out / f"{name}/seed-{seed:03d}"
+        learned = [t for t in RunDir.open(run).ledger.trials if t.source == "policy"]
+        hits = 0
+        for t in learned:
+            theta_dot = read_trial(run / t.file).states[1:, 0]
+            hits += bool(np.any(np.abs(theta_dot) > 0.4))
+        assert row["seed"] == seed and row["learned"] == len(learned) == row["iterations"]
+        assert row["hits"] == hits
+    assert per_arm["unconstrained"][0]["hits"] >= 1  # plain PILCO leaves this box
+    lines = sb.summary(per_arm)
+    assert lines[2] == "safepilco: no run started"
+    assert "no track hit after the random trials in " in lines[1] and "solved " in lines[1]

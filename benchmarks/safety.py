@@ -1,0 +1,209 @@
+"""Safety benchmark (issue 17): PILCO against SafePILCO against SafePILCO + guard on a track.
+
+A thin wrapper over `pilco sweep` (as ``benchmarks/data_efficiency.py``) of
+``configs/cartpole_track.toml`` with one joint grid axis, the arm (:data:`ARMS`):
+
+* ``unconstrained``: ``safety.enforce = false``, guard off: plain PILCO, whose trials the
+  track still end-stops (a real track has its end-stops whatever the controller);
+* ``safepilco``: the objective's safety term, the ξ raises and the fallback, guard off;
+* ``safepilco+guard``: the config as shipped (the online guard too).
+
+Per run it prints: the learned trials (random trials excluded), how many of them hit the
+track (end-stopped: ``violation_step`` > 0; a start outside the box is flagged with step 0
+and not counted), how many were guarded and how many explored with random controls (an
+unsafe policy not applied), the first successful trial (1-based, random trials counted) and
+the interaction time until then, whether the run was solved (the stopping rule: the last K
+trials in a row succeeded) and its stage time. Per arm: the runs with no hit after the
+random trials, the runs solved, the median interaction time to the first success, and for
+the seeds that both this arm and the unconstrained one solved, the ratio of their
+interaction times (the issue's targets: SafePILCO + guard with no hit in >= 9 of 10 seeds,
+>= 9 of 10 solved, interaction within 1.5 x the unconstrained arm's).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/safety.py --seeds 10 --workers 2 --out DIR
+    .venv/bin/python benchmarks/safety.py --out DIR --no-run   # report what DIR holds
+
+Resumable: the same command again skips the finished runs and resumes the others. A sweep
+started with fewer seeds is extended by a larger ``--seeds``. The runs execute in grid
+order, arm after arm, for the seeds asked for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: The arms: (name, safety.enforce, safety.guard.enabled), in the sweep's grid order.
+ARMS = (
+    ("safepilco+guard", True, True),
+    ("unconstrained", False, False),
+    ("safepilco", True, False),
+)
+#: The sweep's grid axis that makes the arms.
+GRID = "safety.enforce+safety.guard.enabled=" + ",".join(
+    f"[{str(e).lower()},{str(g).lower()}]" for _, e, g in ARMS
+)
+
+
+def arm_of(point: dict) -> str:
+    """The arm's name of a grid point of :data:`GRID`."""
+    key = (point["safety.enforce"], point["safety.guard.enabled"])
+    return next(name for name, e, g in ARMS if (e, g) == key)
+
+
+def run_row(run_dir: Path, seed: int) -> dict:
+    """One run's figures (module docstring) from its run.json.
+
+    Returns
+    -------
+    dict
+        ``seed``, ``learned`` (policy trials), ``hits`` (of them end-stopped at the track),
+        ``guarded``, ``random`` (rollouts that explored with random controls),
+        ``first_success``, ``interaction_s``, ``solved``, ``stage_s`` and ``iterations``
+        (optimize stages done).
+    """
+    from pilco_cli.rundir import RunDir
+    from pilco_cli.runsummary import summarise_run
+
+    ledger = RunDir.open(run_dir).ledger
+    learned = [t for t in ledger.trials if t.source == "policy"]
+    hits = sum(1 for t in learned if (t.figures.get("violation_step") or 0) > 0)
+    guarded = sum(1 for t in learned if t.figures.get("guarded"))
+    random = 0
+    iterations = 0
+    for rec in ledger.iterations.values():
+        opt = rec.stages.get("optimize")
+        if opt is not None and opt.state == "done":
+            iterations += 1
+            random += opt.figures.get("applied") == "random"
+    s = summarise_run(run_dir, seed)
+    return {
+        "seed": seed,
+        "learned": len(learned),
+        "hits": hits,
+        "guarded": guarded,
+        "random": random,
+        "first_success": s["first_success"],
+        "interaction_s": s["interaction_s"],
+        "solved": s["solved"],
+        "stage_s": s["stage_s"],
+        "iterations": iterations,
+    }
+
+
+def rows(out: Path) -> dict[str, list[dict]]:
+    """The rows of every started run of the sweep in ``out``, per arm (in :data:`ARMS` order)."""
+    from pilco_cli.sweep import load_sweep
+
+    per_arm: dict[str, list[dict]] = {name: [] for name, _, _ in ARMS}
+    for r in load_sweep(out).runs:
+        if (out / r.id / "run.json").is_file():
+            row = run_row(out / r.id, r.seed)
+            row["state"] = r.state
+            per_arm[arm_of(r.point)].append(row)
+    return per_arm
+
+
+def summary(per_arm: dict[str, list[dict]]) -> list[str]:
+    """The per-arm summary lines (the issue's three figures and the interaction ratio)."""
+    lines = []
+    base = {r["seed"]: r for r in per_arm.get("unconstrained", [])}
+    for name, arm_rows in per_arm.items():
+        done = [r for r in arm_rows if r["state"] == "done"]
+        if not arm_rows:
+            lines.append(f"{name}: no run started")
+            continue
+        solved = [r for r in done if r["solved"]]
+        inter = [r["interaction_s"] for r in done if r["interaction_s"] is not None]
+        line = (
+            f"{name}: {len(done)} run(s) done of {len(arm_rows)} started; no track hit after "
+            f"the random trials in {sum(r['hits'] == 0 for r in done)}/{len(done)}; solved "
+            f"{len(solved)}/{len(done)}; "
+        )
+        line += (
+            f"interaction to the first success median {statistics.median(inter):.1f} s"
+            if inter
+            else "no success"
+        )
+        both = [
+            r["interaction_s"] / base[r["seed"]]["interaction_s"]
+            for r in done
+            if name != "unconstrained"
+            and r["interaction_s"] is not None
+            and r["seed"] in base
+            and base[r["seed"]]["state"] == "done"
+            and base[r["seed"]]["interaction_s"] is not None
+        ]
+        if both:
+            line += (
+                f"; / the unconstrained arm's on the {len(both)} seed(s) both succeeded: "
+                f"median {statistics.median(both):.2f}, worst {max(both):.2f}"
+            )
+        lines.append(line)
+    return lines
+
+
+def _print(per_arm: dict[str, list[dict]]) -> None:
+    print(
+        f"\n{'arm':>16} {'seed':>4} {'state':>8} {'iters':>5} {'learned':>7} {'hits':>4} "
+        f"{'guarded':>7} {'random':>6} {'1st success':>11} {'interaction s':>13} "
+        f"{'solved':>6} {'stage s':>8}"
+    )
+    for name, arm_rows in per_arm.items():
+        for r in arm_rows:
+            inter = "-" if r["interaction_s"] is None else f"{r['interaction_s']:g}"
+            print(
+                f"{name:>16} {r['seed']:>4} {r['state']:>8} {r['iterations']:>5} "
+                f"{r['learned']:>7} {r['hits']:>4} {r['guarded']:>7} {r['random']:>6} "
+                f"{r['first_success'] or '-':>11} {inter:>13} "
+                f"{'yes' if r['solved'] else 'no':>6} {r['stage_s']:>8.0f}"
+            )
+    print()
+    print("\n".join(summary(per_arm)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", type=Path, default=REPO / "configs" / "cartpole_track.toml")
+    ap.add_argument("--seeds", type=int, default=10, help="seeds first-seed .. first-seed+K-1")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V")
+    ap.add_argument("--out", type=Path, default=None, help="the sweep directory")
+    ap.add_argument("--no-run", action="store_true", help="only report the sweep in --out")
+    args = ap.parse_args()
+
+    from pilco_cli.errors import UserError
+    from pilco_cli.stages.sweep import sweep
+
+    if args.no_run and args.out is None:
+        ap.error("--no-run needs --out, the directory of an earlier benchmark")
+    out = args.out or Path(tempfile.mkdtemp(prefix="pilco-bench-safety-"))
+    if not args.no_run:
+        first, last = args.first_seed, args.first_seed + args.seeds - 1
+        print(f"safety benchmark: seeds {first}..{last}, {args.workers} worker(s), in {out}")
+        try:
+            sweep(
+                args.config.resolve(),
+                seeds=f"{first}-{last}",
+                grid=[GRID],
+                sets=args.overrides,
+                out=out,
+                workers=args.workers,
+            )
+        except UserError as e:  # failed runs: reported in the table below
+            print(f"error: {e}", file=sys.stderr)
+            if not (out / "sweep.json").is_file():
+                sys.exit(2)
+    try:
+        _print(rows(out))
+    except UserError as e:
+        sys.exit(f"error: {e}")
+
+
+if __name__ == "__main__":
+    main()
