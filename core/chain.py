@@ -38,6 +38,7 @@ Contract of the arrays
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,7 +128,7 @@ def _contract(G: np.ndarray, dx: np.ndarray, nin: int) -> np.ndarray:
     ``G`` of shape (*A, *K) and ``dx`` of shape (*K, *B) with ``len(K) = nin`` give
     (*A, *B), as one matrix product.
     """
-    k = int(np.prod(dx.shape[:nin]))
+    k = math.prod(dx.shape[:nin])
     out = G.reshape(-1, k) @ dx.reshape(k, -1)
     return out.reshape(G.shape[: G.ndim - nin] + dx.shape[nin:])
 

@@ -156,13 +156,15 @@ def se_moments(
 
     Steps
     -----
-    1) per output: ``P_a``, ``r_a``, ``w_a = beta_a * r_a``, ``M`` and ``C``;
+    1) per output: ``P_a``, ``r_a``, ``w_a = beta_a * r_a``, ``M`` and ``C``; per output pair
+       ``a <= b``: ``R = s T + I``, ``G`` and (grad) ``R^{-T}``, ``R^{-T} T`` (the inverses
+       and log-determinants of the ``B_a`` and of every ``R`` in one batched call);
     2) (grad) input derivatives of M and C (per output), docs/maths.md §moment-matching;
     3) (param_grad) their parameter derivatives; ``nu_i = x_i - m`` so ``d/dx_i`` is ``-d/dm``
        restricted to term ``i``, and ``Lambda_a`` enters ``M_a``, ``C_a`` only through
        ``s + Lambda_a`` and ``|Lambda_a|``;
-    4) per output pair ``a <= b``, one task each (on ``workers``): ``R``, ``R^{-T}``,
-       ``R^{-T} T``, ``G`` and the separable log-space factors of ``log Q^{ab}``;
+    4) per output pair ``a <= b``, one task each (on ``workers``): the separable log-space
+       factors of ``log Q^{ab}``;
        ``Q^{ab}`` (one n x n exponential), ``sum_ij W_ij`` and, for derivatives, the
        row/column sums ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A`` of the weight
        matrix ``W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa}``; from them the
@@ -197,7 +199,19 @@ def se_moments(
     il = np.exp(-log_ell)  # (E, D)  1 / ell
     lam = il * il  # (E, D)  diagonal of Lambda^{-1}
     Ba = s[None] * il[:, :, None] * il[:, None, :] + eye
-    Bainv, logdet_Ba = _sym_inv_logdet(Ba)  # |B_a| = |s Lambda_a^{-1} + I|
+    ia, ib = np.triu_indices(E)
+    Np = ia.size
+    # the pairs' R = s T + I (step 4) factorised here with the B_a, in one batched call
+    t_p = np.sqrt(lam[ia] + lam[ib])  # (Np, D), t = T^{1/2}, T = Lambda_a^{-1} + Lambda_b^{-1}
+    tt_p = t_p[:, :, None] * t_p[:, None, :]
+    tst_p = s[None] * tt_p  # (Np, D, D)
+    inv_all, logdet_all = _sym_inv_logdet(np.concatenate([Ba, tst_p + eye]))
+    Bainv, logdet_Ba = inv_all[:E], logdet_all[:E]  # |B_a| = |s Lambda_a^{-1} + I|
+    Rinv_p, logdet_R_p = inv_all[E:], logdet_all[E:]  # R^{-1} (symmetric form), log |R|
+    G_p = symmetrize((Rinv_p @ tst_p) / tt_p)  # G = R^{-1} s
+    if grad:
+        Rt_p = Rinv_p * t_p[:, :, None] / t_p[:, None, :]  # R^{-T}
+        RtT_p = Rinv_p * tt_p  # R^{-T} T (symmetric)
     P = Bainv * il[:, :, None] * il[:, None, :]  # (E, D, D)
     nuP = nu[None] @ P  # (E, n, D), rows P_a nu_i
     log_r = (log_sf2 - 0.5 * logdet_Ba)[:, None] - 0.5 * np.einsum("eni,ni->en", nuP, nu)
@@ -208,8 +222,6 @@ def se_moments(
     C = wnuP.sum(1).T  # (D, E)  C_a = P_a u_a
     Lnu = nu[None] * lam[:, None, :]  # (E, n, D), rows a_i = Lambda_a^{-1} nu_i
     half_nLn = 0.5 * np.einsum("eni,ni->en", Lnu, nu)  # (E, n)
-    ia, ib = np.triu_indices(E)
-    Np = ia.size
 
     # 2) (grad) input derivatives of M and C (docs/maths.md §moment-matching)
     if grad:
@@ -261,15 +273,11 @@ def se_moments(
 
     # 4) per output pair a <= b, one task each (docs/maths.md §moment-matching and
     #    §separable-evaluation): Q^{ab}, S_ab and, when asked, its derivatives
+    ones = np.ones((n, 1))  # shared by the tasks, read only
     def pair(p: int) -> tuple:
         a, b = int(ia[p]), int(ib[p])
-        # R = s T + I, G = R^{-1} s and the separable log-space factors of log Q^{ab}
-        t = np.sqrt(lam[a] + lam[b])  # T = Lambda_a^{-1} + Lambda_b^{-1}, t = T^{1/2}
-        tt = t[:, None] * t[None, :]
-        tst = s * tt
-        Bpinv, logdet_R = _sym_inv_logdet((tst + eye)[None])
-        Bpinv, logdet_R = Bpinv[0], logdet_R[0]
-        G = symmetrize((Bpinv @ tst) / tt)
+        # R = s T + I and G = R^{-1} s (step 1), the separable log-space factors of log Q^{ab}
+        logdet_R, G = logdet_R_p[p], G_p[p]
         A_p, B_p = Lnu[a], Lnu[b]  # (n, D)
         AG = A_p @ G  # rows G a_i
         BG = B_p @ G  # rows G b_j
@@ -279,7 +287,6 @@ def se_moments(
             + 0.5 * np.einsum("ni,ni->n", AG, A_p)
         )
         kap_b = -half_nLn[b] + 0.5 * np.einsum("ni,ni->n", BG, B_p)
-        ones = np.ones((n, 1))
         left = np.concatenate([AG, kap_a[:, None], ones], axis=1)  # (n, D + 2)
         right = np.concatenate([B_p, ones, kap_b[:, None]], axis=1)
         # Q^{ab} (one n x n exponential) and the sums of W^{ab}
@@ -316,8 +323,7 @@ def se_moments(
         del Q
         sumW = W1.sum()
         # input derivatives of S_ab
-        Rt = Bpinv * t[:, None] / t[None, :]  # R^{-T}
-        RtT = Bpinv * tt  # R^{-T} T (symmetric)
+        Rt, RtT = Rt_p[p], RtT_p[p]  # R^{-T}, R^{-T} T (step 1)
         zsum = W1 @ A_p + Wt1 @ B_p  # sum_ij W_ij z_ij
         AWB = A_p.T @ WB
         Z = (A_p * W1[:, None]).T @ A_p + (B_p * Wt1[:, None]).T @ B_p + AWB + AWB.T
