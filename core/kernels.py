@@ -201,7 +201,7 @@ def se_moments(
     Ba = s[None] * il[:, :, None] * il[:, None, :] + eye
     ia, ib = np.triu_indices(E)
     Np = ia.size
-    # the pairs' R = s T + I (step 4) factorised here with the B_a, in one batched call
+    # every output pair's R = s T + I (used in step 4), factorised with the B_a in one call
     t_p = np.sqrt(lam[ia] + lam[ib])  # (Np, D), t = T^{1/2}, T = Lambda_a^{-1} + Lambda_b^{-1}
     tt_p = t_p[:, :, None] * t_p[:, None, :]
     tst_p = s[None] * tt_p  # (Np, D, D)
