@@ -23,8 +23,8 @@ interaction times (the issue's targets: SafePILCO + guard with no hit in >= 9 of
     .venv/bin/python benchmarks/safety.py --out DIR --no-run   # report what DIR holds
 
 Resumable: the same command again skips the finished runs and resumes the others. A sweep
-started with fewer seeds is extended by a larger ``--seeds``. The runs execute in grid
-order, arm after arm, for the seeds asked for.
+started with fewer seeds is extended by a larger ``--seeds``. The runs are submitted arm
+after arm, in :data:`ARMS` order (the cluster may start them in another order).
 """
 
 from __future__ import annotations
