@@ -69,6 +69,30 @@ def _rows(out: Path, long_s: float, draws: int) -> dict[str, list[dict]]:
     return rows
 
 
+def run_sweep(config: Path, seeds: list[int], grid, sets, out: Path, workers: int) -> None:
+    """Run (or resume) the benchmark's `pilco sweep` of ``seeds`` (consecutive) into ``out``.
+
+    A sweep that ends with failed runs is reported, not fatal (the table shows them); one that
+    could not even be set up (no sweep.json) exits with code 2.
+    """
+    from pilco_cli.errors import UserError
+    from pilco_cli.stages.sweep import sweep
+
+    try:
+        sweep(
+            config,
+            seeds=f"{seeds[0]}-{seeds[-1]}",
+            grid=grid,
+            sets=sets,
+            out=out,
+            workers=workers,
+        )
+    except UserError as e:  # failed runs: reported in the table below
+        print(f"error: {e}", file=sys.stderr)
+        if not (out / "sweep.json").is_file():
+            sys.exit(2)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="cartpole", help="configs/NAME.toml")
@@ -93,7 +117,6 @@ def main() -> None:
     args = ap.parse_args()
 
     from pilco_cli.errors import UserError
-    from pilco_cli.stages.sweep import sweep
 
     config = (args.config or REPO / "configs" / f"{args.scenario}.toml").resolve()
     name = config.stem
@@ -113,19 +136,7 @@ def main() -> None:
         if args.out is None:
             ap.error("--no-run needs --out, the directory of an earlier benchmark")
     else:
-        try:
-            sweep(
-                config,
-                seeds=f"{seeds[0]}-{seeds[-1]}",
-                grid=args.grid,
-                sets=args.overrides,
-                out=out,
-                workers=args.workers,
-            )
-        except UserError as e:  # failed runs: reported in the table below
-            print(f"error: {e}", file=sys.stderr)
-            if not (out / "sweep.json").is_file():
-                sys.exit(2)
+        run_sweep(config, seeds, args.grid, args.overrides, out, args.workers)
     try:
         points = _rows(out, args.long_s, args.long_draws)
     except UserError as e:

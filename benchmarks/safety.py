@@ -177,8 +177,9 @@ def main() -> None:
     ap.add_argument("--no-run", action="store_true", help="only report the sweep in --out")
     args = ap.parse_args()
 
+    from data_efficiency import run_sweep  # benchmarks/, this script's directory
+
     from pilco_cli.errors import UserError
-    from pilco_cli.stages.sweep import sweep
 
     if args.no_run and args.out is None:
         ap.error("--no-run needs --out, the directory of an earlier benchmark")
@@ -186,19 +187,14 @@ def main() -> None:
     if not args.no_run:
         first, last = args.first_seed, args.first_seed + args.seeds - 1
         print(f"safety benchmark: seeds {first}..{last}, {args.workers} worker(s), in {out}")
-        try:
-            sweep(
-                args.config.resolve(),
-                seeds=f"{first}-{last}",
-                grid=[GRID],
-                sets=args.overrides,
-                out=out,
-                workers=args.workers,
-            )
-        except UserError as e:  # failed runs: reported in the table below
-            print(f"error: {e}", file=sys.stderr)
-            if not (out / "sweep.json").is_file():
-                sys.exit(2)
+        run_sweep(
+            args.config.resolve(),
+            list(range(first, last + 1)),
+            [GRID],
+            args.overrides,
+            out,
+            args.workers,
+        )
     try:
         _print(rows(out))
     except UserError as e:

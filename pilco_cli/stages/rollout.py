@@ -464,7 +464,8 @@ def _risk_lines(risk: dict[str, Any], dt: float, top: int = 3) -> list[str]:
 
 
 def _refuse_unsafe(rd: RunDir, it: int, risk: dict[str, Any] | None, accept_risk: bool) -> None:
-    """The pre-trial check: refuse a policy whose predicted Q <= epsilon unless accepted."""
+    """The pre-trial check: refuse a policy whose predicted Q <= epsilon unless accepted
+    (never with ``safety.enforce = false``, nor random controls)."""
     if risk is None or risk["applied"] == "random" or not risk["enforce"] or accept_risk:
         return
     if risk["Q"] <= risk["epsilon"]:
