@@ -274,6 +274,7 @@ def se_moments(
     # 4) per output pair a <= b, one task each (docs/maths.md §moment-matching and
     #    §separable-evaluation): Q^{ab}, S_ab and, when asked, its derivatives
     ones = np.ones((n, 1))  # shared by the tasks, read only
+
     def pair(p: int) -> tuple:
         a, b = int(ia[p]), int(ib[p])
         # R = s T + I and G = R^{-1} s (step 1), the separable log-space factors of log Q^{ab}
