@@ -228,6 +228,29 @@ ThreadsOpt = Annotated[
 ]
 
 
+def _jobs(value: str | None) -> str | None:
+    """Check a ``--jobs`` value when the command line is read (:func:`parse_jobs`)."""
+    from pilco_cli.resources import parse_jobs
+
+    parse_jobs(value)
+    return value
+
+
+JobsOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--jobs",
+        callback=_jobs,
+        metavar="N",
+        envvar="PILCO_JOBS",
+        help="Processes for the optimize stage's optimisations (the start policy's and each "
+        "restart's, which are independent): a number, all (every core) or auto (the default: "
+        "one per optimisation, at most the cores that --threads leaves). The results are the "
+        "same for any N.",
+    ),
+]
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"pilco {__version__}")
@@ -423,6 +446,7 @@ def optimize(
     ] = False,
     max_memory: MaxMemoryOpt = None,
     threads: ThreadsOpt = None,
+    jobs: JobsOpt = None,
 ) -> None:
     """Optimise the policy under the model: RUN/iter-III/policy.npz, prediction.npz, optimize.jsonl.
 
@@ -431,7 +455,7 @@ def optimize(
     Ctrl-C leaves the stage incomplete (exit code 130); running it again starts it afresh.
     """
     from pilco_cli.lock import run_lock
-    from pilco_cli.resources import parse_threads
+    from pilco_cli.resources import parse_jobs, parse_threads
     from pilco_cli.stages.optimize import optimize as optimize_policy
 
     with run_lock(run):
@@ -441,6 +465,7 @@ def optimize(
             force=force,
             max_memory=max_memory,
             threads=parse_threads(threads),
+            jobs=parse_jobs(jobs),
         )
 
 
@@ -576,6 +601,7 @@ def run_(
     ] = False,
     max_memory: MaxMemoryOpt = None,
     threads: ThreadsOpt = None,
+    jobs: JobsOpt = None,
 ) -> None:
     """The learning loop: init if needed, random trials, then fit → optimize → rollout.
 
@@ -583,7 +609,7 @@ def run_(
     succeeded; one table line per iteration. Resumable: run it again after an interruption
     and it continues where it stopped, with the same results as an uninterrupted run.
     """
-    from pilco_cli.resources import parse_threads
+    from pilco_cli.resources import parse_jobs, parse_threads
     from pilco_cli.stages.run import run as run_loop
 
     run_loop(
@@ -595,6 +621,7 @@ def run_(
         verbose=verbose,
         max_memory=max_memory,
         threads=parse_threads(threads),
+        jobs=parse_jobs(jobs),
     )
 
 

@@ -46,6 +46,17 @@ they save on small models. Measured on a quiet 2-core machine
 cart-pole size (n = 250), 1.24 x at the cart-double-pendulum size (sparse, M = 400, E = 6),
 0.87 x at n = 1000 and 0.59 x at n = 2000. So ``auto`` uses every core from
 :data:`AUTO_MIN_SUPPORT` support points on (n, or M of a sparse model) and one thread below.
+
+Processes
+---------
+:func:`parse_jobs` reads ``--jobs N`` of ``pilco optimize`` and ``pilco run`` (and
+``PILCO_JOBS``): how many processes one optimize stage runs its optimisations on (the start
+policy's and each of ``optimizer.restarts`` restarts', which are independent; README "The
+policy optimiser"). Unlike threads inside one evaluation, whole optimisations in separate
+processes share nothing and so use both cores of a small machine fully. ``auto`` (the
+default) gives :func:`auto_jobs`: one process per optimisation, at most as many as the cores
+left by the threads. Again not a config value: the results are the same for any N. Each extra
+process holds its own model and problem, which the stage's memory check counts.
 """
 
 from __future__ import annotations
@@ -70,7 +81,9 @@ __all__ = [
     "optimize_estimate",
     "parse_size",
     "AUTO_MIN_SUPPORT",
+    "auto_jobs",
     "auto_threads",
+    "parse_jobs",
     "parse_threads",
 ]
 
@@ -387,6 +400,23 @@ MAX_THREADS = 256
 AUTO_MIN_SUPPORT = 1000
 
 
+def _parse_count(text: str | None, option: str, noun: str) -> int | None:
+    """``N``, ``all`` (every core), ``auto`` / None (None) for ``--threads`` and ``--jobs``."""
+    from core.parallel import default_threads
+
+    if text is None or text.strip().lower() == "auto":
+        return None
+    if text.strip().lower() == "all":
+        return default_threads()
+    t = text.strip()
+    if not t.isdigit() or not 1 <= int(t) <= MAX_THREADS:
+        raise UserError(
+            f"{option} {text!r}: expected a whole number of {noun} from 1 to {MAX_THREADS} "
+            f"(e.g. 2), all for every core of this machine ({default_threads()}) or auto"
+        )
+    return int(t)
+
+
 def parse_threads(text: str | None, option: str = "--threads") -> int | None:
     """Parse a ``--threads`` value (module docstring, Threads).
 
@@ -402,19 +432,24 @@ def parse_threads(text: str | None, option: str = "--threads") -> int | None:
     UserError
         For anything else.
     """
-    from core.parallel import default_threads
+    return _parse_count(text, option, "threads")
 
-    if text is None or text.strip().lower() == "auto":
-        return None
-    if text.strip().lower() == "all":
-        return default_threads()
-    t = text.strip()
-    if not t.isdigit() or not 1 <= int(t) <= MAX_THREADS:
-        raise UserError(
-            f"{option} {text!r}: expected a whole number of threads from 1 to {MAX_THREADS} "
-            f"(e.g. 2), all for every core of this machine ({default_threads()}) or auto"
-        )
-    return int(t)
+
+def parse_jobs(text: str | None, option: str = "--jobs") -> int | None:
+    """Parse a ``--jobs`` value (module docstring, Processes), as :func:`parse_threads`.
+
+    Returns
+    -------
+    int or None
+        The number of processes (``N``, or every core for ``all``), or None for ``auto``
+        (:func:`auto_jobs` decides).
+
+    Raises
+    ------
+    UserError
+        For anything else.
+    """
+    return _parse_count(text, option, "processes")
 
 
 def auto_threads(threads: int | None, support: int) -> int:
@@ -438,6 +473,30 @@ def auto_threads(threads: int | None, support: int) -> int:
     if threads is not None:
         return threads
     return default_threads() if support >= AUTO_MIN_SUPPORT else 1
+
+
+def auto_jobs(jobs: int | None, optimisations: int, threads: int) -> int:
+    """The processes of one optimize stage: at most one per optimisation.
+
+    Parameters
+    ----------
+    jobs : int or None
+        A :func:`parse_jobs` result.
+    optimisations : int
+        The optimisations the stage runs at once: the start and its restarts.
+    threads : int
+        The threads each process uses (:func:`auto_threads`).
+
+    Returns
+    -------
+    int
+        ``min(jobs, optimisations)``; for None, ``min(cores // threads, optimisations)``
+        (every core busy, none shared by two processes), at least 1.
+    """
+    from core.parallel import default_threads
+
+    limit = jobs if jobs is not None else default_threads() // max(1, threads)
+    return max(1, min(limit, optimisations))
 
 
 def format_bytes(n: float) -> str:

@@ -68,8 +68,11 @@ from the start policy.
 
 from __future__ import annotations
 
+import io
 import json
+import multiprocessing
 import os
+import signal
 import time
 from contextlib import ExitStack, suppress
 from dataclasses import dataclass, replace
@@ -106,7 +109,7 @@ from pilco_cli.deepmodel import bnn_problems
 from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
 from pilco_cli.progress import StageLog
-from pilco_cli.resources import auto_threads, check_memory, optimize_estimate
+from pilco_cli.resources import auto_jobs, auto_threads, check_memory, optimize_estimate
 from pilco_cli.rundir import Ledger, RunDir
 from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
@@ -335,14 +338,17 @@ def optimize(
     progress: Console | None = None,
     max_memory: str | None = None,
     threads: int | None = 1,
+    jobs: int | None = 1,
 ) -> OptimizeOutcome:
-    """Optimise the policy of one iteration on ``threads`` threads (:func:`_optimize`).
+    """Optimise the policy of one iteration on ``threads`` threads and ``jobs`` processes.
 
     ``threads`` None lets :func:`pilco_cli.resources.auto_threads` choose from the model's
     support size. The stage owns the threads: it starts them (:class:`core.parallel.Workers`)
     once it knows that size, hands them to the problems J(θ) is computed from
     (:func:`pilco_cli.build.policy_problem`) and stops them when it ends, however it ends.
-    The results do not depend on ``threads``.
+    ``jobs`` processes (None: :func:`pilco_cli.resources.auto_jobs`) share out the start's
+    optimisation and the restarts' (:func:`_optimize`, step 6). The results depend on
+    neither.
     """
     with ExitStack() as stack:
         return _optimize(
@@ -352,6 +358,7 @@ def optimize(
             progress=progress,
             max_memory=max_memory,
             threads=threads,
+            jobs=jobs,
             stack=stack,
         )
 
@@ -364,6 +371,7 @@ def _optimize(
     progress: Console | None,
     max_memory: str | None,
     threads: int | None,
+    jobs: int | None,
     stack: ExitStack,
 ) -> OptimizeOutcome:
     """Optimise the policy of one iteration and write its policy, prediction and trace.
@@ -377,17 +385,22 @@ def _optimize(
     4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
     5. Start the threads (``threads``, or :func:`pilco_cli.resources.auto_threads` from the
        model's support size; one for particles and the BNN, which do not use them) on
-       ``stack``. Refuse if the estimated peak memory
-       (:func:`pilco_cli.resources.optimize_estimate`) exceeds ``max_memory`` (a
-       ``--max-memory`` value; None: the memory available); build the model and the problem
-       (:func:`pilco_cli.build.policy_problem`; with particles on the random numbers of
-       :func:`pilco_cli.build.particle_numbers`).
+       ``stack``; choose the processes (``jobs``, or :func:`pilco_cli.resources.auto_jobs`;
+       one for particles and the BNN, whose JAX problems are not rebuilt in other processes,
+       and without restarts). Refuse if the estimated peak memory
+       (:func:`pilco_cli.resources.optimize_estimate`, once per process) exceeds
+       ``max_memory`` (a ``--max-memory`` value; None: the memory available); build the
+       model and the problem (:func:`pilco_cli.build.policy_problem`; with particles on the
+       random numbers of :func:`pilco_cli.build.particle_numbers`).
     6. Inside the ``optimize`` stage of run.json: :func:`core.learn.improve_policy` with the
        streamed trace and, when ``progress`` (default: stderr) is a terminal, a live bar of
        J, evaluations and elapsed time, else a timestamped start and end line
-       (:class:`pilco_cli.progress.StageLog`); Ctrl-C: discard the trace, exit 130. Predict
-       under the optimised policy; write policy, prediction, then the trace; record their
-       hashes and the figures.
+       (:class:`pilco_cli.progress.StageLog`). With more than one process the restarts run
+       in the others (:class:`_RestartPool`, :func:`_restart`) while this one optimises the
+       start; their evaluations are traced after the start's, in restart order, and the
+       policy kept is chosen in that order, as one process would. Ctrl-C: stop the other
+       processes, discard the trace, exit 130. Predict under the optimised policy; write
+       policy, prediction, then the trace; record their hashes and the figures.
 
     Returns
     -------
@@ -457,6 +470,8 @@ def _optimize(
     # (the particle and BNN problems run in JAX: no threads of ours)
     n_threads = 1 if bnn or particles else auto_threads(threads, support)
     workers = stack.enter_context(Workers(n_threads))
+    n_restarts, restart_text = _restarts(ledger, config, start, it)
+    processes = 1 if bnn or particles else auto_jobs(jobs, 1 + n_restarts, n_threads)
     estimate = optimize_estimate(
         n=support,
         D=len(system.state_names),
@@ -470,6 +485,12 @@ def _optimize(
         particles=config.model.particles if particles else 0,
         threads=workers.threads,
     )
+    if processes > 1:  # every process holds its own model and problem
+        estimate = replace(
+            estimate,
+            bytes=estimate.bytes * processes,
+            sizes=f"{estimate.sizes}, in each of {processes} processes",
+        )
     if not bnn:  # the network's particles are small: K x hidden units x H
         check_memory(estimate, max_memory)
     oc = config.optimizer
@@ -508,7 +529,8 @@ def _optimize(
             f"Adam, {config.bnn.policy_steps} steps of learning rate "
             f"{config.bnn.policy_learning_rate:g}"
         )
-    n_restarts, restart_text = _restarts(ledger, config, start, it)
+    if processes > 1:
+        restart_text += f", in parallel on {processes} processes"
     typer.echo(
         f"iteration {it}: optimising a {config.policy.kind} policy of {policy0.n_params} "
         f"parameters over H = {problem.H} steps ({config.model.propagation}{scale_text}), "
@@ -522,19 +544,44 @@ def _optimize(
         f"{config.policy.kind} policy{basis} ({policy0.n_params} parameters), H = {problem.H} "
         f"steps, model of n = {model_doc['n']} training points and E = {model_doc['E']} "
         f"outputs, at most {budget} evaluations, {n_restarts} restart(s), "
-        f"{workers.threads} thread(s)"
+        f"{workers.threads} thread(s), {processes} process(es)"
     )
     with rd.stage(STAGE, it) as rec:
         trace = _Trace(rd.iter_dir(it))
         t0 = time.perf_counter()
         try:
             runner = _Optimizer(console, trace, config, budget, lengthscale_range, resample)
+            fresh = [
+                initial_policy(config, system, rd.rng(POLICY_INIT_STAGE, it, r))
+                for r in range(1, n_restarts + 1)
+            ]
+            pending = []  # the restarts' results in the other processes, in restart order
+            if processes > 1:
+                pool = stack.enter_context(_RestartPool(processes - 1))
+                pending = [
+                    pool.submit(
+                        _restart,
+                        _RestartJob(
+                            config,
+                            str(rd.config_path),
+                            model_path,
+                            policy_r,
+                            budget,
+                            lengthscale_range,
+                        ),
+                    )
+                    for policy_r in fresh
+                ]
             policy, result = runner(plan, policy0)
             restart_J = []
             for r in range(1, n_restarts + 1):
                 trace.start = r
-                fresh = initial_policy(config, system, rd.rng(POLICY_INIT_STAGE, it, r))
-                cand, res_r = runner(plan, fresh)
+                if pending:
+                    cand, res_r, evaluations = pending[r - 1].get()
+                    for ev in evaluations:
+                        trace.write(ev)
+                else:
+                    cand, res_r = runner(plan, fresh[r - 1])
                 restart_J.append(res_r.J)
                 if res_r.J < result.J:
                     policy = cand
@@ -930,3 +977,88 @@ class _Optimizer:
                 progress.update(task, advance=1, J=f"{ev.J:.5g}", best=f"{best[0]:.5g}")
 
             return optimise(problem, policy0, callback=callback, **kwargs)
+
+
+@dataclass(frozen=True)
+class _RestartJob:
+    """What a restart in another process needs (:func:`_restart`): all of it picklable."""
+
+    config: Config
+    source: str  # the run's config file, for the system's error messages
+    model_path: Path
+    policy: Block  # the fresh initial policy, drawn by the stage
+    budget: int
+    lengthscale_range: tuple[float, float] | None
+
+
+class _Collected:
+    """A trace that keeps its evaluations (a restart's, sent back to the stage)."""
+
+    def __init__(self) -> None:
+        self.start = 0
+        self.evaluations: list[Evaluation] = []
+
+    def write(self, ev: Evaluation) -> None:
+        self.evaluations.append(ev)
+
+
+def _restart(job: _RestartJob) -> tuple[Block, OptimizeResult, list[Evaluation]]:
+    """One restart's optimisation, in a process of :class:`_RestartPool`.
+
+    It rebuilds the problem the stage optimises on from the same config and model file
+    (:func:`pilco_cli.build.policy_problem` with ``optimizer.init_std_scale``, one thread:
+    the same J(θ), bit for bit, :mod:`core.parallel`) and runs the stage's optimisation of
+    ``job.policy`` on it, with no console.
+
+    Returns
+    -------
+    policy, result, evaluations
+        The optimised policy, its result and every evaluation, for the stage's trace.
+    """
+    config = job.config
+    system = build_system(config, source=job.source)
+    plan = policy_problem(
+        config, system, load_model(job.model_path), std_scale=config.optimizer.init_std_scale
+    )
+    trace = _Collected()
+    runner = _Optimizer(
+        Console(file=io.StringIO()), trace, config, job.budget, job.lengthscale_range
+    )
+    policy, result = runner(plan, job.policy)
+    return policy, result, trace.evaluations
+
+
+def _child_init(parent: int) -> None:
+    """A restart process: Ctrl-C is the stage's to handle (it stops the process), and the
+    process ends with the stage's (:func:`pilco_cli.child.die_with_parent`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from pilco_cli.child import die_with_parent
+
+    die_with_parent(parent)
+
+
+class _RestartPool:
+    """The processes that run an optimize stage's restarts (``--jobs``), a context manager.
+
+    ``spawn``-started (fresh interpreters: the stage may already run threads), one BLAS
+    thread each as the stage's environment says. Leaving the context normally closes them
+    after their tasks; leaving it by an exception (Ctrl-C, an error) terminates them at once.
+    """
+
+    def __init__(self, processes: int) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._pool = ctx.Pool(processes, initializer=_child_init, initargs=(os.getpid(),))
+
+    def submit(self, fn, arg):
+        """``fn(arg)`` in a process; ``.get()`` of the result waits for it (and re-raises)."""
+        return self._pool.apply_async(fn, (arg,))
+
+    def __enter__(self) -> _RestartPool:
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        if exc_type is None:
+            self._pool.close()
+        else:
+            self._pool.terminate()
+        self._pool.join()

@@ -365,6 +365,7 @@ def run(
     console: Console | None = None,
     max_memory: str | None = None,
     threads: int | None = 1,
+    jobs: int | None = 1,
 ) -> RunSummary:
     """Initialise if needed, collect the random trials, then iterate fit → optimize → rollout.
 
@@ -391,7 +392,8 @@ def run(
     estimated peak memory before it starts (:mod:`pilco_cli.resources`). ``threads``
     (``--threads``) goes to optimize, which runs J and dJ/dθ on that many threads, or for
     None on :func:`pilco_cli.resources.auto_threads`' choice (:mod:`core.parallel`; the
-    results do not depend on it).
+    results do not depend on it), and ``jobs`` (``--jobs``), the processes it shares its
+    optimisations out to (None: :func:`pilco_cli.resources.auto_jobs`; nor on it).
 
     Returns
     -------
@@ -520,7 +522,7 @@ def run(
                     (
                         "optimising the policy",
                         optimize,
-                        {"max_memory": max_memory, "threads": threads},
+                        {"max_memory": max_memory, "threads": threads, "jobs": jobs},
                     ),
                     ("running the policy", rollout, {}),
                 ):

@@ -81,10 +81,11 @@ from pilco_cli.systems import build_system
 
 __all__ = ["BLAS_ENV", "EVENTS", "RunCrashed", "extend_seeds", "run_figures", "run_task", "sweep"]
 
-#: One BLAS / OpenMP thread in every run, and one pilco thread (``--threads``): the sweep
-#: already runs one run per core.
+#: One BLAS / OpenMP thread in every run, one pilco thread (``--threads``) and one process
+#: (``--jobs``): the sweep already runs one run per core.
 BLAS_ENV = {
     "PILCO_THREADS": "1",
+    "PILCO_JOBS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "OMP_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
