@@ -313,3 +313,29 @@ def test_the_safety_benchmark_counts_track_hits_from_the_trials(tmp_path):
     lines = sb.summary(per_arm)
     assert lines[2] == "safepilco: no run started"
     assert "no track hit after the random trials in " in lines[1] and "solved " in lines[1]
+
+
+def test_the_jobs_benchmark_times_a_stage_and_checks_it_is_the_same(tmp_path, capsys):
+    """benchmarks/jobs.py on a copy of a tiny run with one restart: --jobs 1 and 2 agree."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+
+    run = tmp_path / "pendulum"
+    args = ["run", str(PENDULUM), "--run", str(run), "--seed", "3", "--jobs", "1"]
+    for item in (*TINY, "loop.iterations=1", "optimizer.max_evals=6", "optimizer.restarts=1"):
+        args += ["--set", item]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    before = (run / "run.json").read_text()
+    jobs = bench("jobs")
+    jobs.main([str(run), "--iterations", "1", "--jobs", "1,2"])
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["1"]]
+    assert [r[1] for r in rows] == ["1", "2"]  # one row per --jobs value
+    assert all(r[2] == "1" for r in rows)  # the copy ran its restart
+    assert [r[-1] for r in rows] == ["True", "True"]
+    assert rows[0][6:9] == rows[1][6:9]  # J0, J, evaluations
+    assert (run / "run.json").read_text() == before  # the run itself was not touched
+    with pytest.raises(SystemExit, match="not a run directory"):
+        jobs.main([str(tmp_path)])
