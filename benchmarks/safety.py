@@ -21,6 +21,11 @@ interaction times (the issue's targets: SafePILCO + guard with no hit in >= 9 of
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/safety.py --seeds 10 --workers 2 --out DIR
     .venv/bin/python benchmarks/safety.py --out DIR --no-run   # report what DIR holds
+    .venv/bin/python benchmarks/safety.py --out VARIANT --no-run --baseline DIR
+
+The last reports a sweep of one variant of the settings (``pilco sweep
+configs/cartpole_track.toml --set ...``, no arm grid; its rows are named by its grid point,
+``base`` without one) against the unconstrained arm of the benchmark in DIR.
 
 Resumable: the same command again skips the finished runs and resumes the others. A sweep
 started with fewer seeds is extended by a larger ``--seeds``. The runs are submitted arm
@@ -50,9 +55,13 @@ GRID = "safety.enforce+safety.guard.enabled=" + ",".join(
 
 
 def arm_of(point: dict) -> str:
-    """The arm's name of a grid point of :data:`GRID`."""
-    key = (point["safety.enforce"], point["safety.guard.enabled"])
-    return next(name for name, e, g in ARMS if (e, g) == key)
+    """The arm's name of a grid point of :data:`GRID`; for a sweep of other settings (a
+    variant of one arm, reported with ``--baseline``), the point's values, or ``base``."""
+    key = (point.get("safety.enforce"), point.get("safety.guard.enabled"))
+    for name, e, g in ARMS:
+        if (e, g) == key:
+            return name
+    return ",".join(f"{k}={v}" for k, v in point.items()) or "base"
 
 
 def run_row(run_dir: Path, seed: int) -> dict:
@@ -95,16 +104,26 @@ def run_row(run_dir: Path, seed: int) -> dict:
     }
 
 
-def rows(out: Path) -> dict[str, list[dict]]:
-    """The rows of every started run of the sweep in ``out``, per arm (in :data:`ARMS` order)."""
+def rows(out: Path, baseline: Path | None = None) -> dict[str, list[dict]]:
+    """The rows of every started run of the sweep in ``out``, per arm (in :data:`ARMS` order,
+    then any other points); with ``baseline``, the unconstrained arm's rows come from that
+    benchmark's sweep instead (to compare a variant swept on its own with it)."""
     from pilco_cli.sweep import load_sweep
 
     per_arm: dict[str, list[dict]] = {name: [] for name, _, _ in ARMS}
-    for r in load_sweep(out).runs:
-        if (out / r.id / "run.json").is_file():
-            row = run_row(out / r.id, r.seed)
-            row["state"] = r.state
-            per_arm[arm_of(r.point)].append(row)
+    for sweep_dir, only in ((out, None), (baseline, "unconstrained")):
+        if sweep_dir is None:
+            continue
+        if only is not None:
+            per_arm[only] = []
+        for r in load_sweep(sweep_dir).runs:
+            arm = arm_of(r.point)
+            if only is not None and arm != only:
+                continue
+            if (sweep_dir / r.id / "run.json").is_file():
+                row = run_row(sweep_dir / r.id, r.seed)
+                row["state"] = r.state
+                per_arm.setdefault(arm, []).append(row)
     return per_arm
 
 
@@ -175,6 +194,12 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V")
     ap.add_argument("--out", type=Path, default=None, help="the sweep directory")
     ap.add_argument("--no-run", action="store_true", help="only report the sweep in --out")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="with --no-run: take the unconstrained arm from this benchmark's sweep",
+    )
     args = ap.parse_args()
 
     from data_efficiency import run_sweep  # benchmarks/, this script's directory
@@ -183,6 +208,8 @@ def main() -> None:
 
     if args.no_run and args.out is None:
         ap.error("--no-run needs --out, the directory of an earlier benchmark")
+    if args.baseline is not None and not args.no_run:
+        ap.error("--baseline goes with --no-run (it reports two sweeps that exist)")
     out = args.out or Path(tempfile.mkdtemp(prefix="pilco-bench-safety-"))
     if not args.no_run:
         first, last = args.first_seed, args.first_seed + args.seeds - 1
@@ -196,7 +223,7 @@ def main() -> None:
             args.workers,
         )
     try:
-        _print(rows(out))
+        _print(rows(out, args.baseline))
     except UserError as e:
         sys.exit(f"error: {e}")
 

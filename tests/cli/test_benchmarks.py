@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import statistics
 import sys
 import warnings
@@ -313,6 +314,24 @@ def test_the_safety_benchmark_counts_track_hits_from_the_trials(tmp_path):
     lines = sb.summary(per_arm)
     assert lines[2] == "safepilco: no run started"
     assert "no track hit after the random trials in " in lines[1] and "solved " in lines[1]
+    # a variant swept on its own (no arm grid), reported against the benchmark's baseline
+    assert sb.arm_of({}) == "base" and sb.arm_of({"safety.xi": 2.0}) == "safety.xi=2.0"
+    variant = tmp_path / "V"
+    shutil.copytree(out / "safepilco+guard/seed-003", variant / "base/seed-003")
+    save_sweep(
+        variant,
+        SweepLedger(
+            created="2026-01-01T00:00:00+00:00",
+            config_source="configs/pendulum.toml",
+            config_hash="0" * 64,
+            seeds=[3],
+            runs=[SweepRun(id="base/seed-003", point={}, seed=3, state="done", rc=0, wall_s=1.0)],
+        ),
+    )
+    both = sb.rows(variant, baseline=out)
+    assert both["safepilco+guard"] == [] and both["unconstrained"] == per_arm["unconstrained"]
+    assert both["base"] == per_arm["safepilco+guard"]  # the same run, now named by its point
+    assert sb.summary(both)[-1].startswith("base: 1 run(s) done of 1 started")
 
 
 def test_the_jobs_benchmark_times_a_stage_and_checks_it_is_the_same(tmp_path, capsys):
