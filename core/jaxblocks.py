@@ -279,12 +279,20 @@ def prepare_policy(spec: PolicySpec, params: jnp.ndarray):
     raise ValueError(f"unknown policy kind {spec.kind!r}")
 
 
-def policy_output(spec: PolicySpec, prepared, x: jnp.ndarray) -> jnp.ndarray:
-    """The pre-squash output (N, F) at x (N, D) from :func:`prepare_policy`'s result."""
+def policy_output(spec: PolicySpec, prepared, x: jnp.ndarray, mask=None) -> jnp.ndarray:
+    """The pre-squash output (N, F) at x (N, D) from :func:`prepare_policy`'s result.
+
+    ``mask`` of shape (N, n_basis) (rbf only): each point's basis activations ``k(x, C)`` are
+    multiplied by it before the weights (dropout of the basis functions, with the masks
+    already scaled by 1 / (1 - p): :func:`core.particles.draw_numbers`).
+    """
     if spec.kind == "linear":
+        if mask is not None:
+            raise ValueError("dropout masks apply to the RBF policy's basis functions only")
         return linear_policy(prepared, x, spec.F, spec.D)
     C, beta, log_ell = prepared
-    return se_kernel(x, C, log_ell, spec.sf2) @ beta
+    k = se_kernel(x, C, log_ell, spec.sf2)
+    return (k if mask is None else k * mask) @ beta
 
 
 def apply_policy(spec: PolicySpec, params: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:

@@ -41,6 +41,17 @@ refit of the cloud (``refit=True``): after each step the particles are replaced 
 ``m + L ζ_t`` with m, L Lᵀ the cloud's sample mean and covariance and ζ_t (P, D) fixed
 standard normals (:attr:`ParticleNumbers.refit`).
 
+Policy dropout
+--------------
+MC-PILCO's regularisation of the policy optimisation (Amadio et al. 2022, §"dropout"; their
+code drops the RBF policy's basis activations with p = 0.25): with ``policy_dropout`` every
+particle's policy output at step t uses ``(k(x̃, C) ∘ m_t^p) β`` instead of ``k(x̃, C) β``,
+the masks m (H, P, n_basis) having entries 0 with probability p and 1 / (1 - p) otherwise
+(so E[m] = 1 and the expected output is the policy's own). They are common random numbers
+too (:attr:`ParticleNumbers.drop`, drawn after the others), fixed for the optimisation, so J
+stays deterministic; MC-PILCO draws fresh masks at every Adam step instead. The policy
+written and its prediction use no dropout.
+
 Compilation
 -----------
 :func:`simulate` and the objective are compiled by ``jax.jit`` with the static structure
@@ -96,11 +107,15 @@ class ParticleNumbers:
         Standard normals of the model samples, one per step, particle and output.
     refit : ndarray of shape (H, P, D) or None
         Standard normals of the refitted clouds (``refit=True`` only).
+    drop : ndarray of shape (H, P, n_basis) or None
+        Dropout masks of the RBF policy's basis functions, 0 or 1 / (1 - p) (module
+        docstring, Policy dropout; ``dropout > 0`` only).
     """
 
     z0: np.ndarray
     eps: np.ndarray
     refit: np.ndarray | None = None
+    drop: np.ndarray | None = None
 
     @property
     def P(self) -> int:
@@ -112,9 +127,19 @@ class ParticleNumbers:
 
 
 def draw_numbers(
-    rng: np.random.Generator, P: int, H: int, D: int, E: int, *, refit: bool = False
+    rng: np.random.Generator,
+    P: int,
+    H: int,
+    D: int,
+    E: int,
+    *,
+    refit: bool = False,
+    dropout: float = 0.0,
+    n_basis: int = 0,
 ) -> ParticleNumbers:
-    """Draw the common random numbers: z0 (P, D), then eps (H, P, E), then (refit) (H, P, D).
+    """Draw the common random numbers: z0 (P, D), then eps (H, P, E), then (refit) (H, P, D),
+    then (dropout) the masks (H, P, n_basis); each later draw leaves the earlier ones as they
+    are without it.
 
     Parameters
     ----------
@@ -124,12 +149,26 @@ def draw_numbers(
         Particles, steps, state dimension, model outputs.
     refit : bool
         Also draw the numbers of the refitted clouds.
+    dropout : float
+        Probability p in [0, 1) of dropping a basis function; with p > 0 the masks are
+        ``(u >= p) / (1 - p)`` for uniform u (module docstring, Policy dropout).
+    n_basis : int
+        The RBF policy's basis functions (needed with ``dropout``).
     """
     if P < 2 or H < 1:
         raise ValueError(f"draw_numbers needs P >= 2 particles and H >= 1 steps, got {P}, {H}")
+    if not 0.0 <= dropout < 1.0 or (dropout > 0 and n_basis < 1):
+        raise ValueError(
+            f"draw_numbers needs 0 <= dropout < 1 and, with dropout, n_basis >= 1; got "
+            f"dropout {dropout}, n_basis {n_basis}"
+        )
     z0 = rng.standard_normal((P, D))
     eps = rng.standard_normal((H, P, E))
-    return ParticleNumbers(z0, eps, rng.standard_normal((H, P, D)) if refit else None)
+    zeta = rng.standard_normal((H, P, D)) if refit else None
+    drop = None
+    if dropout > 0:
+        drop = (rng.random((H, P, n_basis)) >= dropout) / (1.0 - dropout)
+    return ParticleNumbers(z0, eps, zeta, drop)
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,6 +249,8 @@ class Spec:
         :attr:`ParticleModel.fn`.
     refit : bool
         Refit a Gaussian to the cloud after every step.
+    dropout : bool
+        Drop the policy's basis functions with the masks ``data["drop"]``.
     """
 
     angles: tuple[int, ...]
@@ -217,6 +258,7 @@ class Spec:
     cost: jb.CostSpec
     model_fn: Callable
     refit: bool = False
+    dropout: bool = False
 
 
 def _cloud_moments(x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -235,8 +277,8 @@ def simulate(theta: jnp.ndarray, data: dict, spec: Spec) -> tuple[jnp.ndarray, j
         The policy's flat parameter vector.
     data : dict
         ``mu0`` (D,), ``L0`` (D, D), ``z0`` (P, D), ``eps`` (H, P, E), ``refit`` (H, P, D)
-        (refit only), ``u_max`` (F,), ``cost`` (:func:`core.jaxblocks.cost_arrays`),
-        ``model`` (the model's args).
+        (refit only), ``drop`` (H, P, n_basis) (dropout only), ``u_max`` (F,), ``cost``
+        (:func:`core.jaxblocks.cost_arrays`), ``model`` (the model's args).
     spec : Spec
 
     Returns
@@ -251,8 +293,8 @@ def simulate(theta: jnp.ndarray, data: dict, spec: Spec) -> tuple[jnp.ndarray, j
     1) x_0 = μ_0 + z0 L_0ᵀ;
     2) per step (``lax.scan`` over eps, each step under ``jax.checkpoint`` saving only
        :data:`core.jaxblocks.IK_NAME`): augment,
-       policy, squash, the model's sample on [x̃, u], x + Δ; (refit) m + ζ_t Lᵀ from the
-       cloud's mean and covariance;
+       policy (with the step's dropout masks), squash, the model's sample on [x̃, u], x + Δ;
+       (refit) m + ζ_t Lᵀ from the cloud's mean and covariance;
     3) the cost of every x_t.
     """
 
@@ -262,9 +304,10 @@ def simulate(theta: jnp.ndarray, data: dict, spec: Spec) -> tuple[jnp.ndarray, j
     policy = jb.prepare_policy(spec.policy, theta)  # the RBF weights, once
 
     def step(x, inputs):
-        eps_t, zeta_t = inputs
+        eps_t, zeta_t, drop_t = inputs
         xa = jb.augment(x, spec.angles)
-        u = jb.squash(jb.policy_output(spec.policy, policy, xa), data["u_max"])
+        mask = drop_t if spec.dropout else None
+        u = jb.squash(jb.policy_output(spec.policy, policy, xa, mask), data["u_max"])
         x1 = x + spec.model_fn(data["model"], jnp.concatenate([xa, u], axis=1), eps_t)
         if spec.refit:
             m, S = _cloud_moments(x1)
@@ -279,8 +322,9 @@ def simulate(theta: jnp.ndarray, data: dict, spec: Spec) -> tuple[jnp.ndarray, j
     # (cheap) but keeps the GP's products k iK (E, P, n) of every step (costly to recompute)
     eps = data["eps"]
     zeta = data["refit"] if spec.refit else jnp.zeros(eps.shape[:2] + (0,))
+    drop = data["drop"] if spec.dropout else jnp.zeros(eps.shape[:2] + (0,))
     saved = jax.checkpoint_policies.save_only_these_names(jb.IK_NAME)
-    _, xs = jax.lax.scan(jax.checkpoint(step, policy=saved), x0, (eps, zeta))
+    _, xs = jax.lax.scan(jax.checkpoint(step, policy=saved), x0, (eps, zeta, drop))
     states = jnp.concatenate([x0[None], xs], axis=0)
     # 3) costs
     costs = jax.vmap(cost)(states)
@@ -339,6 +383,10 @@ class ParticleProblem:
         Weight b of b · std_p[c(x_t)].
     refit : bool
         Refit a Gaussian to the cloud after every step (DeepPILCO; needs ``numbers.refit``).
+    policy_dropout : bool
+        Drop the RBF policy's basis functions with ``numbers.drop`` (module docstring, Policy
+        dropout): the objective of the optimisation; the prediction of the policy written
+        uses a problem without it.
     risk, xi, penalty
         No state constraints (``risk`` None) in particle mode: SafePILCO's Q is a
         moment-matching quantity here.
@@ -354,6 +402,7 @@ class ParticleProblem:
     numbers: ParticleNumbers
     exploration: float = 0.0
     refit: bool = False
+    policy_dropout: bool = False
     risk: None = field(default=None, init=False)
     xi: float = field(default=0.0, init=False)
     penalty: str = field(default="1-Q", init=False)
@@ -372,6 +421,11 @@ class ParticleProblem:
         if self.refit and (n.refit is None or n.refit.shape != (self.H, n.P, D)):
             raise ValueError(
                 "refit needs numbers.refit of shape (H, P, D) (draw_numbers(refit=True))"
+            )
+        if self.policy_dropout and (n.drop is None or n.drop.shape[:2] != (self.H, n.P)):
+            raise ValueError(
+                "policy_dropout needs numbers.drop of shape (H, P, n_basis) "
+                "(draw_numbers(dropout=p, n_basis=...))"
             )
 
     @property
@@ -392,15 +446,27 @@ class ParticleProblem:
         }
         if self.refit:
             data["refit"] = self.numbers.refit
+        if self.policy_dropout:
+            data["drop"] = self.numbers.drop
         return data
 
     def _spec(self, policy) -> Spec:
+        pspec = jb.policy_spec(policy)
+        if self.policy_dropout and (
+            pspec.kind != "rbf" or self.numbers.drop.shape[2] != pspec.n_basis
+        ):
+            raise ValueError(
+                f"policy dropout needs an RBF policy of {self.numbers.drop.shape[2]} basis "
+                f"functions (the masks'), not a {pspec.kind} policy"
+                + (f" of {pspec.n_basis}" if pspec.kind == "rbf" else "")
+            )
         return Spec(
             tuple(self.imap.angle_indices),
-            jb.policy_spec(policy),
+            pspec,
             jb.cost_spec(self.cost),
             self.model.fn,
             bool(self.refit),
+            bool(self.policy_dropout),
         )
 
     def predict(self, policy, *, grad: bool = False) -> Prediction:

@@ -453,8 +453,9 @@ def particle_numbers(config: Config, system: System, rng: np.random.Generator):
 
     :func:`core.particles.draw_numbers` of ``model.particles`` particles, ``system.steps``
     steps and one model output per state, from ``rng`` (``RunDir.rng("optimize", III)``);
-    with ``model.particle_refit`` also the normals of the refitted clouds (drawn after the
-    others, so z0 and eps are those of the same run without it).
+    with ``model.particle_refit`` also the normals of the refitted clouds, and with
+    ``model.particle_dropout`` the masks of the policy's ``policy.n_basis`` basis functions
+    (each drawn after the others, so z0 and eps are those of the same run without them).
 
     Returns
     -------
@@ -464,7 +465,14 @@ def particle_numbers(config: Config, system: System, rng: np.random.Generator):
 
     D = len(system.state_names)
     return draw_numbers(
-        rng, config.model.particles, config.system.steps, D, D, refit=config.model.particle_refit
+        rng,
+        config.model.particles,
+        config.system.steps,
+        D,
+        D,
+        refit=config.model.particle_refit,
+        dropout=config.model.particle_dropout,
+        n_basis=config.policy.n_basis,
     )
 
 
@@ -476,6 +484,7 @@ def policy_problem(
     std_scale: float = 1.0,
     numbers=None,
     workers: Workers | None = None,
+    dropout: bool = False,
 ) -> PolicyProblem:
     """J(θ)'s ingredients: the GP block, the cost, the initial state, the horizon.
 
@@ -501,6 +510,10 @@ def policy_problem(
         Threads for J and dJ/dθ under moment matching, linearisation or the mean (the GP
         block's output pairs and the chain rule's blocks of columns); the stage that made them
         closes them. None: one thread. Particle propagation runs on JAX's own threads.
+    dropout : bool
+        With particles and ``model.particle_dropout`` > 0: drop the policy's basis functions
+        with the masks of ``numbers`` (the problem the policy is optimised on; the
+        prediction of a trial has none, the default).
 
     Raises
     ------
@@ -534,6 +547,7 @@ def policy_problem(
             numbers=numbers,
             exploration=config.cost.exploration,
             refit=config.model.particle_refit,
+            policy_dropout=dropout and config.model.particle_dropout > 0,
         )
     return PolicyProblem(
         u_max=np.asarray(system.u_max, dtype=np.float64),

@@ -373,6 +373,16 @@ class ModelConfig(_Section):
         "normals (DeepPILCO's moment matching of the particles; keeps dJ/dθ from exploding "
         "with the horizon, README 'Particles') or let every particle go on (false: MC-PILCO)",
     )
+    particle_dropout: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="model.propagation = 'particles': probability p of dropping each of the RBF "
+        "policy's basis functions, per particle and step, while the policy is optimised "
+        "(MC-PILCO's policy dropout, a regulariser; masks fixed for the optimisation, the "
+        "kept ones scaled by 1 / (1 - p)); 0 = none. The policy written and its prediction "
+        "use none",
+    )
     restarts: int = Field(
         2,
         ge=0,
@@ -886,6 +896,25 @@ class Config(_Section):
     run: RunConfig = RunConfig()
     safety: SafetyConfig = SafetyConfig()
     bnn: BnnConfig = BnnConfig()
+
+    @model_validator(mode="after")
+    def _particle_dropout_fits(self) -> Config:
+        p = self.model.particle_dropout
+        if p == 0.0:
+            return self
+        if self.model.propagation != "particles" or self.model.kind == "bnn":
+            raise ValueError(
+                f"model.particle_dropout = {p} drops the policy's basis functions of the GP "
+                "particles; it needs model.propagation = 'particles' with model.kind 'full', "
+                "'sparse' or 'auto' (leave it unset otherwise)"
+            )
+        if self.policy.kind != "rbf":
+            raise ValueError(
+                f"model.particle_dropout = {p} drops an RBF policy's basis functions; "
+                f"policy.kind = {self.policy.kind!r} has none (set policy.kind = 'rbf' or "
+                "leave model.particle_dropout unset)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _bnn_fits(self) -> Config:

@@ -23,7 +23,9 @@ With ``model.propagation = "particles"`` (README "Particles") J is the mean cost
 random numbers drawn once per iteration from ``RunDir.rng("optimize", III)`` and shared by the
 start, the restarts and the prediction, so J(θ) is deterministic and a resumed run reproduces
 an uninterrupted one; prediction.npz then holds the particles' per-step sample mean and
-covariance.
+covariance. With ``model.particle_dropout`` = p > 0 the J optimised (``J0``, ``J``) is that of
+the policy with its basis functions dropped by fixed masks (MC-PILCO's policy dropout,
+:mod:`core.particles`); the prediction and ``predicted_J`` are the policy's own, without.
 
 With ``model.kind = "bnn"`` (DeepPILCO, README "DeepPILCO") J is the mean cost of
 ``bnn.particles`` particles through the dropout network, each with its own mask, the cloud
@@ -506,19 +508,23 @@ def _optimize(
         numbers = particle_numbers(config, system, rd.rng(STAGE, it)) if particles else None
         problem = policy_problem(config, system, gp, numbers=numbers, workers=workers)
         plan = problem
+    dropout = particles and config.model.particle_dropout > 0
+    if (oc.init_std_scale != 1.0 or dropout) and not bnn:
+        plan = policy_problem(
+            config,
+            system,
+            gp,
+            std_scale=oc.init_std_scale,
+            numbers=numbers,
+            workers=workers,
+            dropout=dropout,
+        )
     if oc.init_std_scale != 1.0:
-        if not bnn:
-            plan = policy_problem(
-                config,
-                system,
-                gp,
-                std_scale=oc.init_std_scale,
-                numbers=numbers,
-                workers=workers,
-            )
         scale_text = f", for x0 of {oc.init_std_scale:g} x system.init_std"
     if particles:
         scale_text += f", P = {config.model.particles} particles"
+    if dropout:
+        scale_text += f", policy dropout p = {config.model.particle_dropout:g}"
     if bnn:
         scale_text += f", BNN, K = {config.bnn.particles} particles"
     budget = max_evals(config)
@@ -637,6 +643,7 @@ def _optimize(
                 summary["particles"] = pred_extra["particles"] = config.model.particles
                 summary["particle_noise"] = config.model.particle_noise
                 summary["refit"] = pred_extra["refit"] = config.model.particle_refit
+                summary["policy_dropout"] = config.model.particle_dropout
             if bnn:
                 summary["particles"] = pred_extra["particles"] = config.bnn.particles
                 summary["refit"] = pred_extra["refit"] = bnn_info["refit"]

@@ -103,6 +103,50 @@ def test_refitted_particles_are_recorded_and_reproducible(cli, tmp_path):
     assert (refit / "iter-001" / "policy.npz").read_bytes() == before
 
 
+def test_policy_dropout_is_optimised_on_and_not_predicted_with(cli, tmp_path):
+    """``model.particle_dropout``: J optimised with the masks, the prediction without them
+    (rebuilt here from the run's files), recorded, and rewritten bit for bit."""
+    from pilco_cli.artifacts import load_model
+    from pilco_cli.build import particle_numbers, policy_problem
+    from pilco_cli.systems import build_system
+
+    run = tmp_path / "D"
+    sets = (*PARTICLES, "loop.iterations=1", "model.particle_dropout=0.25")
+    ok(cli("run", PENDULUM, "--run", run, *tiny(*sets)))
+    policy, pdoc = load_policy(run / "iter-001" / "policy.npz")
+    arrays, _ = load_prediction(run / "iter-001" / "prediction.npz")
+    assert pdoc["policy_dropout"] == 0.25 and pdoc["J"] <= pdoc["J0"]
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    gp = load_model(run / "iter-001" / "model.npz")
+    numbers = particle_numbers(config, system, rd.rng("optimize", 1))
+    assert numbers.drop.shape == (10, 30, config.policy.n_basis)
+    plain = policy_problem(config, system, gp, numbers=numbers)
+    dropped = policy_problem(config, system, gp, numbers=numbers, dropout=True)
+    scale = config.optimizer.init_std_scale
+    assert pdoc["predicted_J"] == float(arrays["J"]) == plain.predict(policy).J
+    wide = policy_problem(config, system, gp, std_scale=scale, numbers=numbers, dropout=True)
+    assert pdoc["J"] == wide.predict(policy).J != plain.predict(policy).J
+    assert dropped.predict(policy).J != plain.predict(policy).J
+    before = (run / "iter-001" / "policy.npz").read_bytes()
+    ok(cli("optimize", run, "--iteration", 1, "--force"))
+    assert (run / "iter-001" / "policy.npz").read_bytes() == before
+
+
+def test_policy_dropout_without_gp_particles_or_rbf_is_refused(cli, tmp_path):
+    for extra, needle in (
+        ((), "needs model.propagation = 'particles'"),
+        (("model.propagation=particles", "policy.kind=linear"), "policy.kind = 'linear' has none"),
+    ):
+        args = ["init", PENDULUM, "--run", tmp_path / "X", "--set", "model.particle_dropout=0.2"]
+        for item in extra:
+            args += ["--set", item]
+        err = user_error(cli(*args), "model.particle_dropout = 0.2", needle)
+        assert len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "X").exists()
+
+
 def test_particles_with_safety_is_refused(cli, tmp_path):
     res = cli(
         "init",

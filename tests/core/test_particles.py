@@ -240,7 +240,9 @@ def test_exact_reference_has_a_working_policy():
 # --------------------------------------------------------------------------------------------
 
 
-def _pendulum_problem(kind="full", *, noise=False, exploration=0.0, refit=False, P=40, H=10):
+def _pendulum_problem(
+    kind="full", *, noise=False, exploration=0.0, refit=False, dropout=0.0, P=40, H=10
+):
     """A GP of a pendulum-like system (state [θ̇, θ], θ an angle) and an RBF policy."""
     from core.cost import pendulum_tip_cost
     from core.dataset import InputMap
@@ -262,7 +264,9 @@ def _pendulum_problem(kind="full", *, noise=False, exploration=0.0, refit=False,
         rng.normal(size=(5, 3)) * 0.5, 0.5 * rng.normal(size=(5, 1)), np.log([1.0, 0.7, 0.7])
     )
     cost = embed(pendulum_tip_cost(1.0, 0.5), [1, 2], 3)
-    numbers = draw_numbers(np.random.default_rng(11), P, H, 2, 2, refit=refit)
+    numbers = draw_numbers(
+        np.random.default_rng(11), P, H, 2, 2, refit=refit, dropout=dropout, n_basis=5
+    )
     problem = ParticleProblem(
         np.array([2.5]),
         gp_model(gp, noise=noise),
@@ -274,6 +278,7 @@ def _pendulum_problem(kind="full", *, noise=False, exploration=0.0, refit=False,
         numbers,
         exploration=exploration,
         refit=refit,
+        policy_dropout=dropout > 0,
     )
     return problem, policy
 
@@ -286,8 +291,10 @@ def _pendulum_problem(kind="full", *, noise=False, exploration=0.0, refit=False,
         {"noise": True},
         {"exploration": 0.5},
         {"refit": True},
+        {"dropout": 0.25},
+        {"dropout": 0.25, "refit": True},
     ],
-    ids=["full", "sparse", "noise", "exploration", "refit"],
+    ids=["full", "sparse", "noise", "exploration", "refit", "dropout", "dropout-refit"],
 )
 def test_gradient_matches_central_differences(kw):
     from tests.blockcheck import max_rel_err
@@ -352,3 +359,53 @@ def test_problem_checks_its_shapes():
         replace(problem, refit=True)
     with pytest.raises(ValueError, match="P >= 2"):
         draw_numbers(np.random.default_rng(0), 1, 10, 2, 2)
+
+
+def test_dropout_masks_are_unbiased_and_drawn_after_the_other_numbers():
+    from core.particles import draw_numbers
+
+    plain = draw_numbers(np.random.default_rng(5), 30, 4, 2, 2, refit=True)
+    p = 0.25
+    dropped = draw_numbers(np.random.default_rng(5), 30, 4, 2, 2, refit=True, dropout=p, n_basis=7)
+    # the earlier draws are those of the same run without dropout
+    for name in ("z0", "eps", "refit"):
+        assert np.array_equal(getattr(plain, name), getattr(dropped, name)), name
+    assert plain.drop is None and dropped.drop.shape == (4, 30, 7)
+    assert set(np.unique(dropped.drop)) == {0.0, 1.0 / (1.0 - p)}
+    # E[m] = 1: over many masks, within 3 standard errors (var m = p / (1 - p))
+    big = draw_numbers(np.random.default_rng(6), 2, 1, 1, 1, dropout=p, n_basis=200_000).drop
+    se = np.sqrt(p / (1 - p) / big.size)
+    assert abs(big.mean() - 1.0) < 3 * se
+    for bad in ({"dropout": 1.0, "n_basis": 3}, {"dropout": -0.1, "n_basis": 3}, {"dropout": 0.5}):
+        with pytest.raises(ValueError, match="dropout"):
+            draw_numbers(np.random.default_rng(0), 2, 1, 1, 1, **bad)
+
+
+def test_dropout_averages_to_the_policy_and_leaves_J_without_it_unchanged():
+    """The expected dropped-out policy output is the policy's (Monte Carlo over masks), a
+    problem without dropout ignores the masks, and the masks change the J optimised."""
+    from dataclasses import replace
+
+    from core.particles import draw_numbers
+
+    problem, policy = _pendulum_problem(dropout=0.25)
+    spec = jb.policy_spec(policy)
+    prepared = jb.prepare_policy(spec, policy.params)
+    x = np.array([[0.3, np.sin(2.0), np.cos(2.0)]])
+    want = np.asarray(jb.policy_output(spec, prepared, x))[0, 0]
+    masks = draw_numbers(np.random.default_rng(9), 2, 1, 1, 1, dropout=0.25, n_basis=5).drop
+    many = draw_numbers(np.random.default_rng(9), 2, 20_000, 1, 1, dropout=0.25, n_basis=5).drop
+    outs = np.asarray(jb.policy_output(spec, prepared, x, many[:, 0, :]))[:, 0]
+    assert abs(outs.mean() - want) < 3 * outs.std(ddof=1) / np.sqrt(outs.size)
+    assert np.asarray(jb.policy_output(spec, prepared, x, masks[0, :1])).shape == (1, 1)
+    plain, _ = _pendulum_problem()
+    no_drop = replace(problem, policy_dropout=False)  # the same numbers, masks unused
+    assert no_drop.predict(policy).J == plain.predict(policy).J
+    a, b = problem.predict(policy), problem.predict(policy)
+    assert a.J == b.J and a.J != plain.predict(policy).J  # deterministic, and it differs
+    with pytest.raises(ValueError, match="RBF policy of 5 basis"):
+        problem.predict(LinearPolicy(np.zeros((1, 3)), np.zeros(1)))
+    with pytest.raises(ValueError, match="policy_dropout needs"):
+        replace(plain, policy_dropout=True)
+    with pytest.raises(ValueError, match="RBF policy's basis functions only"):
+        jb.policy_output(jb.PolicySpec("linear", 3, 1), np.zeros(4), x, np.ones((1, 5)))
