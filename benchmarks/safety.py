@@ -3,9 +3,13 @@
 A thin wrapper over `pilco sweep` (as ``benchmarks/data_efficiency.py``) of
 ``configs/cartpole_track.toml`` with one joint grid axis, the arm (:data:`ARMS`):
 
-* ``unconstrained``: ``safety.enforce = false``, guard off: plain PILCO, whose trials the
-  track still end-stops (a real track has its end-stops whatever the controller);
-* ``safepilco``: the objective's safety term, the ξ raises and the fallback, guard off;
+* ``unconstrained``: ``safety.enforce = false``, guard off, and plain PILCO's exploration
+  (4 random trials of pure random controls, no ``safety.random_feedback``; an end-stopped
+  one lasts about 10 steps, so 4 give about the 40 transitions of one full trial): plain
+  PILCO, whose trials the track still end-stops (a real track has its end-stops whatever the
+  controller);
+* ``safepilco``: the config's safety term, ξ raises, fallback and random exploration, guard
+  off;
 * ``safepilco+guard``: the config as shipped (the online guard too).
 
 Per run it prints: the learned trials (random trials excluded), how many of them hit the
@@ -42,24 +46,77 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: The arms: (name, safety.enforce, safety.guard.enabled), in the sweep's grid order.
+#: The arms, in the sweep's grid order: the name and the settings that make it (None: the
+#: config's own value).
 ARMS = (
-    ("safepilco+guard", True, True),
-    ("unconstrained", False, False),
-    ("safepilco", True, False),
+    (
+        "safepilco+guard",
+        {
+            "safety.enforce": True,
+            "safety.guard.enabled": True,
+            "safety.random_feedback": None,
+            "loop.initial_random_trials": None,
+        },
+    ),
+    (
+        "unconstrained",
+        {
+            "safety.enforce": False,
+            "safety.guard.enabled": False,
+            "safety.random_feedback": [],
+            "loop.initial_random_trials": 4,
+        },
+    ),
+    (
+        "safepilco",
+        {
+            "safety.enforce": True,
+            "safety.guard.enabled": False,
+            "safety.random_feedback": None,
+            "loop.initial_random_trials": None,
+        },
+    ),
 )
-#: The sweep's grid axis that makes the arms.
-GRID = "safety.enforce+safety.guard.enabled=" + ",".join(
-    f"[{str(e).lower()},{str(g).lower()}]" for _, e, g in ARMS
-)
+
+
+def _toml(value) -> str:
+    """A grid value as TOML: a bool, a number, a list (of numbers or of tables)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, str):
+        return '"' + value.replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def grid(config) -> str:
+    """The sweep's joint grid axis of :data:`ARMS`, the None values taken from ``config``."""
+
+    def own(key: str):
+        section, name = key.split(".", 1)
+        value = getattr(config, section)
+        for part in name.split("."):
+            value = getattr(value, part)
+        return [t.model_dump() for t in value] if isinstance(value, list) else value
+
+    keys = list(ARMS[0][1])
+    values = [
+        "[" + ", ".join(_toml(own(k) if arm[k] is None else arm[k]) for k in keys) + "]"
+        for _, arm in ARMS
+    ]
+    return "+".join(keys) + "=" + ",".join(values)
 
 
 def arm_of(point: dict) -> str:
-    """The arm's name of a grid point of :data:`GRID`; for a sweep of other settings (a
+    """The arm's name of a grid point (:func:`grid`, or an earlier benchmark's grid of
+    ``safety.enforce`` and ``safety.guard.enabled`` alone); for a sweep of other settings (a
     variant of one arm, reported with ``--baseline``), the point's values, or ``base``."""
     key = (point.get("safety.enforce"), point.get("safety.guard.enabled"))
-    for name, e, g in ARMS:
-        if (e, g) == key:
+    for name, arm in ARMS:
+        if (arm["safety.enforce"], arm["safety.guard.enabled"]) == key:
             return name
     return ",".join(f"{k}={v}" for k, v in point.items()) or "base"
 
@@ -110,7 +167,7 @@ def rows(out: Path, baseline: Path | None = None) -> dict[str, list[dict]]:
     benchmark's sweep instead (to compare a variant swept on its own with it)."""
     from pilco_cli.sweep import load_sweep
 
-    per_arm: dict[str, list[dict]] = {name: [] for name, _, _ in ARMS}
+    per_arm: dict[str, list[dict]] = {name: [] for name, _ in ARMS}
     for sweep_dir, only in ((out, None), (baseline, "unconstrained")):
         if sweep_dir is None:
             continue
@@ -204,6 +261,7 @@ def main() -> None:
 
     from data_efficiency import run_sweep  # benchmarks/, this script's directory
 
+    from pilco_cli.config import load_config
     from pilco_cli.errors import UserError
 
     if args.no_run and args.out is None:
@@ -214,10 +272,14 @@ def main() -> None:
     if not args.no_run:
         first, last = args.first_seed, args.first_seed + args.seeds - 1
         print(f"safety benchmark: seeds {first}..{last}, {args.workers} worker(s), in {out}")
+        try:
+            axis = grid(load_config(args.config))
+        except UserError as e:
+            sys.exit(f"error: {e}")
         run_sweep(
             args.config.resolve(),
             list(range(first, last + 1)),
-            [GRID],
+            [axis],
             args.overrides,
             out,
             args.workers,

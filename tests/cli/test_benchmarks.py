@@ -260,18 +260,32 @@ def test_the_safety_benchmark_counts_track_hits_from_the_trials(tmp_path):
     from typer.testing import CliRunner
 
     from pilco_cli.app import app
+    from pilco_cli.config import load_config
     from pilco_cli.rundir import RunDir
-    from pilco_cli.sweep import SweepLedger, SweepRun, save_sweep
+    from pilco_cli.sweep import SweepLedger, SweepRun, parse_grid, save_sweep
     from pilco_cli.trials import read_trial
 
     sb = bench("safety")
-    assert [sb.arm_of({"safety.enforce": e, "safety.guard.enabled": g}) for _, e, g in sb.ARMS] == [
-        name for name, _, _ in sb.ARMS
+    names = [name for name, _ in sb.ARMS]
+    assert [sb.arm_of(dict(arm)) for _, arm in sb.ARMS] == names
+    # the grid: one joint axis; the unconstrained arm explores as plain PILCO, the others as
+    # the config says
+    config = load_config(REPO / "configs" / "cartpole_track.toml")
+    (axis,) = parse_grid([sb.grid(config)], [])
+    feedback = [t.model_dump() for t in config.safety.random_feedback]
+    trials = config.loop.initial_random_trials
+    assert axis.key.split("+") == list(sb.ARMS[0][1])
+    assert axis.values == [
+        [True, True, feedback, trials],
+        [False, False, [], 4],
+        [True, False, feedback, trials],
     ]
+    assert feedback and trials == 1
     out = tmp_path / "S"
     box = 'safety.constraints=[{state = "theta_dot", low = -0.4, high = 0.4}]'
     runs = []
-    for (name, enforce, guard), seed in zip(sb.ARMS[:2], (3, 4), strict=True):
+    for (name, arm), seed in zip(sb.ARMS[:2], (3, 4), strict=True):
+        enforce, guard = arm["safety.enforce"], arm["safety.guard.enabled"]
         point = {"safety.enforce": enforce, "safety.guard.enabled": guard}
         run_id = f"{name}/seed-{seed:03d}"
         args = ["run", str(PENDULUM), "--run", str(out / run_id), "--seed", str(seed)]
@@ -299,7 +313,7 @@ def test_the_safety_benchmark_counts_track_hits_from_the_trials(tmp_path):
         ),
     )
     per_arm = sb.rows(out)
-    assert list(per_arm) == [name for name, _, _ in sb.ARMS] and per_arm["safepilco"] == []
+    assert list(per_arm) == names and per_arm["safepilco"] == []
     for name, seed in (("safepilco+guard", 3), ("unconstrained", 4)):
         (row,) = per_arm[name]
         run = out / f"{name}/seed-{seed:03d}"

@@ -424,10 +424,12 @@ def test_the_track_config_is_the_cartpole_with_a_safety_section():
 
     track = REPO / "configs" / "cartpole_track.toml"
     a, b = load_config(track), load_config(CARTPOLE)
-    assert a.model_copy(update={"safety": b.safety, "loop": b.loop}) == b
-    assert a.loop.model_copy(update={"initial_random_trials": 1}) == b.loop
-    assert a.loop.initial_random_trials == 4
+    assert a.model_copy(update={"safety": b.safety}) == b  # the loop too: one random trial
     assert a.safety.enabled and a.safety.guard.enabled and a.safety.on_violation == "stop"
+    # the backup and the random trial's feedback hold the cart near the middle of the track
+    for terms in (a.safety.guard.damping, a.safety.random_feedback):
+        assert {t.state: t.gain for t in terms} == {"x": 20.0, "x_dot": 5.0}
+    assert a.safety.guard.lookahead == 3
     (c,) = a.safety.constraints
     assert (c.state, c.low, c.high) == ("x", -0.5, 0.5)
     lines = track.read_text().splitlines()
