@@ -43,8 +43,8 @@ standard normals (:attr:`ParticleNumbers.refit`).
 
 Policy dropout
 --------------
-MC-PILCO's regularisation of the policy optimisation (Amadio et al. 2022, §"dropout"; their
-code drops the RBF policy's basis activations with p = 0.25): with ``policy_dropout`` every
+MC-PILCO's regularisation of the policy optimisation (Amadio et al. 2022, who ablate it;
+their code drops the RBF policy's basis activations with p = 0.25): with ``policy_dropout`` every
 particle's policy output at step t uses ``(k(x̃, C) ∘ m_t^p) β`` instead of ``k(x̃, C) β``,
 the masks m (H, P, n_basis) having entries 0 with probability p and 1 / (1 - p) otherwise
 (so E[m] = 1 and the expected output is the policy's own). They are common random numbers
