@@ -79,21 +79,9 @@ ARMS = (
 )
 
 
-def _toml(value) -> str:
-    """A grid value as TOML: a bool, a number, a list (of numbers or of tables)."""
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + "}"
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    if isinstance(value, str):
-        return '"' + value.replace('"', '\\"') + '"'
-    return repr(value)
-
-
 def grid(config) -> str:
     """The sweep's joint grid axis of :data:`ARMS`, the None values taken from ``config``."""
+    from pilco_cli.config import toml_value
 
     def own(key: str):
         section, name = key.split(".", 1)
@@ -104,7 +92,7 @@ def grid(config) -> str:
 
     keys = list(ARMS[0][1])
     values = [
-        "[" + ", ".join(_toml(own(k) if arm[k] is None else arm[k]) for k in keys) + "]"
+        "[" + ", ".join(toml_value(own(k) if arm[k] is None else arm[k]) for k in keys) + "]"
         for _, arm in ARMS
     ]
     return "+".join(keys) + "=" + ",".join(values)

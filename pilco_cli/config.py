@@ -60,6 +60,7 @@ __all__ = [
     "load_config",
     "parse_override",
     "to_toml",
+    "toml_value",
     "validate_config",
 ]
 
@@ -1150,7 +1151,16 @@ def _toml_key(key: str) -> str:
     return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
 
 
-def _toml_value(value: Any) -> str:
+def toml_value(value: Any) -> str:
+    """``value`` as a TOML value: a bool, number, string, list, inline table (a dict, or a
+    config model's keys that differ from their defaults); what ``to_toml`` writes and what
+    :func:`parse_override` reads back (``pilco sweep`` writes its grid points with it).
+
+    Raises
+    ------
+    TypeError
+        For any other type.
+    """
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int | float):
@@ -1158,13 +1168,13 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, str):
         return json.dumps(value)
     if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, dict):  # an inline table (system.params)
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
+        return "{" + ", ".join(f"{_toml_key(k)} = {toml_value(v)}" for k, v in value.items()) + "}"
     if isinstance(value, BaseModel):  # an inline table of the keys that differ from the default
         fields = type(value).model_fields
         items = [(k, v) for k, v in value.model_dump().items() if v != fields[k].default]
-        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in items) + "}"
+        return "{" + ", ".join(f"{k} = {toml_value(v)}" for k, v in items) + "}"
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
 
 
@@ -1183,7 +1193,7 @@ def _toml_section(model: BaseModel, prefix: str, out: list[str]) -> None:
         if value is None:
             out.append(f"# {name}: not set")
         else:
-            out.append(f"{name} = {_toml_value(value)}")
+            out.append(f"{name} = {toml_value(value)}")
     for name, value in subsections:
         _toml_section(value, f"{prefix}.{name}", out)
 

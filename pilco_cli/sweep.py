@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pilco_cli.config import parse_override
+from pilco_cli.config import parse_override, toml_value
 from pilco_cli.errors import UserError
 from pilco_cli.rundir import atomic_write_text, ledger_problems
 
@@ -270,20 +270,11 @@ def grid_points(grid: list[GridAxis]) -> list[dict[str, Any]]:
     return points
 
 
-def _toml(value: Any) -> str:
-    """A value as a TOML value for ``--set`` (strings quoted, so they stay strings)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    return repr(value) if isinstance(value, float) else str(value)
-
-
 def point_items(point: dict[str, Any]) -> list[str]:
-    """The grid point as ``--set`` items."""
-    return [f"{k}={_toml(v)}" for k, v in point.items()]
+    """The grid point as ``--set`` items (:func:`pilco_cli.config.toml_value`: strings quoted,
+    so they stay strings; lists of inline tables, such as ``safety.random_feedback``, stay
+    tables)."""
+    return [f"{k}={toml_value(v)}" for k, v in point.items()]
 
 
 def _slug_value(value: Any) -> str:

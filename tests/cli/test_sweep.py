@@ -786,3 +786,21 @@ def test_a_joint_grid_axis_sets_its_keys_together():
     ]
     assert point_slug(points[1]) == "propagation-moment_matching_horizon-4.0_restarts-1"
     assert len({point_slug(p) for p in points}) == 4
+
+
+def test_grid_values_with_inline_tables_are_set_as_tables():
+    """A list of inline tables (``safety.random_feedback``) in a grid point goes to the run's
+    ``--set`` as TOML tables, which read back as the same value (not as a string)."""
+    from pilco_cli.config import parse_override
+    from pilco_cli.sweep import grid_points, parse_grid, point_items
+
+    feedback = '[{state = "x", gain = 20.0}, {state = "x_dot", gain = 5.0}]'
+    grid = parse_grid(
+        [f"safety.random_feedback+loop.initial_random_trials=[{feedback}, 1],[[], 4]"], []
+    )
+    for point in grid_points(grid):
+        items = point_items(point)
+        assert dict(parse_override(item) for item in items) == {
+            tuple(k.split(".")): v for k, v in point.items()
+        }
+    assert point_items(grid_points(grid)[0])[0] == f"safety.random_feedback={feedback}"
