@@ -120,19 +120,16 @@ def test_pilco_run_passes_the_jobs_on(cli, write, tmp_path, monkeypatch):
         assert all(np.array_equal(pa[k], pb[k]) for k in pa.files)
 
 
-def test_bad_jobs_values_are_one_error_line(cli, write, tmp_path, monkeypatch):
+def test_the_environment_sets_the_jobs(cli, write, tmp_path, monkeypatch):
+    """PILCO_JOBS is --jobs' default (bad values of either: tests/cli/test_threads.py)."""
     run = pendulum_run(cli, write, tmp_path, 10, 1)
     ok(cli("fit", run, "--max-memory", "none"))
-    config = write("fake.toml", PYTHON_SYSTEM.format(cls="Pendulum"))
-    for args in (("optimize", run), ("run", run), ("run", config, "--run", tmp_path / "new")):
-        for bad in BAD:
-            err = user_error(cli(*args, "--jobs", bad), f"--jobs {bad!r}", "processes")
-            assert len(err.strip().splitlines()) == 1, err
     monkeypatch.setenv("PILCO_JOBS", "many")
     err = user_error(cli("optimize", run), "--jobs 'many'")
     assert len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "new").exists()
     assert not (run / "iter-001" / "policy.npz").exists()
+    monkeypatch.setenv("PILCO_JOBS", "2")
+    ok(cli("optimize", run, "--max-memory", "none"))
 
 
 def test_the_memory_check_counts_every_process(cli, restart_run):

@@ -54,14 +54,15 @@ def test_optimize_without_threads_chooses_by_the_model_size(cli, write, tmp_path
     assert f"restart(s), {default_threads()} thread(s)" in result.stderr
 
 
-def test_bad_threads_values_are_one_error_line(cli, write, tmp_path):
+@pytest.mark.parametrize("option, noun", [("--threads", "threads"), ("--jobs", "processes")])
+def test_bad_threads_and_jobs_values_are_one_error_line(cli, write, tmp_path, option, noun):
     run = pendulum_run(cli, write, tmp_path, 10, 1)
     ok(cli("fit", run, "--max-memory", "none"))
     config = write("fake.toml", PYTHON_SYSTEM.format(cls="Pendulum"))
     for args in (("optimize", run), ("run", run), ("run", config, "--run", tmp_path / "new")):
         for bad in BAD:
             # refused as the command line is read, before anything is done
-            err = user_error(cli(*args, "--threads", bad), f"--threads {bad!r}", "all")
+            err = user_error(cli(*args, option, bad), f"{option} {bad!r}", noun, "all")
             assert len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "new").exists()
     assert not (run / "iter-001" / "policy.npz").exists()
