@@ -26,10 +26,17 @@ interaction times (the issue's targets: SafePILCO + guard with no hit in >= 9 of
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/safety.py --seeds 10 --workers 2 --out DIR
     .venv/bin/python benchmarks/safety.py --out DIR --no-run   # report what DIR holds
     .venv/bin/python benchmarks/safety.py --out VARIANT --no-run --baseline DIR
+    .venv/bin/python benchmarks/safety.py --no-run --arm safepilco+guard=DIR1 \
+        --arm unconstrained=DIR2 --arm unconstrained=DIR3 ...
 
-The last reports a sweep of one variant of the settings (``pilco sweep
+The third reports a sweep of one variant of the settings (``pilco sweep
 configs/cartpole_track.toml --set ...``, no arm grid; its rows are named by its grid point,
-``base`` without one) against the unconstrained arm of the benchmark in DIR.
+``base`` without one) against the unconstrained arm of the benchmark in DIR. The last puts
+the arms together from several sweeps: each ``--arm NAME=DIR`` adds DIR's runs to arm NAME
+(its arm NAME where DIR is a benchmark's sweep, all its runs where DIR is a sweep of one
+arm's settings; of a seed in two sources the first counts). The interaction ratio is given
+per seed (median, worst, how many within :data:`RATIO`) and as the ratio of the two arms'
+median interaction times over the seeds both succeeded on.
 
 Resumable: the same command again skips the finished runs and resumes the others. A sweep
 started with fewer seeds is extended by a larger ``--seeds``. The runs are submitted arm
@@ -45,6 +52,8 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+#: The issue's bound on the interaction time against the unconstrained arm's (a factor).
+RATIO = 1.5
 
 #: The arms, in the sweep's grid order: the name and the settings that make it (None: the
 #: config's own value).
@@ -149,21 +158,39 @@ def run_row(run_dir: Path, seed: int) -> dict:
     }
 
 
-def rows(out: Path, baseline: Path | None = None) -> dict[str, list[dict]]:
-    """The rows of every started run of the sweep in ``out``, per arm (in :data:`ARMS` order,
-    then any other points); with ``baseline``, the unconstrained arm's rows come from that
-    benchmark's sweep instead (to compare a variant swept on its own with it)."""
+def rows(
+    out: Path | None, baseline: Path | None = None, arms: tuple[tuple[str, Path], ...] = ()
+) -> dict[str, list[dict]]:
+    """The rows of every started run, per arm (in :data:`ARMS` order, then any other points).
+
+    ``out``'s runs go to their arms (:func:`arm_of`). With ``baseline``, the unconstrained
+    arm's rows come from that sweep instead of ``out`` (to compare a variant swept on its
+    own with it). Each ``(name, directory)`` of ``arms`` then adds to arm ``name`` the runs of
+    that sweep: those of its arm ``name`` if it has the benchmark's arm grid, else all of its
+    runs (a sweep of one arm's settings). A seed the arm already has is skipped: the first
+    source of a seed wins.
+    """
     from pilco_cli.sweep import load_sweep
 
+    known = {name for name, _ in ARMS}
     per_arm: dict[str, list[dict]] = {name: [] for name, _ in ARMS}
-    for sweep_dir, only in ((out, None), (baseline, "unconstrained")):
-        if sweep_dir is None:
-            continue
-        if only is not None:
-            per_arm[only] = []
-        for r in load_sweep(sweep_dir).runs:
+    sources: list[tuple[Path, str | None]] = [] if out is None else [(out, None)]
+    if baseline is not None:
+        sources.append((baseline, "unconstrained"))
+    sources += [(Path(d), name) for name, d in arms]
+    for sweep_dir, only in sources:
+        runs = load_sweep(sweep_dir).runs
+        gridded = any(arm_of(r.point) in known for r in runs)
+        for r in runs:
             arm = arm_of(r.point)
-            if only is not None and arm != only:
+            if only is None:
+                if baseline is not None and arm == "unconstrained":
+                    continue  # the baseline's arm replaces it
+            elif gridded and arm != only:
+                continue
+            else:
+                arm = only
+            if any(row["seed"] == r.seed for row in per_arm.get(arm, [])):
                 continue
             if (sweep_dir / r.id / "run.json").is_file():
                 row = run_row(sweep_dir / r.id, r.seed)
@@ -193,8 +220,8 @@ def summary(per_arm: dict[str, list[dict]]) -> list[str]:
             if inter
             else "no success"
         )
-        both = [
-            r["interaction_s"] / base[r["seed"]]["interaction_s"]
+        pairs = [
+            (r["interaction_s"], base[r["seed"]]["interaction_s"])
             for r in done
             if name != "unconstrained"
             and r["interaction_s"] is not None
@@ -202,10 +229,16 @@ def summary(per_arm: dict[str, list[dict]]) -> list[str]:
             and base[r["seed"]]["state"] == "done"
             and base[r["seed"]]["interaction_s"] is not None
         ]
-        if both:
+        if pairs:
+            ratios = [a / b for a, b in pairs]
+            of_medians = statistics.median(a for a, _ in pairs) / statistics.median(
+                b for _, b in pairs
+            )
             line += (
-                f"; / the unconstrained arm's on the {len(both)} seed(s) both succeeded: "
-                f"median {statistics.median(both):.2f}, worst {max(both):.2f}"
+                f"; / the unconstrained arm's on the {len(pairs)} seed(s) both succeeded: "
+                f"per seed median {statistics.median(ratios):.2f}, worst {max(ratios):.2f}, "
+                f"<= {RATIO} on {sum(x <= RATIO for x in ratios)}/{len(ratios)}; the medians' "
+                f"ratio {of_medians:.2f}"
             )
         lines.append(line)
     return lines
@@ -230,7 +263,7 @@ def _print(per_arm: dict[str, list[dict]]) -> None:
     print("\n".join(summary(per_arm)))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", type=Path, default=REPO / "configs" / "cartpole_track.toml")
     ap.add_argument("--seeds", type=int, default=10, help="seeds first-seed .. first-seed+K-1")
@@ -245,21 +278,37 @@ def main() -> None:
         default=None,
         help="with --no-run: take the unconstrained arm from this benchmark's sweep",
     )
-    args = ap.parse_args()
-
-    from data_efficiency import run_sweep  # benchmarks/, this script's directory
+    ap.add_argument(
+        "--arm",
+        dest="arms",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="with --no-run: add the runs of the sweep DIR to arm NAME (its arm NAME if DIR is "
+        "a benchmark's sweep, else all its runs; the first source of a seed wins); repeatable",
+    )
+    args = ap.parse_args(argv)
 
     from pilco_cli.config import load_config
     from pilco_cli.errors import UserError
 
-    if args.no_run and args.out is None:
-        ap.error("--no-run needs --out, the directory of an earlier benchmark")
-    if args.baseline is not None and not args.no_run:
-        ap.error("--baseline goes with --no-run (it reports two sweeps that exist)")
-    out = args.out or Path(tempfile.mkdtemp(prefix="pilco-bench-safety-"))
+    if args.no_run and args.out is None and not args.arms:
+        ap.error("--no-run needs --out (the directory of an earlier benchmark) or --arm")
+    if (args.baseline is not None or args.arms) and not args.no_run:
+        ap.error("--baseline and --arm go with --no-run (they report sweeps that exist)")
+    arms = []
+    for item in args.arms:
+        name, sep, directory = item.partition("=")
+        if not sep or not name or not directory:
+            ap.error(f"--arm {item!r}: expected NAME=DIR")
+        arms.append((name, Path(directory)))
+    out = args.out
     if not args.no_run:
+        out = out or Path(tempfile.mkdtemp(prefix="pilco-bench-safety-"))
         first, last = args.first_seed, args.first_seed + args.seeds - 1
         print(f"safety benchmark: seeds {first}..{last}, {args.workers} worker(s), in {out}")
+        from data_efficiency import run_sweep  # benchmarks/, this script's directory
+
         try:
             axis = grid(load_config(args.config))
         except UserError as e:
@@ -273,7 +322,7 @@ def main() -> None:
             args.workers,
         )
     try:
-        _print(rows(out, args.baseline))
+        _print(rows(out, args.baseline, tuple(arms)))
     except UserError as e:
         sys.exit(f"error: {e}")
 

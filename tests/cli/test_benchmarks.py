@@ -346,6 +346,58 @@ def test_the_safety_benchmark_counts_track_hits_from_the_trials(tmp_path):
     assert both["safepilco+guard"] == [] and both["unconstrained"] == per_arm["unconstrained"]
     assert both["base"] == per_arm["safepilco+guard"]  # the same run, now named by its point
     assert sb.summary(both)[-1].startswith("base: 1 run(s) done of 1 started")
+    # arms put together from several sweeps: a sweep without the arm grid gives all its runs,
+    # a benchmark's sweep only that arm's; a seed already there is not taken again
+    merged = sb.rows(
+        None,
+        arms=(
+            ("safepilco+guard", variant),
+            ("unconstrained", out),
+            ("unconstrained", out),
+            ("safepilco", out),
+        ),
+    )
+    assert list(merged) == names
+    assert merged["safepilco+guard"] == per_arm["safepilco+guard"]
+    assert merged["unconstrained"] == per_arm["unconstrained"]  # once, not twice
+    assert merged["safepilco"] == []  # out has no run of that arm
+    with pytest.raises(SystemExit, match="2"):
+        sb.main(["--no-run", "--arm", "no-directory"])  # not NAME=DIR: a usage error
+
+
+def test_the_safety_benchmark_gives_the_interaction_ratio_per_seed_and_of_the_medians():
+    """benchmarks/safety.py's summary: the ratios over the seeds both arms succeeded on."""
+    sb = bench("safety")
+
+    def row(seed, inter, state="done", hits=0, solved=True):
+        return {
+            "seed": seed,
+            "interaction_s": inter,
+            "state": state,
+            "hits": hits,
+            "solved": solved,
+        }
+
+    per_arm = {
+        "safepilco+guard": [
+            row(0, 30.0),
+            row(1, 12.0, hits=1),
+            row(2, 20.0),
+            row(3, None, solved=False),
+        ],
+        "unconstrained": [row(0, 10.0), row(1, 12.0), row(2, 16.0), row(3, 8.0)],
+        "safepilco": [],
+    }
+    guard, unconstrained, none = sb.summary(per_arm)
+    # ratios 3.0, 1.0, 1.25 on seeds 0-2 (seed 3 did not succeed); medians 20 / 12
+    assert guard == (
+        "safepilco+guard: 4 run(s) done of 4 started; no track hit after the random trials in "
+        "3/4; solved 3/4; interaction to the first success median 20.0 s; / the unconstrained "
+        "arm's on the 3 seed(s) both succeeded: per seed median 1.25, worst 3.00, <= 1.5 on "
+        "2/3; the medians' ratio 1.67"
+    )
+    assert unconstrained.startswith("unconstrained: 4 run(s) done") and "ratio" not in unconstrained
+    assert none == "safepilco: no run started"
 
 
 def test_the_jobs_benchmark_times_a_stage_and_checks_it_is_the_same(tmp_path, capsys):
