@@ -424,3 +424,69 @@ def test_the_jobs_benchmark_times_a_stage_and_checks_it_is_the_same(tmp_path, ca
     assert (run / "run.json").read_text() == before  # the run itself was not touched
     with pytest.raises(SystemExit, match="not a run directory"):
         jobs.main([str(tmp_path)])
+
+
+def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path):
+    """benchmarks/guard_replay.py: replayed with a run's own guard settings, every learned
+    trial's takeover is the step its guard took over at; on an unguarded run whose trials
+    leave the box, a guard that fires at any risk warns of every hit with the hit's step as
+    its lead, and a guard that never fires warns of none."""
+    from typer.testing import CliRunner
+
+    from pilco_cli.app import app
+    from pilco_cli.config import load_config
+    from pilco_cli.rundir import RunDir
+    from pilco_cli.trials import read_trial
+
+    gr = bench("guard_replay")
+    made = {}
+    for label, box, guard in (
+        ("guarded", 5.0, ["safety.guard.enabled=true", "safety.guard.threshold=1e-300"]),
+        ("free", 0.4, ["safety.enforce=false"]),
+    ):
+        run = tmp_path / label
+        args = ["run", str(PENDULUM), "--run", str(run), "--seed", "3"]
+        items = (
+            *TINY,
+            "loop.initial_random_trials=2",
+            "safety.enabled=true",
+            f'safety.constraints=[{{state = "theta_dot", low = -{box}, high = {box}}}]',
+            "safety.epsilon=0.5",
+            *guard,
+        )
+        for item in items:
+            args += ["--set", item]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        made[label] = run
+    # 1) the run's own settings find its own takeovers
+    run = made["guarded"]
+    config = load_config(run / "config.toml")
+    own = (config.safety.guard.threshold, config.safety.guard.lookahead)
+    rows = gr.replay(run, config, [own, (1 - 1e-12, 1)])
+    learned = [t for t in RunDir.open(run).ledger.trials if t.source == "policy"]
+    assert [r["index"] for r in rows] == [t.index for t in learned] and rows
+    assert any(r["guard_step"] is not None for r in rows)  # it fires at any risk it can see
+    assert [r["takeover"][0] for r in rows] == [r["guard_step"] for r in rows]
+    assert all(r["takeover"][1] in (None, r["guard_step"]) for r in rows)
+    # 2) an unguarded run's hits, from the trial files
+    run = made["free"]
+    config = load_config(run / "config.toml")
+    rows = gr.replay(run, config, [(1e-300, 1), (1 - 1e-12, 1)])
+    hits = []
+    for t in RunDir.open(run).ledger.trials:
+        if t.source == "policy":
+            speed = np.abs(read_trial(run / t.file).states[:, 0])
+            hits.append(int(np.argmax(speed > 0.4)) if np.any(speed > 0.4) else None)
+    assert [r["hit"] for r in rows] == hits and any(h is not None for h in hits)
+    assert all(r["guard_step"] is None for r in rows)
+    assert [r["takeover"][0] for r in rows] == [0] * len(rows)  # any risk is over 1e-300
+    n_hits = sum(h is not None for h in hits)
+    lines = gr.summary(rows, [(1e-300, 1), (1 - 1e-12, 1)])
+    leads = ", ".join(str(h) for h in sorted(h for h in hits if h is not None))
+    assert (
+        f"threshold 1e-300, lookahead 1: warned of {n_hits}/{n_hits} hit(s), leads {leads}"
+        in (lines[1])
+    )
+    # the sweep form and the printout
+    assert gr.run_dirs([made["free"]]) == [made["free"]]
