@@ -13,8 +13,9 @@ point's values as ``--set`` items and the seed as ``--seed``; its output goes to
 sweep.json (:class:`SweepLedger`, :data:`SWEEP_FORMAT`) lists the sweep's identity (the
 base config's hash, the ``--set`` items, the grid, the seeds) and every run with its state:
 ``pending`` (not started), ``running`` (started by a call; a call that was killed leaves it
-so, and the next call resumes it), ``done`` (``pilco run`` ended with exit 0) or ``failed``
-(its error line; the next call tries it again).
+so, and the next call resumes it; ``pilco sweep-report`` shows such a run ``interrupted``
+while no ``pilco sweep`` holds the directory's lock), ``done`` (``pilco run`` ended with exit
+0) or ``failed`` (its error line; the next call tries it again).
 """
 
 from __future__ import annotations

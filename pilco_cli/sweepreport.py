@@ -24,7 +24,9 @@ baseline the same figures over its seeds, the ratio of its median interaction ti
 grid point's, and its line on the curve (then drawn on a logarithmic time axis).
 
 summary.json (:data:`SUMMARY_VERSION`): ``sweep`` (path, config source and hash, ``--set``
-items, grid, seeds, runs per state, ``code``: the runs made by each version of pilco's code,
+items, grid, seeds, runs per state (``interrupted``: a run sweep.json marks ``running`` while
+no ``pilco sweep`` holds the directory's lock, left so by a call that was killed; the next
+``pilco sweep DIR`` resumes it), ``code``: the runs made by each version of pilco's code,
 :data:`pilco_cli.__code_id__`, the page warning when there are several), ``points`` (the
 figures above and the curve's steps), ``runs`` (one row per run), ``baselines`` (one entry
 per baseline file), ``images``. NaN is written as null.
@@ -45,6 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pilco_cli.config import load_config
 from pilco_cli.errors import UserError
+from pilco_cli.lock import lock_holder
 from pilco_cli.report import _CSS, _num, _png, _table
 from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
 from pilco_cli.runsummary import summarise_run
@@ -56,6 +59,7 @@ __all__ = [
     "CURVE_PNG",
     "Baseline",
     "code_warning",
+    "interrupted_note",
     "load_baseline",
     "SUMMARY_VERSION",
     "SweepReport",
@@ -201,6 +205,18 @@ def code_warning(summary: dict[str, Any]) -> str | None:
     )
 
 
+def interrupted_note(summary: dict[str, Any]) -> str | None:
+    """The note on the ``interrupted`` runs of a summary (:func:`summarize_sweep`), or None."""
+    n = summary["sweep"]["counts"]["interrupted"]
+    if not n:
+        return None
+    path = summary["sweep"]["path"]
+    return (
+        f"{n} run(s) that sweep.json marks running have no `pilco sweep` behind them (the "
+        f"call that ran them was killed); `pilco sweep {path}` resumes them"
+    )
+
+
 def summarize_sweep(
     directory: str | Path,
     *,
@@ -213,7 +229,9 @@ def summarize_sweep(
     Steps
     -----
     1. Read sweep.json; every run with a run.json is summarised
-       (:func:`pilco_cli.runsummary.summarise_run`), the others keep their state alone.
+       (:func:`pilco_cli.runsummary.summarise_run`), the others keep their state alone; a
+       ``running`` run is ``interrupted`` when no process holds the sweep directory's lock
+       (:func:`pilco_cli.lock.lock_holder`).
     2. Per grid point: counts, success rate, interaction and wall-time statistics, the curve.
     3. Per baseline file (:func:`load_baseline`): the same statistics over its seeds, the
        curve, and its median interaction over each grid point's.
@@ -227,6 +245,7 @@ def summarize_sweep(
     # 1) runs (the baseline files are checked first: a bad one is an error before any work)
     ledger = load_sweep(path)
     loaded = [(Path(b), load_baseline(b, path)) for b in baselines]
+    live = lock_holder(path) is not None  # a `pilco sweep` holds the directory while it runs
     rows = []
     for r in ledger.runs:
         row: dict[str, Any] = {
@@ -234,7 +253,7 @@ def summarize_sweep(
             "point": point_items(r.point),
             "slug": r.id.split("/")[0],
             "seed": r.seed,
-            "state": r.state,
+            "state": "interrupted" if r.state == "running" and not live else r.state,
             "error": r.error,
             "attempts": r.attempts,
             "wall_s": _num(r.wall_s),
@@ -322,7 +341,10 @@ def summarize_sweep(
             "sets": ledger.sets,
             "grid": [a.model_dump() for a in ledger.grid],
             "seeds": ledger.seeds,
-            "counts": ledger.counts(),
+            "counts": {
+                s: sum(row["state"] == s for row in rows)
+                for s in ("pending", "running", "interrupted", "done", "failed")
+            },
             "code": _code_runs(rows),
             "long_s": long_s,
             "long_draws": draws,
@@ -394,8 +416,10 @@ def render_html(summary: dict[str, Any], images: dict[str, bytes]) -> str:
         f"{e(s['config_hash'][:12])}</code>), --set {e(', '.join(s['sets']) or 'none')}<br>",
         f"grid: {e(grid)}; seeds {e(', '.join(map(str, s['seeds'])))}<br>",
         f"runs: {c['done']} done, {c['failed']} failed, {c['running']} running, "
-        f"{c['pending']} pending; report generated {e(summary['generated'])}</p>\n",
+        f"{c['interrupted']} interrupted, {c['pending']} pending; report generated "
+        f"{e(summary['generated'])}</p>\n",
         *([f"<p><b>Warning</b>: {e(w)}.</p>\n"] if (w := code_warning(summary)) else []),
+        *([f"<p><b>Note</b>: {e(n)}.</p>\n"] if (n := interrupted_note(summary)) else []),
         "<h2>Grid points</h2>\n",
     ]
     header = ["grid point", "runs", "done", "failed", "success rate", "median s", "q1 s", "q3 s"]

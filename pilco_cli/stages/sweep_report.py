@@ -16,7 +16,12 @@ from pathlib import Path
 
 import typer
 
-from pilco_cli.sweepreport import SweepReport, code_warning, write_sweep_report
+from pilco_cli.sweepreport import (
+    SweepReport,
+    code_warning,
+    interrupted_note,
+    write_sweep_report,
+)
 
 __all__ = ["sweep_report"]
 
@@ -35,7 +40,8 @@ def sweep_report(
     1. Write the report (:func:`pilco_cli.sweepreport.write_sweep_report`).
     2. Print one line per grid point (success rate, median interaction to the first success),
        a warning if the runs were made by more than one version of pilco's code
-       (:func:`pilco_cli.sweepreport.code_warning`), and the files.
+       (:func:`pilco_cli.sweepreport.code_warning`), a note on interrupted runs
+       (:func:`pilco_cli.sweepreport.interrupted_note`), and the files.
 
     Raises
     ------
@@ -57,6 +63,8 @@ def sweep_report(
         )
     if (warning := code_warning(rep.summary)) is not None:
         typer.echo(f"warning: {warning}", err=True)
+    if (note := interrupted_note(rep.summary)) is not None:
+        typer.echo(f"note: {note}")
     for b in rep.summary["baselines"]:
         med = b["interaction_s"]["median"]
         typer.echo(

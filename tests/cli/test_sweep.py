@@ -485,7 +485,13 @@ def test_report_figures(report):
     ]
     s = json.loads((out / "summary.json").read_text())
     assert s["format_version"] == 1 and s["sweep"]["seeds"] == [0, 1]
-    assert s["sweep"]["counts"] == {"pending": 0, "running": 0, "done": 4, "failed": 0}
+    assert s["sweep"]["counts"] == {
+        "pending": 0,
+        "running": 0,
+        "interrupted": 0,
+        "done": 4,
+        "failed": 0,
+    }
     good, bad = s["points"]
     assert (good["slug"], good["successes"], good["success_rate"], good["solved"]) == (
         "threshold-2.0",
@@ -553,6 +559,48 @@ def test_report_of_a_sweep_under_way_judges_the_done_runs(cli, reference, tmp_pa
     rows = _parse(out / "report.html").rows
     (row,) = [r for r in rows if r and r[0] == "threshold-2.0"]
     assert row[:5] == ["threshold-2.0", "2", "1", "0", "1/1"] and row[10] == "0/1"
+
+
+def test_report_says_interrupted_for_a_running_run_no_sweep_is_running(cli, reference, tmp_path):
+    """A run that sweep.json marks running while no `pilco sweep` holds the directory (a
+    killed call left it so) is reported interrupted, with a note on how to resume; while a
+    process holds the directory's lock it is running."""
+    from pilco_cli.lock import RunLock
+
+    ref, _ = reference
+    out = tmp_path / "K"
+    shutil.copytree(ref, out)
+    ledger = load_sweep(out)
+    ledger.runs[0].state = "running"
+    save_sweep(out, ledger)
+    result = ok(cli("sweep-report", out))
+    note = (
+        f"note: 1 run(s) that sweep.json marks running have no `pilco sweep` behind them (the "
+        f"call that ran them was killed); `pilco sweep {out}` resumes them"
+    )
+    assert note in result.stdout.splitlines()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"][0]["state"] == "interrupted"
+    assert summary["sweep"]["counts"] == {
+        "pending": 0,
+        "running": 0,
+        "interrupted": 1,
+        "done": 3,
+        "failed": 0,
+    }
+    assert "1 interrupted" in (out / "report.html").read_text()
+    # held by a live process: running, no note
+    lock = RunLock(out)
+    lock.acquire()
+    try:
+        result = ok(cli("sweep-report", out))
+    finally:
+        lock.release()
+    assert not [line for line in result.stdout.splitlines() if line.startswith("note:")]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"][0]["state"] == "running"
+    assert summary["sweep"]["counts"]["running"] == 1
+    assert summary["sweep"]["counts"]["interrupted"] == 0
 
 
 def test_report_warns_when_the_runs_were_made_by_different_code(cli, reference, tmp_path):
