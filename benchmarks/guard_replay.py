@@ -6,9 +6,11 @@ and policy of its iteration, which give the control the policy asked for at each
 the guard's risk of it (:meth:`core.safety.OnlineGuard.violation_probability`). For each
 guard setting (every combination of ``--threshold`` and ``--lookahead``; the box, the backup
 law and the bounds from ``--config``'s ``[safety]``), each learned trial is replayed step by
-step until the first step whose risk exceeds the threshold, the step the guard would take
-over at. A trial whose own guard took over is replayed up to that step only: from there on
-its states are the backup's, not the policy's.
+step, with the controls it recorded, until the first step whose risk exceeds the threshold,
+the step the guard would take over at. A trial whose own guard took over is replayed up to
+that step only: from there on its states and controls are the backup's; at that step the
+control asked for is the policy's (a rollout that explored with random controls, the
+optimised policy not applied, is replayed up to the step before).
 
 It prints, per setting:
 
@@ -74,7 +76,8 @@ def replay(run: Path, config, settings: list[tuple[float, int]]) -> list[dict]:
     Returns
     -------
     list of dict
-        Per learned trial: ``index``, ``iteration``, ``hit`` (the step of the first state
+        Per learned trial: ``index``, ``iteration``, ``random`` (its rollout explored with
+        random controls, the optimised policy not applied), ``hit`` (the step of the first state
         outside the box, or None), ``guard_step`` (its own guard's takeover, or None),
         ``success`` and ``takeover``: per setting the first step at which it would have taken
         over (None: never, within the replayed steps).
@@ -82,8 +85,8 @@ def replay(run: Path, config, settings: list[tuple[float, int]]) -> list[dict]:
     Steps
     -----
     1) the box, the backup law and the input map from ``config``;
-    2) per learned trial: its iteration's model and policy, the policy's (clipped) control at
-       each recorded state up to its own takeover;
+    2) per learned trial: its iteration's model and policy, and the control asked for at each
+       step up to its own takeover: the recorded one before it, the policy's at it;
     3) per setting: the first step whose risk exceeds the threshold.
     """
     from core.rollout import policy_controller
@@ -103,19 +106,28 @@ def replay(run: Path, config, settings: list[tuple[float, int]]) -> list[dict]:
     backup = feedback_law(system, config.safety.guard.damping)
     imap = input_map(system)
     rows = []
-    for trial in RunDir.open(run).ledger.trials:
+    ledger = RunDir.open(run).ledger
+    for trial in ledger.trials:
         if trial.source != "policy":
             continue
-        # 2) the iteration's model and policy, the policy's controls
+        # 2) the iteration's model and policy; the controls asked for: the recorded ones up
+        #    to the trial's own takeover, and there the policy's (unknown for a rollout that
+        #    explored with random controls, which is replayed up to the step before)
         it_dir = run / f"iter-{trial.iteration:03d}"
         gp = load_model(it_dir / "model.npz")
         policy, doc = load_policy(it_dir / "policy.npz")
         u_max = np.asarray(doc["u_max"], dtype=float)
-        controller = policy_controller(policy, u_max, tuple(system.angle_indices))
-        states = read_trial(run / trial.file).states
+        record = read_trial(run / trial.file)
+        states, asked = record.states, list(record.controls)
         own = trial.figures.get("guard_step")
-        steps = len(states) - 1 if own is None else own + 1
-        asked = [np.clip(controller(x), -u_max, u_max) for x in states[:steps]]
+        opt = ledger.iterations[trial.iteration].stages.get("optimize")
+        random = opt is not None and opt.figures.get("applied") == "random"
+        if own is not None:
+            asked = asked[:own]
+            if not random:
+                controller = policy_controller(policy, u_max, tuple(system.angle_indices))
+                asked.append(np.clip(controller(states[own]), -u_max, u_max))
+        steps = len(asked)
         # 3) the first step over each setting's threshold
         takeover = []
         for threshold, lookahead in settings:
@@ -128,6 +140,7 @@ def replay(run: Path, config, settings: list[tuple[float, int]]) -> list[dict]:
             {
                 "index": trial.index,
                 "iteration": trial.iteration,
+                "random": random,
                 "hit": trial.figures.get("violation_step") or None,
                 "guard_step": own,
                 "success": bool(trial.figures.get("success")),

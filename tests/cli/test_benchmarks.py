@@ -443,6 +443,18 @@ def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path):
     for label, box, guard in (
         ("guarded", 5.0, ["safety.guard.enabled=true", "safety.guard.threshold=1e-300"]),
         ("free", 0.4, ["safety.enforce=false"]),
+        # every policy unsafe: the rollouts explore with random controls, guarded
+        (
+            "random",
+            0.05,
+            [
+                "safety.epsilon=0.999",
+                "safety.xi_raises=0",
+                "safety.guard.enabled=true",
+                "safety.guard.threshold=0.5",
+                "safety.on_violation=flag",
+            ],
+        ),
     ):
         run = tmp_path / label
         args = ["run", str(PENDULUM), "--run", str(run), "--seed", "3"]
@@ -488,5 +500,51 @@ def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path):
         f"threshold 1e-300, lookahead 1: warned of {n_hits}/{n_hits} hit(s), leads {leads}"
         in (lines[1])
     )
-    # the sweep form and the printout
     assert gr.run_dirs([made["free"]]) == [made["free"]]
+    # 3) the guard is asked about the recorded controls up to the trial's own takeover, and
+    #    there about the policy's (none for a rollout of random controls)
+    from core.rollout import policy_controller
+    from core.safety import OnlineGuard
+    from pilco_cli.artifacts import load_policy
+    from pilco_cli.systems import build_system
+
+    for label in ("guarded", "random"):
+        run = made[label]
+        config = load_config(run / "config.toml")
+        asked = []
+        real = OnlineGuard.unsafe
+
+        def spy(self, x, u, asked=asked, real=real):
+            asked.append((np.array(x), np.array(u)))
+            return real(self, x, u)
+
+        OnlineGuard.unsafe = spy
+        try:
+            rows = gr.replay(run, config, [(1.0, 1)])  # never over the threshold
+        finally:
+            OnlineGuard.unsafe = real
+        expected = []
+        for r in rows:
+            trial = RunDir.open(run).ledger.trials[r["index"]]
+            record = read_trial(run / trial.file)
+            g = r["guard_step"]
+            n = len(record.controls) if g is None else g
+            expected += [(record.states[t], record.controls[t]) for t in range(n)]
+            if g is not None and not r["random"]:
+                policy, doc = load_policy(run / f"iter-{r['iteration']:03d}" / "policy.npz")
+                u_max = np.asarray(doc["u_max"])
+                angles = tuple(build_system(config).angle_indices)
+                u = np.clip(
+                    policy_controller(policy, u_max, angles)(record.states[g]), -u_max, u_max
+                )
+                expected.append((record.states[g], u))
+        assert len(asked) == len(expected)
+        assert all(
+            np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+            for a, b in zip(asked, expected, strict=True)
+        )
+        assert all(r["takeover"] == [None] for r in rows)
+        if label == "random":
+            assert all(r["random"] for r in rows) and any(r["guard_step"] is not None for r in rows)
+        else:
+            assert not any(r["random"] for r in rows)
