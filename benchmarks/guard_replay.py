@@ -1,9 +1,9 @@
 """Replay recorded trials through the online guard: when would it have taken over?
 
 Tuning ``[safety.guard]`` by learning runs costs a whole benchmark per setting. The trials a
-run recorded already hold what a setting needs: each learned trial's states, and the model
-and policy of its iteration, which give the control the policy asked for at each state and
-the guard's risk of it (:meth:`core.safety.OnlineGuard.violation_probability`). For each
+run recorded already hold what a setting needs: each learned trial's states and controls,
+and the model and policy of its iteration, which give the guard's risk of each control
+(:meth:`core.safety.OnlineGuard.violation_probability`). For each
 guard setting (every combination of ``--threshold`` and ``--lookahead``; the box, the backup
 law and the bounds from ``--config``'s ``[safety]``), each learned trial is replayed step by
 step, with the controls it recorded, until the first step whose risk exceeds the threshold,
