@@ -14,7 +14,8 @@ optimised policy not applied, is replayed up to the step before).
 
 It prints, per setting:
 
-* over the trials that hit the box (end-stopped, ``violation_step`` > 0): how many it warned
+* over the trials that hit the box (a measured state outside it, ``violation_step`` > 0;
+  end-stopped there with ``safety.on_violation = "stop"``): how many it warned
   of, and the lead of each warning (the hit's step minus the takeover's: the steps the backup
   would have had to keep the system inside; with a lead of 1 it had one control period). A
   trial that hit the box after its own guard took over is replayed up to that takeover, so
@@ -154,9 +155,11 @@ def summary(rows: list[dict], settings: list[tuple[float, int]]) -> list[str]:
     """One line per setting: the hits warned of and their leads, the takeovers of trials
     without a hit (and of successful ones).
 
-    A hit with no guard in control is warned of when the setting takes over before it; a hit
-    after the trial's own guard took over is replayed up to that takeover only, so it counts
-    as warned of when the setting takes over there or earlier (else its lead is unknown).
+    A hit with no guard in control is warned of when the setting takes over before it (with
+    ``safety.on_violation = "flag"`` a trial goes on past its hit, and a takeover after the hit
+    is no warning); a hit after the trial's own guard took over is replayed up to that
+    takeover only, so it counts as warned of when the setting takes over there or earlier
+    (else its lead is unknown).
     """
     hits = [r for r in rows if r["hit"] is not None]
     free = sum(r["guard_step"] is None for r in hits)
@@ -167,7 +170,9 @@ def summary(rows: list[dict], settings: list[tuple[float, int]]) -> list[str]:
         f"hit it ({sum(r['success'] for r in clear)} of them succeeded)"
     ]
     for i, (threshold, lookahead) in enumerate(settings):
-        leads = sorted(r["hit"] - r["takeover"][i] for r in hits if r["takeover"][i] is not None)
+        leads = sorted(
+            r["hit"] - t for r in hits if (t := r["takeover"][i]) is not None and t < r["hit"]
+        )
         fired = [r for r in clear if r["takeover"][i] is not None]
         lead_text = (
             f"leads {', '.join(map(str, leads))} (median {statistics.median(leads):g})"

@@ -426,7 +426,7 @@ def test_the_jobs_benchmark_times_a_stage_and_checks_it_is_the_same(tmp_path, ca
         jobs.main([str(tmp_path)])
 
 
-def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path):
+def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path, monkeypatch):
     """benchmarks/guard_replay.py: replayed with a run's own guard settings, every learned
     trial's takeover is the step its guard took over at; on an unguarded run whose trials
     leave the box, a guard that fires at any risk warns of every hit with the hit's step as
@@ -518,11 +518,9 @@ def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path):
             asked.append((np.array(x), np.array(u)))
             return real(self, x, u)
 
-        OnlineGuard.unsafe = spy
-        try:
+        with monkeypatch.context() as m:
+            m.setattr(OnlineGuard, "unsafe", spy)
             rows = gr.replay(run, config, [(1.0, 1)])  # never over the threshold
-        finally:
-            OnlineGuard.unsafe = real
         expected = []
         for r in rows:
             trial = RunDir.open(run).ledger.trials[r["index"]]
@@ -548,3 +546,30 @@ def test_the_guard_replay_finds_each_takeover_and_the_hits_leads(tmp_path):
             assert all(r["random"] for r in rows) and any(r["guard_step"] is not None for r in rows)
         else:
             assert not any(r["random"] for r in rows)
+
+
+def test_the_guard_replay_counts_a_takeover_after_the_hit_as_no_warning():
+    """benchmarks/guard_replay.py's summary: a trial that went on past its hit (on_violation =
+    "flag") and was taken over after it was not warned of; leads are the hit's step minus the
+    takeover's."""
+    gr = bench("guard_replay")
+
+    def row(hit, own, success, takeover):
+        return {"hit": hit, "guard_step": own, "success": success, "takeover": takeover}
+
+    rows = [
+        row(10, None, False, [8]),  # warned 2 steps ahead
+        row(10, None, False, [12]),  # taken over after the hit: no warning
+        row(6, 5, False, [5]),  # its own guard's takeover, 1 step ahead
+        row(None, None, True, [3]),  # a successful trial taken over
+        row(None, None, False, [None]),
+    ]
+    head, line = gr.summary(rows, [(0.05, 3)])
+    assert head == (
+        "5 learned trial(s): 3 hit the box (2 with no guard in control, 1 after their own guard "
+        "took over), 2 did not hit it (1 of them succeeded)"
+    )
+    assert line == (
+        "threshold 0.05, lookahead 3: warned of 2/3 hit(s), leads 1, 2 (median 1.5), 1 with "
+        "lead 1; takes over 1/2 trial(s) without a hit, 1 of them successful"
+    )
