@@ -47,7 +47,44 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-__all__ = ["adam_policy", "bnn_model", "bnn_sample", "deep_problem", "draw", "step_numbers"]
+__all__ = [
+    "LR_DECAYS",
+    "adam_policy",
+    "bnn_model",
+    "bnn_sample",
+    "deep_problem",
+    "draw",
+    "learning_rate_at",
+    "step_numbers",
+]
+
+#: The learning-rate schedules of :func:`adam_policy`.
+LR_DECAYS = ("constant", "cosine")
+#: The cosine schedule's last rate, as a fraction of the first.
+COSINE_FLOOR = 0.01
+
+
+def learning_rate_at(k: int, steps: int, learning_rate: float, decay: str = "constant") -> float:
+    """The step size of Adam step ``k`` (0-based) of ``steps`` under ``decay``.
+
+    ``"constant"``: ``learning_rate`` at every step. ``"cosine"``: from ``learning_rate`` at
+    ``k = 0`` down to :data:`COSINE_FLOOR` times it at ``k = steps``,
+    ``lr_k = lr (f + (1 - f) (1 + cos(pi k / steps)) / 2)`` with ``f`` the floor (the
+    "cosine annealing" of Loshchilov & Hutter 2017, without restarts): large early steps that
+    can leave a flat start, small late ones, so that the iterate kept does not wander on
+    the noise of per-step draws.
+
+    Raises
+    ------
+    ValueError
+        For another ``decay``.
+    """
+    if decay == "constant":
+        return float(learning_rate)
+    if decay != "cosine":
+        raise ValueError(f"decay {decay!r} is not one of {LR_DECAYS}")
+    f = COSINE_FLOOR
+    return float(learning_rate * (f + (1.0 - f) * 0.5 * (1.0 + np.cos(np.pi * k / max(steps, 1)))))
 
 
 def _sample(activation: str):
@@ -217,6 +254,7 @@ def adam_policy(
     lengthscale_range: tuple[float, float] | None = None,
     callback: Callable[[Evaluation], None] | None = None,
     resample: Callable[[int], ParticleProblem] | None = None,
+    decay: str = "constant",
 ) -> tuple[Block, OptimizeResult]:
     """Minimise J(θ) by Adam on its gradient (DeepPILCO's policy optimisation).
 
@@ -229,6 +267,7 @@ def adam_policy(
     steps : int
         Adam steps; J is evaluated ``steps + 1`` times (the last parameters too).
     learning_rate : float
+        The step size (of the first step, with ``decay``).
     lengthscale_range : (float, float) or None
         Bounds on an RBF policy's length scales (:func:`core.learn.policy_bounds`); each step
         is projected onto them.
@@ -243,6 +282,8 @@ def adam_policy(
         the last θ by one draw of K particles would keep θ0 by the draw's noise alone
         wherever J is flat. Without it every evaluation is on ``problem`` and the best
         evaluated θ is returned.
+    decay : {"constant", "cosine"}
+        The learning-rate schedule (:func:`learning_rate_at`).
 
     Returns
     -------
@@ -257,9 +298,10 @@ def adam_policy(
     -----
     1) evaluate J and its gradient on ``problem`` (on ``resample(k)`` for 0 < k < steps),
        record, keep the best (with ``resample``: keep the last);
-    2) (not after the last evaluation) one Adam step (:func:`core.bnn.adam_update`),
-       projected onto the bounds.
+    2) (not after the last evaluation) one Adam step (:func:`core.bnn.adam_update`) of the
+       step size :func:`learning_rate_at` gives, projected onto the bounds.
     """
+    learning_rate_at(0, steps, learning_rate, decay)  # a bad decay fails before any work
     bounds = policy_bounds(policy, lengthscale_range)
     theta = jnp.clip(
         jnp.asarray(np.array(policy.params, dtype=np.float64)), bounds[:, 0], bounds[:, 1]
@@ -290,9 +332,12 @@ def adam_policy(
         if k == steps:
             break
         # 2) one step
-        theta, state = B.adam_update(theta, jnp.asarray(g), state, learning_rate)
+        lr = learning_rate_at(k, int(steps), learning_rate, decay)
+        theta, state = B.adam_update(theta, jnp.asarray(g), state, lr)
         theta = jnp.clip(theta, bounds[:, 0], bounds[:, 1])
     how = ", each on its own random numbers" if resample is not None else ""
+    if decay != "constant":
+        how = f", {decay} decay to {COSINE_FLOOR:.0%} of it{how}"
     result = OptimizeResult(
         p=best_p,
         J=best_J,

@@ -875,7 +875,15 @@ class BnnConfig(_Section):
         500, ge=1, le=1_000_000, description="Adam steps of one policy optimisation (count)"
     )
     policy_learning_rate: PosFloat = Field(
-        1e-2, description="Adam step size of the policy optimisation"
+        1e-2,
+        description="Adam step size of the policy optimisation (of its first step, with "
+        "bnn.policy_lr_decay)",
+    )
+    policy_lr_decay: Literal["constant", "cosine"] = Field(
+        "constant",
+        description="the policy optimisation's step-size schedule: 'constant', or 'cosine' "
+        "from bnn.policy_learning_rate down to 1 % of it at the last step "
+        "(core.deep.learning_rate_at)",
     )
     resample: bool = Field(
         False,

@@ -534,6 +534,7 @@ def _optimize(
         method_text = (
             f"Adam, {config.bnn.policy_steps} steps of learning rate "
             f"{config.bnn.policy_learning_rate:g}"
+            + ("" if config.bnn.policy_lr_decay == "constant" else ", cosine decay to 1 %")
         )
     if processes > 1:
         restart_text += f", in parallel on {processes} processes"
@@ -652,6 +653,7 @@ def _optimize(
                     method="Adam",
                     steps=config.bnn.policy_steps,
                     learning_rate=config.bnn.policy_learning_rate,
+                    lr_decay=config.bnn.policy_lr_decay,
                     max_iter=None,
                     tol=None,
                 )
@@ -962,6 +964,7 @@ class _Optimizer:
                     lengthscale_range=lengthscale_range,
                     callback=callback,
                     resample=self.resample,
+                    decay=config.bnn.policy_lr_decay,
                 )
 
         if not console.is_terminal:

@@ -95,6 +95,31 @@ def test_resampled_policy_optimisation_is_recorded_and_reproducible(cli, tmp_pat
     assert (res / "iter-001" / "policy.npz").read_bytes() == before
 
 
+def test_cosine_learning_rate_decay_is_applied_and_recorded(cli, tmp_path):
+    """``bnn.policy_lr_decay = "cosine"``: policy.json and the stage's output say so, the
+    (resampled) policy differs from the constant rate's, ``optimize --force`` rewrites it
+    bit for bit; an unknown schedule is refused by name."""
+    const, cos = tmp_path / "const", tmp_path / "cos"
+    for run, extra in ((const, ()), (cos, ("bnn.policy_lr_decay=cosine",))):
+        # resampled: the last iterate is kept, so the schedule shows in the policy
+        sets = tiny(*BNN, "bnn.resample=true", *extra)
+        ok(cli("run", PENDULUM, "--run", run, *sets, "--iterations", 1))
+    p_const, doc_const = load_policy(const / "iter-001" / "policy.npz")
+    p_cos, doc = load_policy(cos / "iter-001" / "policy.npz")
+    assert doc["optimizer"]["lr_decay"] == "cosine"
+    assert doc_const["optimizer"]["lr_decay"] == "constant"
+    assert "cosine decay" in doc["message"] and "decay" not in doc_const["message"]
+    assert doc["J0"] == doc_const["J0"]
+    assert not np.array_equal(p_const.params, p_cos.params)
+    before = (cos / "iter-001" / "policy.npz").read_bytes()
+    assert "cosine decay to 1 %" in ok(cli("optimize", cos, "--iteration", 1, "--force"))
+    assert (cos / "iter-001" / "policy.npz").read_bytes() == before
+    user_error(
+        cli("init", PENDULUM, "--run", tmp_path / "bad", "--set", "bnn.policy_lr_decay=linear"),
+        "policy_lr_decay",
+    )
+
+
 def test_fit_writes_a_bnn_that_round_trips_and_lowers_held_out_error(cli, tmp_path):
     run = tmp_path / "F"
     sets = tiny(*BNN, "bnn.train_steps=400")

@@ -253,3 +253,43 @@ def test_masks_and_particles_are_checked(nets):
         deep.draw(np.random.default_rng(0), 2, net, 2, H)
     with pytest.raises(ValueError, match="masks"):
         deep.bnn_model(net, [np.ones((3, 32))])
+
+
+def test_learning_rate_at_follows_the_cosine_from_the_rate_to_its_floor():
+    steps, lr = 40, 0.02
+    const = [deep.learning_rate_at(k, steps, lr) for k in range(steps + 1)]
+    assert const == [lr] * (steps + 1)
+    cos = np.array([deep.learning_rate_at(k, steps, lr, "cosine") for k in range(steps + 1)])
+    assert cos[0] == pytest.approx(lr, rel=1e-15)
+    assert cos[-1] == pytest.approx(deep.COSINE_FLOOR * lr, rel=1e-12)
+    f = deep.COSINE_FLOOR
+    assert cos[steps // 2] == pytest.approx(lr * (f + 0.5 * (1 - f)))
+    assert np.all(np.diff(cos) < 0)
+    # symmetric about the half-way point, as a cosine is
+    np.testing.assert_allclose(cos - cos[-1], (cos[0] - cos)[::-1], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="linear"):
+        deep.learning_rate_at(0, steps, lr, "linear")
+
+
+def test_adam_policy_takes_its_steps_at_the_scheduled_rates(nets, monkeypatch):
+    """Each Adam step gets ``learning_rate_at(k)``: the schedule is applied, step by step."""
+    net = nets["relu"]
+    problem, _ = _problem(net)
+    seen = []
+    update = B.adam_update
+
+    def spy(params, grads, state, lr):
+        seen.append(lr)
+        return update(params, grads, state, lr)
+
+    monkeypatch.setattr(B, "adam_update", spy)
+    steps = 12
+    _, res = deep.adam_policy(problem, POLICY, steps=steps, learning_rate=0.05, decay="cosine")
+    assert seen == [deep.learning_rate_at(k, steps, 0.05, "cosine") for k in range(steps)]
+    assert "cosine decay" in res.message
+    seen.clear()
+    _, res_c = deep.adam_policy(problem, POLICY, steps=steps, learning_rate=0.05)
+    assert seen == [0.05] * steps and "decay" not in res_c.message
+    assert [e.J for e in res.trace] != [e.J for e in res_c.trace]
+    with pytest.raises(ValueError, match="step"):
+        deep.adam_policy(problem, POLICY, steps=steps, learning_rate=0.05, decay="step")
