@@ -573,3 +573,49 @@ def test_the_guard_replay_counts_a_takeover_after_the_hit_as_no_warning():
         "threshold 0.05, lookahead 3: warned of 2/3 hit(s), leads 1, 2 (median 1.5), 1 with "
         "lead 1; takes over 1/2 trial(s) without a hit, 1 of them successful"
     )
+
+
+#: A small network, short training and few Adam steps (as tests/cli/test_bnn.py's).
+BNN_TINY = (
+    "bnn.hidden=[16, 16]",
+    "bnn.train_steps=100",
+    "bnn.batch_size=16",
+    "bnn.particles=8",
+    "bnn.policy_steps=6",
+)
+
+
+def test_the_bnn_policy_benchmark_scores_the_policy_on_fresh_draws_and_the_system(runs, capsys):
+    bp = bench("bnn_policy")
+    sets = [
+        ("fixed", list(BNN_TINY)),
+        ("cosine", [*BNN_TINY, "bnn.resample=true", "bnn.policy_lr_decay=cosine"]),
+    ]
+    rows = bp.evaluate(runs["ok"], 2, sets, None, 0, 3, 2)
+    assert [r["name"] for r in rows] == ["fixed", "cosine"]
+    steps = 10  # TINY's 1 s trials at dt = 0.1 s
+    for r in rows:
+        assert r["n"] == 2 * steps  # the random trial and iteration 1's
+        assert len(r["fresh"]) == 3 and len(r["system"]) == 2
+        assert all(0.0 <= c <= steps for c in r["system"] + r["system_start"])
+        assert all(np.isfinite(r["fresh"])) and len(set(r["fresh"])) == 3  # three draws
+    # one draw of one network: the same J0; the fixed draw keeps its best evaluated policy
+    assert rows[0]["J0"] == rows[1]["J0"]
+    assert rows[0]["J"] <= rows[0]["J0"]
+    assert rows[0]["system_start"] == rows[1]["system_start"]
+    # seeded throughout: the same rows again
+    again = bp.evaluate(runs["ok"], 2, sets[:1], None, 0, 3, 2)[0]
+    assert {k: v for k, v in again.items() if k != "seconds"} == {
+        k: v for k, v in rows[0].items() if k != "seconds"
+    }
+    capsys.readouterr()
+    args = [str(runs["ok"]), "--iteration", "2", "--fresh", "2", "--trials", "1"]
+    bp.main([*args, *[a for s in BNN_TINY for a in ("--set", s)], "--setting", "fixed"])
+    out = capsys.readouterr().out
+    assert "n = 20 training pairs" in out and out.splitlines()[-1].startswith("fixed ")
+    assert bp.parse_setting("cos=bnn.resample=true,bnn.policy_lr_decay=cosine") == (
+        "cos",
+        ["bnn.resample=true", "bnn.policy_lr_decay=cosine"],
+    )
+    with pytest.raises(Exception, match="not KEY=VALUE"):
+        bp.parse_setting("x=bnn.resample")
