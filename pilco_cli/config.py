@@ -882,7 +882,7 @@ class BnnConfig(_Section):
     policy_lr_decay: Literal["constant", "cosine"] = Field(
         "constant",
         description="the policy optimisation's step-size schedule: 'constant', or 'cosine' "
-        "from bnn.policy_learning_rate down to 1 % of it at the last step "
+        "from bnn.policy_learning_rate down to 1 % of it by the last step "
         "(core.deep.learning_rate_at)",
     )
     resample: bool = Field(
