@@ -337,7 +337,7 @@ def adam_policy(
         theta = jnp.clip(theta, bounds[:, 0], bounds[:, 1])
     how = ", each on its own random numbers" if resample is not None else ""
     if decay != "constant":
-        how = f", {decay} decay to {COSINE_FLOOR:.0%} of it{how}"
+        how = f", {decay} decay to {COSINE_FLOOR * 100:g} % of it{how}"
     result = OptimizeResult(
         p=best_p,
         J=best_J,
