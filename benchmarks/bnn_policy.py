@@ -39,6 +39,7 @@ from pilco_cli.build import build_cost, require_deep
 from pilco_cli.config import load_config
 from pilco_cli.rundir import RunDir
 from pilco_cli.stages.fit import training_trials
+from pilco_cli.stages.optimize import _check_settings
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
 
@@ -74,6 +75,8 @@ def evaluate(
     pairs = [(t.states, t.controls) for t in (read_trial(rd.path / r.file) for r in records)]
     start = start or rd.iter_dir(iteration - 1) / "policy.npz"
     policy0 = load_policy(start)[0]
+    seeds = range(seed, seed + trials)
+    start_costs = None  # the start policy's trials: the same for every setting
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, overrides in sets:
@@ -97,14 +100,15 @@ def evaluate(
                 config, system, path, np.random.default_rng(seed)
             )
             bc = config.bnn
-            rng_range = config.policy.lengthscale_range
+            if start_costs is None:
+                start_costs = system_costs(config, system, policy0, seeds)
             t0 = time.perf_counter()
             policy, res = adam_policy(
                 plan,
                 policy0,
                 steps=bc.policy_steps,
                 learning_rate=bc.policy_learning_rate,
-                lengthscale_range=tuple(rng_range) if rng_range else None,
+                lengthscale_range=_check_settings(rd, config),  # the stage's bounds
                 resample=resample,
                 decay=bc.policy_lr_decay,
             )
@@ -113,7 +117,6 @@ def evaluate(
                 bnn_problems(config, system, path, np.random.default_rng(10_000 + seed + i))[0]
                 for i in range(fresh)
             ]
-            seeds = range(seed, seed + trials)
             rows.append(
                 {
                     "name": name,
@@ -121,7 +124,7 @@ def evaluate(
                     "J": res.J,
                     "fresh": [float(d.predict(policy).J) for d in draws],
                     "system": system_costs(config, system, policy, seeds),
-                    "system_start": system_costs(config, system, policy0, seeds),
+                    "system_start": start_costs,
                     "n": X.shape[0],
                     "seconds": seconds,
                 }

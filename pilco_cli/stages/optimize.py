@@ -530,12 +530,15 @@ def _optimize(
     budget = max_evals(config)
     method_text = f"{oc.method}, at most {oc.max_iter} iterations and {budget} evaluations"
     if bnn:
+        from core.deep import COSINE_FLOOR  # JAX is there: bnn_problems required it
+
         budget = config.bnn.policy_steps + 1
         method_text = (
             f"Adam, {config.bnn.policy_steps} steps of learning rate "
             f"{config.bnn.policy_learning_rate:g}"
-            + ("" if config.bnn.policy_lr_decay == "constant" else ", cosine decay to 1 %")
         )
+        if config.bnn.policy_lr_decay != "constant":
+            method_text += f", {config.bnn.policy_lr_decay} decay to {COSINE_FLOOR * 100:g} %"
     if processes > 1:
         restart_text += f", in parallel on {processes} processes"
     typer.echo(
