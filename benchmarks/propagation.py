@@ -154,7 +154,7 @@ def main() -> None:
         for threads in counts:
             with Workers(threads) as w:
                 p = dataclasses.replace(
-                    problem, dynamics=dataclasses.replace(problem.dynamics, workers=w), workers=w
+                    problem, dynamics=dataclasses.replace(problem.dynamics, workers=w)
                 )
                 # 2) results and the traced peak of one J + dJ/dθ
                 tracemalloc.start()

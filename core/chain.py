@@ -22,9 +22,19 @@ itself symmetric:
 likewise for ``S`` and ``C``, and ``d(s[:, I] C)/dp = ds[:, I] C + s[:, I] dC``.
 
 :func:`append` is the two halves :func:`grow` (the moments) and :func:`chain_append` (the
-derivatives); the second is linear in the parameter columns and can be run on any block of
-them alone (:func:`core.propagate.predict_trajectory` does, one task per block). Likewise
-:func:`linear` and :func:`chain_linear`.
+derivatives). Likewise :func:`linear` and :func:`chain_linear`.
+
+Reverse mode
+------------
+:func:`vjp_append` and :func:`vjp_linear` run the same chain rule backwards (docs/maths.md
+§reverse-mode-gradient): given the adjoints ``gm`` (N, R), ``gs`` (N, N, R) of R scalar
+functions ``F_r`` of the enlarged joint (``dF_r = gm[:, r] . dm + gs[:, :, r] : ds`` for every
+symmetric ``ds``, ``gs`` symmetric in its first two axes: the convention of
+:mod:`core.moments` once more), they return those of the joint before the block or the map,
+and add the block's own parameter derivatives to ``gp`` (P, R). Over a whole horizon this
+costs a few block-sized contractions per block instead of forward mode's O(N² P), at the
+price of keeping each step's block derivatives until the backward sweep
+(:func:`core.propagate.predict_trajectory` does this).
 
 Contract of the arrays
 ----------------------
@@ -54,6 +64,8 @@ __all__ = [
     "grow",
     "linear",
     "scalar_grad",
+    "vjp_append",
+    "vjp_linear",
 ]
 
 
@@ -179,20 +191,26 @@ def grow(
     return m_new, s_new, mom, s_I
 
 
-def _param_columns(n_params: int, P: int, param_slice, cols: slice) -> tuple:
-    """Which of a block's parameters fall into the global columns ``cols``, and where.
+def _global_params(mom: Moments, n_params: int, P: int, param_slice, who: str) -> np.ndarray:
+    """The global indices of a block's ``n_params`` parameters (``np.arange(P)[param_slice]``).
 
-    Returns ``(j, k)``: block parameter ``j[i]`` is column ``k[i]`` of the block ``cols``.
+    Raises
+    ------
+    ValueError
+        The block returns no parameter derivatives, or ``param_slice`` selects a number of
+        parameters other than ``n_params``.
     """
+    if mom.d.dMdp is None:
+        raise ValueError(
+            f"{who}: param_slice given but the block (n_params = {n_params}) returns no "
+            "parameter derivatives"
+        )
     glob = np.arange(P)[param_slice]
     if glob.size != n_params:
         raise ValueError(
-            f"append: param_slice selects {glob.size} of {P} parameters but the block has "
-            f"{n_params} (and must return parameter derivatives)"
+            f"{who}: param_slice selects {glob.size} of {P} parameters but the block has {n_params}"
         )
-    lo, hi, _ = cols.indices(P)
-    inside = (glob >= lo) & (glob < hi)
-    return np.flatnonzero(inside), glob[inside] - lo
+    return glob
 
 
 def chain_append(
@@ -204,20 +222,14 @@ def chain_append(
     *,
     n_params: int = 0,
     param_slice: slice | np.ndarray | None = None,
-    P: int | None = None,
-    cols: slice | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The derivative half of :func:`append` on a block of parameter columns.
-
-    The chain rule is linear in the parameter columns, so any set of consecutive columns
-    ``cols`` of ``dm``, ``ds`` can be carried on its own (:mod:`core.parallel` runs blocks of
-    columns on different threads).
+    """The derivative half of :func:`append` (forward mode).
 
     Parameters
     ----------
-    dm : ndarray of shape (N, K)
-    ds : ndarray of shape (N, N, K)
-        The joint's derivatives along the K columns ``cols`` of the global parameters.
+    dm : ndarray of shape (N, P)
+    ds : ndarray of shape (N, N, P)
+        The joint's derivatives with respect to the P global parameters.
     idx : array_like of int, of shape (D,)
     s_I : ndarray of shape (N, D)
         ``s[:, idx]`` of the old joint (:func:`grow`).
@@ -227,27 +239,21 @@ def chain_append(
         The block's ``n_params`` (checked against ``param_slice``).
     param_slice : slice or array of int, optional
         Where the block's own parameters sit in the global ``p`` (see :func:`append`).
-    P : int, optional
-        Number of global parameters (default K: ``cols`` is all of them).
-    cols : slice, optional
-        The global columns carried (default ``slice(0, K)``).
 
     Returns
     -------
-    dm_new : ndarray of shape (N + E, K)
-    ds_new : ndarray of shape (N + E, N + E, K)
+    dm_new : ndarray of shape (N + E, P)
+    ds_new : ndarray of shape (N + E, N + E, P)
 
     Steps
     -----
     1) ``dM``, ``dS``, ``dC`` by contraction of the block's input derivatives with
-       ``dm_I``, ``ds_II`` (+ its parameter derivatives on the columns of ``param_slice``
-       inside ``cols``); ``dX = ds[:, idx] C + s[:, idx] dC``; ``dS`` symmetrised;
+       ``dm_I``, ``ds_II`` (+ its parameter derivatives on the columns of ``param_slice``);
+       ``dX = ds[:, idx] C + s[:, idx] dC``; ``dS`` symmetrised;
     2) the enlarged ``dm``, ``ds``.
     """
     idx = np.asarray(idx, dtype=int).reshape(-1)
     N, K = dm.shape
-    P = K if P is None else P
-    cols = slice(0, K) if cols is None else cols
     d, C = mom.d, mom.C
     E = mom.M.size
     # 1) chain rule
@@ -258,16 +264,10 @@ def chain_append(
     dS = _contract(d.dSdm, dm_I, 1) + _contract(d.dSds, ds_II, 2)
     dC = _contract(d.dCdm, dm_I, 1) + _contract(d.dCds, ds_II, 2)
     if param_slice is not None:
-        if d.dMdp is None:
-            raise ValueError(
-                f"append: param_slice given but the block (n_params = {n_params}) returns no "
-                "parameter derivatives"
-            )
-        j, k = _param_columns(n_params, P, param_slice, cols)
-        if j.size:
-            dM[:, k] += d.dMdp[:, j]
-            dS[:, :, k] += d.dSdp[:, :, j]
-            dC[:, :, k] += d.dCdp[:, :, j]
+        k = _global_params(mom, n_params, K, param_slice, "append")
+        dM[:, k] += d.dMdp
+        dS[:, :, k] += d.dSdp
+        dC[:, :, k] += d.dCdp
     dS = 0.5 * (dS + dS.transpose(1, 0, 2))
     dX = np.matmul(ds_I.transpose(0, 2, 1), C).transpose(0, 2, 1) + _contract(s_I, dC, 1)
     # 2) enlarged derivatives
@@ -441,3 +441,113 @@ def chain_scalar(
     g_s = np.asarray(g_s, float)
     k = g_s.size  # g_s : ds_II as one matrix-vector product over the (i, j) pairs
     return np.asarray(g_m, float) @ dm[idx] + g_s.reshape(k) @ ds[np.ix_(idx, idx)].reshape(k, -1)
+
+
+def vjp_append(
+    gm: np.ndarray,
+    gs: np.ndarray,
+    idx,
+    s_I: np.ndarray,
+    mom: Moments,
+    *,
+    n_params: int = 0,
+    param_slice: slice | np.ndarray | None = None,
+    gp: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reverse mode of :func:`append`: the adjoints of the joint before the block.
+
+    docs/maths.md §reverse-mode-gradient.
+
+    Parameters
+    ----------
+    gm : ndarray of shape (N + E, R)
+    gs : ndarray of shape (N + E, N + E, R)
+        Adjoints of R scalar functions with respect to the enlarged joint's mean and
+        covariance, ``gs`` symmetric in its first two axes (module docstring).
+    idx : array_like of int, of shape (D,)
+        Entries the block read (no repeats).
+    s_I : ndarray of shape (N, D)
+        ``s[:, idx]`` of the joint before the block (:func:`grow`).
+    mom : Moments
+        The block's output with its derivatives (:func:`grow` with ``grad=True``).
+    n_params : int
+        The block's ``n_params`` (checked against ``param_slice``).
+    param_slice : slice or array of int, optional
+        Where the block's own parameters sit in the global ``p``; their adjoints are added
+        to ``gp`` there. ``None``: the block's parameters are constants.
+    gp : ndarray of shape (P, R), optional
+        Adjoints of the global parameters, updated in place (needed with ``param_slice``).
+
+    Returns
+    -------
+    gm_old : ndarray of shape (N, R)
+    gs_old : ndarray of shape (N, N, R)
+
+    Steps
+    -----
+    1) split the adjoints: the old joint's, ``gM``, ``gS`` and ``gX = 2 gs[:N, N:]`` of the
+       cross-covariance ``X = s[:, idx] C`` (both off-diagonal blocks hold it);
+    2) through ``X``: ``gC = s_I^T gX`` and ``gX C^T`` onto the columns ``idx`` of the old
+       covariance (symmetrised);
+    3) through the block: ``gM``, ``gS``, ``gC`` contracted with its input derivatives onto
+       ``(m_I, s_II)``, and with its parameter derivatives onto ``gp[param_slice]``.
+    """
+    idx = np.asarray(idx, dtype=int).reshape(-1)
+    d, C = mom.d, mom.C
+    E = mom.M.size
+    N, D = s_I.shape
+    R = gm.shape[1]
+    # 1) split
+    gm_old = gm[:N].copy()
+    gs_old = gs[:N, :N].copy()
+    gM = gm[N:]  # (E, R)
+    gS = gs[N:, N:]  # (E, E, R)
+    gX = 2.0 * gs[:N, N:]  # (N, E, R)
+    # 2) X = s_I C
+    Y = np.matmul(gX.transpose(2, 0, 1), C.T).transpose(1, 2, 0)  # (N, D, R): gX C^T
+    gs_old[:, idx] += 0.5 * Y
+    gs_old[idx, :] += 0.5 * Y.transpose(1, 0, 2)
+    gC = _contract(s_I.T, gX, 1)  # (D, E, R)
+    # 3) the block's input and parameter derivatives
+    gS2, gC2 = gS.reshape(E * E, R), gC.reshape(D * E, R)
+    gm_I = d.dMdm.T @ gM + d.dSdm.reshape(E * E, D).T @ gS2 + d.dCdm.reshape(D * E, D).T @ gC2
+    gs_II = (
+        d.dMds.reshape(E, D * D).T @ gM
+        + d.dSds.reshape(E * E, D * D).T @ gS2
+        + d.dCds.reshape(D * E, D * D).T @ gC2
+    ).reshape(D, D, R)
+    gm_old[idx] += gm_I
+    gs_old[np.ix_(idx, idx)] += gs_II
+    if param_slice is not None:
+        if gp is None:
+            raise ValueError("vjp_append: param_slice needs gp, the parameters' adjoints")
+        glob = _global_params(mom, n_params, gp.shape[0], param_slice, "vjp_append")
+        gp[glob] += (
+            d.dMdp.T @ gM
+            + d.dSdp.reshape(E * E, n_params).T @ gS2
+            + d.dCdp.reshape(D * E, n_params).T @ gC2
+        )
+    return gm_old, gs_old
+
+
+def vjp_linear(gm: np.ndarray, gs: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reverse mode of :func:`linear`: ``A^T gm`` and ``A^T gs[:, :, r] A`` per function.
+
+    docs/maths.md §reverse-mode-gradient.
+
+    Parameters
+    ----------
+    gm : ndarray of shape (L, R)
+    gs : ndarray of shape (L, L, R)
+        Adjoints with respect to the mapped joint (symmetric in the first two axes).
+    A : ndarray of shape (L, N)
+
+    Returns
+    -------
+    gm_old : ndarray of shape (N, R)
+    gs_old : ndarray of shape (N, N, R), symmetrised
+    """
+    AtG = _contract(A.T, gs, 1)  # (N, L, R)
+    gs_old = np.matmul(AtG.transpose(2, 0, 1), A).transpose(1, 2, 0)  # (N, N, R)
+    gs_old = 0.5 * (gs_old + gs_old.transpose(1, 0, 2))
+    return A.T @ gm, gs_old

@@ -7,7 +7,7 @@ benchmarked is the one the tool runs.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -15,7 +15,6 @@ from core.chain import Joint, append
 from core.dataset import InputMap
 from core.moments import Block
 from core.optimize import Evaluation, OptimizeResult, minimize_policy
-from core.parallel import Workers
 from core.policy import RBFPolicy, VarianceJitter
 from core.propagate import Prediction, predict_trajectory
 from core.safety import BoxConstraints
@@ -107,11 +106,6 @@ class PolicyProblem:
     squash : Block or None
         The squashing of the policy output (:func:`core.propagate.predict_trajectory`);
         None: the reference's ``SinSquash(u_max)``.
-    workers : core.parallel.Workers or None
-        Threads for the derivative half of each prediction step
-        (:func:`core.propagate.predict_trajectory`); give the same object to the GP block
-        (:class:`core.gp.GPBlock` ``workers``) for its output pairs. Speed only: J and dJ/dθ
-        are the same with or without (:mod:`core.parallel`). None: no threads.
     """
 
     u_max: np.ndarray
@@ -127,7 +121,6 @@ class PolicyProblem:
     xi: float = 0.0
     penalty: str = "1-Q"
     squash: Block | None = None
-    workers: Workers | None = field(default=None, compare=False, repr=False)
 
     def predict(self, policy: Block, *, grad: bool = False) -> Prediction:
         """The predicted trajectory, J and (when asked) dJ/dθ under ``policy``.
@@ -150,7 +143,6 @@ class PolicyProblem:
             grad=grad,
             risk=self.risk,
             squash=self.squash,
-            workers=self.workers,
         )
 
 

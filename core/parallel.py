@@ -1,14 +1,15 @@
 """Threads for the independent pieces of one computation (one evaluation of J and dJ/dθ).
 
-The expensive parts of a long-term prediction are many independent numpy operations on
-arrays of a few hundred rows: the kernel expectations of each output pair (a, b) of the GP
-(:func:`core.kernels.se_moments`) and the chain rule on blocks of policy-parameter columns
-(:func:`core.chain.append`). numpy releases the GIL inside its matrix products and
-element-wise loops, so threads run them on several cores at once -- but only where each
-task is large enough: the Python between those operations holds the GIL, and on a quiet
-2-core machine two threads took 1.7 times as long as one for J + dJ/dθ at the cart-pole size
-(n = 250) and 0.6 times as long at n = 2000 (README, "Speed of J and dJ/dθ: threads"), which
-is why ``pilco optimize`` uses one thread for small models unless told otherwise.
+The expensive part of a long-term prediction is many independent numpy operations on arrays
+of a few hundred rows: the kernel expectations of each output pair (a, b) of the GP
+(:func:`core.kernels.se_moments`). (The chain rule to the policy's parameters is one
+reverse-mode sweep, :mod:`core.propagate`, too cheap to share out.) numpy releases the GIL
+inside its matrix products and element-wise loops, so threads run them on several cores at
+once -- but only where each task is large enough: the Python between those operations holds
+the GIL, and on a quiet 2-core machine two threads took 1.1 times as long as one for
+J + dJ/dθ at the cart-pole size (n = 250) and 0.77 times as long at the
+cart-double-pendulum size (sparse, M = 400, E = 6; README, "Speed of J and dJ/dθ: threads"),
+which is why ``pilco optimize`` uses one thread for small models unless told otherwise.
 
 :class:`Workers` is the one object that owns such threads. It is created by whoever runs the
 computation (a CLI stage, a benchmark, a notebook), passed down explicitly to the functions
@@ -17,12 +18,12 @@ creates one behind the caller's back. ``None`` or ``Workers(1)`` runs every task
 the calling thread.
 
 Results do not depend on the number of threads: a computation is always cut into the same
-tasks (by output pair, or by fixed-size blocks of columns, never by the number of threads),
-each task is computed by the same code whichever thread runs it, and every task writes its
-own part of the result. With one BLAS thread (pilco's default, ``OPENBLAS_NUM_THREADS=1``,
-set by :mod:`pilco_cli` and the tests) the results are bit-identical for any number of
-threads (tested in tests/core/test_parallel.py). A multi-threaded BLAS inside the worker
-threads would oversubscribe the cores: keep it at one thread when using more than one worker.
+tasks (by output pair, never by the number of threads), each task is computed by the same
+code whichever thread runs it, and every task writes its own part of the result. With one
+BLAS thread (pilco's default, ``OPENBLAS_NUM_THREADS=1``, set by :mod:`pilco_cli` and the
+tests) the results are bit-identical for any number of threads (tested in
+tests/core/test_parallel.py). A multi-threaded BLAS inside the worker threads would
+oversubscribe the cores: keep it at one thread when using more than one worker.
 
 Memory: at most ``threads`` tasks run at once, and each allocates only its own temporaries
 (one n x n matrix per output pair), so the peak grows by that much per extra thread.
@@ -35,16 +36,10 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
-__all__ = ["COLUMN_BLOCK", "MIN_SPLIT", "Workers", "column_blocks", "default_threads", "run_tasks"]
+__all__ = ["Workers", "default_threads", "run_tasks"]
 
 T = TypeVar("T")
 R = TypeVar("R")
-
-#: The chain rule is cut into 2 blocks of columns per COLUMN_BLOCK parameters (started), so
-#: that the cut depends on the number of parameters only, never on the number of threads.
-COLUMN_BLOCK = 1024
-#: Fewer parameters than this are one block (the tasks would cost more than they save).
-MIN_SPLIT = 64
 
 
 def default_threads() -> int:
@@ -118,17 +113,3 @@ def run_tasks(workers: Workers | None, fn: Callable[[T], R], items: Iterable[T])
     if workers is None:
         return [fn(x) for x in items]
     return workers.map(fn, items)
-
-
-def column_blocks(P: int) -> list[slice]:
-    """``[0, P)`` cut into consecutive slices of (nearly) equal length.
-
-    One slice below :data:`MIN_SPLIT` columns, else ``2 ceil(P / COLUMN_BLOCK)`` (2 for the
-    cart-pole's 305 policy parameters, 4 for the cart-double-pendulum's 1808): a function of P
-    only, so the same cut for any number of threads.
-    """
-    if P < MIN_SPLIT:
-        return [slice(0, P)]
-    k = 2 * -(-P // COLUMN_BLOCK)
-    edges = [(P * i) // k for i in range(k + 1)]
-    return [slice(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]

@@ -4,12 +4,14 @@ One step of docs/maths.md §long-term-prediction, composed from blocks by the ch
 (:mod:`core.chain`): the joint Gaussian over ``x_t`` grows by the trig features, the
 pre-squash policy output, the squashed control and the GP's predicted state change, and the
 next state is the affine map
-``x_{t+1} = x_t + Δ_t``. The policy gradient rides along in forward mode (docs/maths.md
-§forward-mode-gradient) because every block returns its derivatives and the chain rule of
-:func:`core.chain.append` is applied to them, in two halves per step: the value half
-(:func:`core.chain.grow`, the blocks called with their derivatives) and then the derivative
-half (:func:`core.chain.chain_append`, :func:`core.chain.chain_linear`) on each block of
-parameter columns, one task each on the caller's :class:`core.parallel.Workers`.
+``x_{t+1} = x_t + Δ_t``. The policy gradient comes in reverse mode (docs/maths.md
+§reverse-mode-gradient): the forward pass (:func:`core.chain.grow`, the blocks called with
+their derivatives) records each block's derivatives on a tape, and one backward sweep
+(:func:`core.chain.vjp_append`, :func:`core.chain.vjp_linear`) carries the adjoints of J
+(and of log Q) from the last step to the first, adding each policy call's parameter
+derivatives on the way. Its cost does not grow with the number of policy parameters beyond
+one contraction per step; forward mode (:func:`core.chain.append`) would cost O(N² P) per
+block.
 """
 
 from __future__ import annotations
@@ -18,10 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.chain import chain_append, chain_linear, chain_scalar, grow
+from core.chain import grow, vjp_append, vjp_linear
 from core.dataset import InputMap
 from core.moments import Block
-from core.parallel import Workers, column_blocks, run_tasks
 from core.safety import BoxConstraints
 from core.squash import SinSquash
 from core.trig import TrigBlock
@@ -72,54 +73,55 @@ class Prediction:
         return None if self.log_q is None else float(np.exp(self.log_q))
 
 
-@dataclass(slots=True)
-class _Tangent:
-    """The joint's derivatives along one block of parameter columns (one task's state)."""
+def _backward(tape: list, N: int, P: int, R: int) -> np.ndarray:
+    """The backward sweep: the adjoints of θ for J (and log Q) from the prediction's tape.
 
-    cols: slice
-    dm: np.ndarray  # (N, K)
-    ds: np.ndarray  # (N, N, K)
+    docs/maths.md §reverse-mode-gradient. ``tape`` is the record of the value half of every
+    step (:func:`predict_trajectory`), in order:
 
+    * ``("append", idx, s_I, mom, n_params, param_slice)`` -- :func:`core.chain.vjp_append`;
+    * ``("linear", A)`` -- :func:`core.chain.vjp_linear`;
+    * ``("cost", c, w_s)`` -- ``J`` gains ``m[c] + b sqrt(s[c, c])``: its adjoint gains 1 at
+      ``m[c]`` and ``w_s = b / (2 std)`` at ``s[c, c]``;
+    * ``("risk", ext, g_m, g_s)`` -- ``log Q`` gains ``log P_t``, whose derivatives with
+      respect to the moments of the entries ``ext`` are ``g_m``, ``g_s``.
 
-def _replay(tan: _Tangent, ops: list, P: int, dJdp: np.ndarray, dlogq: np.ndarray | None) -> None:
-    """Carry one step's chain rule on the columns ``tan.cols`` (the derivative half).
+    Parameters
+    ----------
+    tape : list
+    N : int
+        Length of the joint after the last entry of the tape.
+    P : int
+        Number of parameters.
+    R : int
+        Number of adjoints carried, 2: J and log Q.
 
-    ``ops`` is the step's record of the value half (:func:`predict_trajectory`), in order:
-
-    * ``("append", idx, s_I, mom, n_params, param_slice)`` -- :func:`core.chain.chain_append`;
-    * ``("linear", A)`` -- :func:`core.chain.chain_linear`;
-    * ``("cost", c, w_s)`` -- ``dJ/dθ += dm[c] + w_s ds[c, c]`` on these columns;
-    * ``("risk", ext, g_m, g_s)`` -- ``d log Q/dθ += g_m dm_ext + g_s : ds_ext,ext``
-      (:func:`core.chain.chain_scalar`).
-
-    Writes only the columns ``tan.cols`` of ``dJdp`` and ``dlogq``, and ``tan`` itself.
+    Returns
+    -------
+    ndarray of shape (P, R)
+        ``dJ/dθ`` in column 0, ``d log Q/dθ`` in column 1 (zero without risk entries).
     """
-    cols = tan.cols
-    for op in ops:
+    gm = np.zeros((N, R))
+    gs = np.zeros((N, N, R))
+    gp = np.zeros((P, R))
+    for op in reversed(tape):
         kind = op[0]
         if kind == "append":
             _, idx, s_I, mom, n_params, param_slice = op
-            tan.dm, tan.ds = chain_append(
-                tan.dm,
-                tan.ds,
-                idx,
-                s_I,
-                mom,
-                n_params=n_params,
-                param_slice=param_slice,
-                P=P,
-                cols=cols,
+            gm, gs = vjp_append(
+                gm, gs, idx, s_I, mom, n_params=n_params, param_slice=param_slice, gp=gp
             )
         elif kind == "linear":
-            tan.dm, tan.ds = chain_linear(tan.dm, tan.ds, op[1])
+            gm, gs = vjp_linear(gm, gs, op[1])
         elif kind == "cost":
             _, c, w_s = op
-            dJdp[cols] += tan.dm[c]
-            if w_s:
-                dJdp[cols] += w_s * tan.ds[c, c]
+            gm[c, 0] += 1.0
+            gs[c, c, 0] += w_s
         else:  # risk
             _, ext, g_m, g_s = op
-            dlogq[cols] += chain_scalar(tan.dm, tan.ds, ext, g_m, g_s)
+            gm[ext, 1] += g_m
+            gs[ext[:, None], ext, 1] += g_s
+    return gp
 
 
 def predict_trajectory(
@@ -135,7 +137,6 @@ def predict_trajectory(
     exploration: float = 0.0,
     grad: bool = False,
     risk: BoxConstraints | None = None,
-    workers: Workers | None = None,
     squash: Block | None = None,
 ) -> Prediction:
     """Predict ``p(x_1), ..., p(x_H)`` and the expected long-term cost.
@@ -162,16 +163,12 @@ def predict_trajectory(
     exploration : float
         Weight b of the exploration term b · std[c] (0 for none).
     grad : bool
-        Also compute dJ/dθ in forward mode.
+        Also compute dJ/dθ (reverse mode; the tape holds every step's block derivatives
+        until the backward sweep, O(H (N² + D_pol F P)) floats).
     risk : BoxConstraints, optional
         Box constraints on the extended state ``[x, sin/cos of the angles]``
         (:mod:`core.safety`); with them the prediction carries ``log P_t``, ``log Q`` and
         (with ``grad``) ``d log Q / dθ``.
-    workers : core.parallel.Workers, optional
-        Threads for the derivative half: the forward-mode chain rule of each step is carried
-        on fixed blocks of parameter columns (:func:`core.parallel.column_blocks`), one task
-        per block. (The GP block has its own ``workers`` for its output pairs.) The result
-        does not depend on it.
     squash : Block, optional
         The squashing of the policy output to ``[-u_max, u_max]``; default
         ``SinSquash(u_max)``, the reference's ``(9 sin y + sin 3y) / 8``
@@ -183,8 +180,8 @@ def predict_trajectory(
 
     Steps
     -----
-    For t = 0..H, the value half on the joint's moments (recording what the chain rule
-    needs), then, with ``grad``, the derivative half of the step on every block of columns:
+    For t = 0..H, on the joint's moments (with ``grad``, recording on the tape what the
+    chain rule needs):
     1) append sin/cos of the angles (docs/maths.md §trig-augmentation); (risk) ``log P_t``
        on ``[x_t, sin/cos]`` and its chain to θ (:func:`core.chain.scalar_grad`'s form);
     2) the cost block on the augmented state: E[c(x_t)], var[c(x_t)] and their derivatives;
@@ -192,7 +189,7 @@ def predict_trajectory(
        (docs/maths.md §sine-squashing);
     4) the dynamics block on [augmented state, u] gives Δ_t (docs/maths.md §propagation-modes);
     5) x_{t+1} = x_t + Δ_t: an affine map of the joint, keeping its first D entries;
-    6) (grad) the step's chain rule on each block of columns (one task each on ``workers``).
+    6) (grad) the backward sweep over the tape (:func:`_backward`).
     """
     D = imap.D
     P = policy.n_params
@@ -206,16 +203,11 @@ def predict_trajectory(
     cost_mean = np.empty(H + 1)
     cost_var = np.empty(H + 1)
     J = 0.0
-    dJdp = np.zeros(P) if grad else None
+    dJdp = None
     log_p_safe = None if risk is None else np.empty(H + 1)
     log_q = None if risk is None else 0.0
-    dlogq = np.zeros(P) if (grad and risk is not None) else None
-    tangents = []
-    if grad:
-        tangents = [
-            _Tangent(c, np.zeros((D, c.stop - c.start)), np.zeros((D, D, c.stop - c.start)))
-            for c in column_blocks(P)
-        ]
+    dlogq = None
+    ops: list = []  # the tape (with grad)
     angles = np.asarray(imap.angle_indices, dtype=int)
 
     def step_append(block, idx, ops, param_slice=None):
@@ -226,7 +218,6 @@ def predict_trajectory(
         return mom
 
     for t in range(H + 1):
-        ops: list = []
         mu[t], Sigma[t] = m[:D], s[:D, :D]
         # 1) trig features of the angles; the risk on [x_t, sin/cos]
         start = m.size
@@ -275,9 +266,13 @@ def predict_trajectory(
             s = 0.5 * (s + s.T)
             if grad:
                 ops.append(("linear", A))
-        # 6) the step's chain rule, one task per block of columns
-        if grad:
-            run_tasks(workers, lambda tan, ops=ops: _replay(tan, ops, P, dJdp, dlogq), tangents)
+    # 6) the backward sweep
+    if grad:
+        # two adjoints always (log Q's zero without constraints), so that dJ/dθ is the same
+        # bit for bit with and without box constraints
+        g = _backward(ops, m.size, P, 2)
+        dJdp = g[:, 0].copy()
+        dlogq = None if risk is None else g[:, 1].copy()
     return Prediction(
         mu,
         Sigma,

@@ -508,8 +508,8 @@ def policy_problem(
         ``model.particle_refit`` do).
     workers : core.parallel.Workers, optional
         Threads for J and dJ/dθ under moment matching, linearisation or the mean (the GP
-        block's output pairs and the chain rule's blocks of columns); the stage that made them
-        closes them. None: one thread. Particle propagation runs on JAX's own threads.
+        block's output pairs); the stage that made them closes them. None: one thread.
+        Particle propagation runs on JAX's own threads.
     dropout : bool
         With particles and ``model.particle_dropout`` > 0: drop the policy's basis functions
         with the masks of ``numbers`` (the problem the policy is optimised on; the
@@ -562,5 +562,4 @@ def policy_problem(
         risk=safety_constraints(config, system),
         xi=config.safety.xi if config.safety.enforce else 0.0,
         penalty=config.safety.penalty,
-        workers=workers,
     )

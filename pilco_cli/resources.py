@@ -111,9 +111,9 @@ _GP_BUILD_NN = 6
 # n_b x n_b matrices of the RBF policy: gram and chol of the current and the previous policy,
 # K and K + sn2 I while one is built.
 _POLICY_NB = 7
-# (N, N, P) derivative arrays alive in core.chain.append / linear (the old and new joint's ds,
-# ds[:, I], the product's copies).
-_JOINT_NNP = 5
+# Adjoint arrays (N, N, 2) alive at once in the backward sweep of core.propagate (the sweep's
+# own, the block's split and the returned ones).
+_ADJOINT_NN = 6
 # (E, P, n) arrays of one step that reverse-mode autodiff of the particle J recomputes for the
 # backward pass (core.jaxblocks.gp_predict: the squared distances, k and cotangents), beyond
 # the H saved products k iK; and JAX's own memory at the first evaluation (its runtime and the
@@ -221,6 +221,22 @@ def _policy_terms(
     return P, int(nbnb + per_basis + params)
 
 
+def _tape_floats(D: int, A: int, F: int, P: int, N: int) -> int:
+    """Floats one step of the prediction's tape holds (:func:`core.propagate.predict_trajectory`).
+
+    Per block of D_in inputs, E outputs and P_b parameters (trig on the A angles, the cost, the
+    policy, the squashing, the GP): ``s[:, idx]`` (N, D_in), the moments and their input
+    derivatives ``E (1 + E + D_in) (1 + D_in + D_in²)`` and the parameter derivatives
+    ``E (1 + E + D_in) P_b``; with the step's affine map (D, N) and a risk's g_s (N, N).
+    """
+    D_pol = D + A
+    blocks = [(D_pol, 1, 0), (D_pol, F, P), (F, F, 0), (D_pol + F, D, 0)]
+    if A:
+        blocks.append((A, 2 * A, 0))
+    per = sum(N * d + e * (1 + e + d) * (1 + d + d * d) + e * (1 + e + d) * p for d, e, p in blocks)
+    return per + D * N + N * N
+
+
 def optimize_estimate(
     *,
     n: int,
@@ -249,9 +265,11 @@ def optimize_estimate(
     (:func:`core.kernels.se_moments`), :data:`_MM_STEP_NN` per thread (Q, iK ∘ Q of the output
     pair each of the ``threads`` threads works on; linearisation and the mean mode need
     none); the RBF policy's n_b x n_b matrices (:func:`_policy_terms`); the
-    forward-mode derivatives ``ds`` of the joint Gaussian, (N, N, P), :data:`_JOINT_NNP` of them
-    (:mod:`core.chain`); the (pairs, n, D_gp) arrays of the moment matching; the predicted
-    trajectory, (H + 1, D, D), twice (the prediction and the one for the start distribution).
+    reverse-mode tape of the prediction (:func:`_tape_floats`: every step's block
+    derivatives, the policy's (F + F² + (D + A) F) P of them, kept until the backward sweep)
+    and the sweep's :data:`_ADJOINT_NN` adjoints of the joint (N, N, 2); the (pairs, n, D_gp)
+    arrays of the moment matching; the predicted trajectory, (H + 1, D, D), twice (the
+    prediction and the one for the start distribution).
 
     Returns
     -------
@@ -265,7 +283,7 @@ def optimize_estimate(
     extra_nn = _MM_STEP_NN if propagation == "moment_matching" else 1
     gp = FLOAT * n * n * (E + max(_GP_BUILD_NN, extra_nn * min(threads, pairs)))
     per_point = FLOAT * n * (pairs * (D_gp + 2) * 12 + E * D_gp * 4 + D_gp + E)
-    joint = FLOAT * N * N * P * _JOINT_NNP
+    joint = FLOAT * ((H + 1) * _tape_floats(D, A, F, P, N) + _ADJOINT_NN * N * N * 2)
     if propagation == "particles":
         joint = FLOAT * particles * (E * n * (H + _PARTICLE_EPN) + 4 * H * (D + A + F))
         joint += _JAX_RUNTIME
@@ -284,7 +302,7 @@ def optimize_estimate(
         (
             f"the {particles} particles' kernel arrays (H x E x P x n) and JAX's runtime"
             if propagation == "particles"
-            else "the derivatives of the joint Gaussian (N x N x P)"
+            else "the prediction's reverse-mode tape (H steps of block derivatives)"
         ): joint,
     }
     main = max(parts, key=parts.get)

@@ -207,7 +207,7 @@ def test_the_environment_sets_the_limit(cli, write, tmp_path, monkeypatch):
 
 
 def test_a_large_policy_is_refused_by_the_memory_check(cli, write, tmp_path):
-    # within the config's bound (2000) but about 300 MiB for the cart-pole's policy gradient
+    # within the config's bound (2000) but about 234 MiB for the cart-pole's policy gradient
     run = tmp_path / "C"
     ok(
         cli(
@@ -230,11 +230,11 @@ def test_a_large_policy_is_refused_by_the_memory_check(cli, write, tmp_path):
     before = files(run)
     user_error(
         cli("optimize", run, "--max-memory", "128M"),
-        "optimize of iteration 1 would need about 3",
+        "optimize of iteration 1 would need about 234 MiB",
         "n_basis = 2000",
         "mostly the policy's n_basis x n_basis matrices",
         "a smaller policy.n_basis",
-        "allow more with --max-memory 334.6M",  # 1.1 x the estimate, rounded up
+        "allow more with --max-memory 257.5M",  # 1.1 x the estimate, rounded up
     )
     assert files(run) == before
 

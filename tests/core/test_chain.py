@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from core.chain import Joint, append, linear, scalar_grad
+from core.chain import Joint, append, grow, linear, scalar_grad, vjp_append, vjp_linear
 from core.cost import cartpole_tip_cost
 from core.moments import Derivatives, Moments
 from core.safety import BoxConstraints
@@ -235,6 +235,86 @@ def test_scalar_grad_matches_end_to_end_fd(seed):
     assert max_rel_err(g, num) <= 1e-6, (g, num)
     with pytest.raises(ValueError, match="carries derivatives"):
         scalar_grad(_chain(m0, s0, lin1, lin2, p, grad=False), idx, rv.dm, rv.ds)
+
+
+def _sym(rng, N, R):
+    """Random adjoints: gm of shape (N, R) and gs of shape (N, N, R), symmetric in (N, N)."""
+    G = rng.normal(size=(N, N, R))
+    return rng.normal(size=(N, R)), 0.5 * (G + G.transpose(1, 0, 2))
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_reverse_mode_gives_forward_modes_directional_derivatives(seed):
+    """vjp_append / vjp_linear over _chain's blocks and an affine map (docs/maths.md
+    §reverse-mode-gradient): for random adjoints (gm, gs) of the final joint, the reverse
+    sweep's parameter adjoint equals gm . dm + gs : ds of forward mode, column by column (the
+    adjoint identity; the start has no parameter derivatives).
+    """
+    rng = np.random.default_rng(seed)
+    m0, s0, lin1, lin2 = _problem(seed)
+    p = np.concatenate([lin1.params, lin2.params])
+    n1, P = lin1.n_params, p.size
+    A = rng.normal(size=(5, 14))
+    fwd = linear(_chain(m0, s0, lin1, lin2, p, grad=True), A)
+    # the same chain's value half, recorded as core.propagate does
+    tape, m, s = [], m0, s0
+    steps = [
+        (lin1.with_params(p[:n1]), [0, 1, 2], slice(0, n1)),
+        (TrigBlock(), [3, 4], None),
+        (SinSquash(np.array([1.5, 0.8])), [5, 8], None),
+        (lin2.with_params(p[n1:]), [9, 2, 10], np.arange(n1, P)),
+        (cartpole_tip_cost(0.5, 0.6), [0, 5, 6], None),
+    ]
+    for block, idx, ps in steps:
+        m, s, mom, s_I = grow(m, s, block, idx, grad=True)
+        tape.append((np.asarray(idx), s_I, mom, block.n_params, ps))
+    R = 3
+    gm, gs = _sym(rng, 5, R)
+    gp = np.zeros((P, R))
+    g_m, g_s = vjp_linear(gm, gs, A)
+    assert g_m.shape == (14, R) and g_s.shape == (14, 14, R)
+    np.testing.assert_array_equal(g_s, g_s.transpose(1, 0, 2))
+    for idx, s_I, mom, n_params, ps in reversed(tape):
+        g_m, g_s = vjp_append(g_m, g_s, idx, s_I, mom, n_params=n_params, param_slice=ps, gp=gp)
+        np.testing.assert_allclose(g_s, g_s.transpose(1, 0, 2), rtol=1e-13, atol=1e-13)
+    assert g_m.shape == (3, R) and g_s.shape == (3, 3, R)
+    want = np.einsum("nr,np->pr", gm, fwd.dm) + np.einsum("ijr,ijp->pr", gs, fwd.ds)
+    np.testing.assert_allclose(gp, want, rtol=1e-11, atol=1e-12 * np.abs(want).max())
+    assert np.abs(want).max() > 1e-1  # a derivative worth comparing
+
+
+def test_vjp_append_is_the_adjoint_of_chain_append_at_the_inputs():
+    """The adjoint identity for one nonlinear block on a joint whose entries already depend on
+    the parameters: <g_old, d_old> = <g_new, d_new> for random tangents and adjoints."""
+    rng = np.random.default_rng(11)
+    m0, s0 = random_gaussian(rng, 4, scale=0.5)
+    K, R = 3, 2
+    dm = rng.normal(size=(4, K))
+    ds = rng.normal(size=(4, 4, K))
+    ds = 0.5 * (ds + ds.transpose(1, 0, 2))
+    joint = Joint(m0, s0, dm, ds)
+    idx = [3, 1]
+    new, _ = append(joint, TrigBlock(), idx, grad=True)
+    _, _, mom, s_I = grow(m0, s0, TrigBlock(), idx, grad=True)
+    gm, gs = _sym(rng, new.N, R)
+    g_m, g_s = vjp_append(gm, gs, idx, s_I, mom)
+    lhs = np.einsum("nr,nk->kr", g_m, dm) + np.einsum("ijr,ijk->kr", g_s, ds)
+    rhs = np.einsum("nr,nk->kr", gm, new.dm) + np.einsum("ijr,ijk->kr", gs, new.ds)
+    np.testing.assert_allclose(lhs, rhs, rtol=1e-12, atol=1e-13)
+    with pytest.raises(ValueError, match="gp"):  # parameters without their adjoints
+        lin = ParamLinear(np.ones((1, 2)), np.zeros(1))
+        _, _, mom, s_I = grow(m0, s0, lin, [0, 1], grad=True)
+        vjp_append(*_sym(rng, 5, 1), [0, 1], s_I, mom, n_params=3, param_slice=slice(0, 3))
+    with pytest.raises(ValueError, match="selects 2"):
+        vjp_append(
+            *_sym(rng, 5, 1),
+            [0, 1],
+            s_I,
+            mom,
+            n_params=3,
+            param_slice=slice(0, 2),
+            gp=np.zeros((3, 1)),
+        )
 
 
 def test_next_state_from_joint_like_propagation():

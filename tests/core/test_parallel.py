@@ -4,8 +4,7 @@ The suite runs with one BLAS thread (tests/conftest.py), the setting the CLI use
 the module promises bit-identical results: every comparison here is exact (``==`` /
 ``np.array_equal``), not a tolerance. Shapes: the cart-pole (E = 4, full GP), the
 cart-double-pendulum (E = 6) on a sparse GP, the double pendulum's two controls, with the
-exploration term and box constraints (every kind of step the derivative half replays), and
-policies large enough (P >= 64) for the chain rule to be cut into several blocks of columns.
+exploration term and box constraints (every kind of entry the backward sweep reads).
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from core.dataset import InputMap, training_data
 from core.gp import GP, MODES, GPBlock
 from core.kernels import se_moments
 from core.learn import PolicyProblem, augmented_gaussian
-from core.parallel import MIN_SPLIT, Workers, column_blocks, run_tasks
+from core.parallel import Workers, run_tasks
 from core.policy import LinearPolicy, init_rbf_policy
 from core.rollout import random_controller, run_trial
 from core.safety import BoxConstraints
@@ -67,16 +66,6 @@ def test_workers_raise_task_errors_and_reject_bad_counts():
     w = Workers(2)
     w.close()
     w.close()  # idempotent
-
-
-@pytest.mark.parametrize("P", [0, 1, 63, 64, 305, 1024, 1025, 1808, 5000])
-def test_column_blocks_cover_once_and_depend_on_P_only(P):
-    blocks = column_blocks(P)
-    assert blocks[0].start == 0 and blocks[-1].stop == P
-    assert all(a.stop == b.start for a, b in zip(blocks[:-1], blocks[1:], strict=True))
-    assert len(blocks) == (1 if P < MIN_SPLIT else 2 * -(-P // 1024))
-    sizes = [b.stop - b.start for b in blocks]
-    assert max(sizes) - min(sizes) <= 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -189,13 +178,10 @@ def test_J_and_gradient_identical_for_1_2_3_threads(
             exploration=expl,
             risk=risk,
             xi=1.0 if risky else 0.0,
-            workers=workers,
         )
         return problem.predict(pol, grad=grad)
 
     ref, ref_value = predict(None), predict(None, grad=False)
-    if policy == "rbf":
-        assert len(column_blocks(pol.n_params)) >= 2  # the chain rule really is cut
     assert np.isfinite(ref.J) and np.all(np.isfinite(ref.dJdp)) and np.any(ref.dJdp != 0)
     for th in THREADS:
         with Workers(th) as w:

@@ -143,6 +143,40 @@ def test_one_step_equals_blocks_composed_by_hand():
 
 
 @pytest.mark.parametrize("mode", MODES)
+def test_reverse_mode_gradient_equals_forward_mode_composed_from_the_blocks(mode):
+    """dJ/dθ of the backward sweep equals forward mode (core.chain.append / linear carrying
+    dm, ds through every step, docs/maths.md §forward-mode-gradient) on the same blocks, to
+    rounding, with the exploration term's variance derivative.
+    """
+    system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=3)
+    dyn, b, T = GPBlock(gp, mode), -0.2, 6
+    pred = predict_trajectory(
+        policy, system.u_max, dyn, cost, imap, mu0, S0, T, exploration=b, grad=True
+    )
+    P, D = policy.n_params, imap.D
+    joint, dJ = Joint.start(mu0, S0, P), np.zeros(P)
+    for t in range(T + 1):
+        joint, _ = append(joint, TrigBlock(), np.array([3]), grad=True)
+        aug = np.array([0, 1, 2, 4, 5])
+        joint, _ = append(joint, cost, aug, grad=True)
+        if t > 0:  # J += E[c] + b std[c]
+            c = joint.N - 1
+            dJ += joint.dm[c] + b / (2 * np.sqrt(joint.s[c, c])) * joint.ds[c, c]
+        if t == T:
+            break
+        joint, _ = append(joint, policy, aug, grad=True, param_slice=slice(0, P))
+        joint, _ = append(joint, SinSquash(system.u_max), np.array([joint.N - 1]), grad=True)
+        joint, _ = append(joint, dyn, np.r_[aug, joint.N - 1], grad=True)
+        A = np.zeros((D, joint.N))
+        A[:, :D] = np.eye(D)
+        A[np.arange(D), np.arange(joint.N - D, joint.N)] = 1.0
+        joint = linear(joint, A)
+        np.testing.assert_allclose(joint.m, pred.mu[t + 1], rtol=1e-13, atol=1e-15)
+    assert np.abs(dJ).max() > 1e-2
+    np.testing.assert_allclose(pred.dJdp, dJ, rtol=1e-9, atol=1e-12 * np.abs(dJ).max())
+
+
+@pytest.mark.parametrize("mode", MODES)
 def test_predicted_covariances_are_psd(mode):
     system, imap, gp, cost, policy, mu0, S0 = _problem("pendulum", "rbf", seed=3)
     pred = predict_trajectory(policy, system.u_max, GPBlock(gp, mode), cost, imap, mu0, S0, H)
