@@ -220,10 +220,10 @@ ThreadsOpt = Annotated[
         callback=_threads,
         metavar="N",
         envvar="PILCO_THREADS",
-        help="Threads for one evaluation of J and dJ/dθ (the GP's output pairs, blocks of "
-        "policy parameters): a number, all (every core of this machine) or auto (the default: "
-        "every core for a model of 1000 or more support points, where they pay, else 1). "
-        "The results are the same for any N.",
+        help="Threads for one evaluation of J and dJ/dθ (the GP's output pairs): a number, "
+        "all (every core of this machine) or auto (the default: for a model of 400 or more "
+        "support points, where they pay, the cores that the processes of --jobs leave, else "
+        "1). The results are the same for any N.",
     ),
 ]
 

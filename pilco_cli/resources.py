@@ -39,13 +39,16 @@ is a property of the machine, not of the experiment, so it is not a config value
 are the same for any N. Each extra thread holds its own moment-matching matrices, which
 :func:`optimize_estimate` counts.
 
-Why ``auto``: the threads share out the output pairs of the kernel expectations and blocks of
-policy parameters, small numpy tasks whose hand-overs of the interpreter lock cost more than
-they save on small models. Measured on a quiet 2-core machine
-(``benchmarks/propagation.py``, J + dJ/dθ, 2 threads against 1): 1.72 x the time at the
-cart-pole size (n = 250), 1.24 x at the cart-double-pendulum size (sparse, M = 400, E = 6),
-0.87 x at n = 1000 and 0.59 x at n = 2000. So ``auto`` uses every core from
-:data:`AUTO_MIN_SUPPORT` support points on (n, or M of a sparse model) and one thread below.
+Why ``auto``: the threads share out the output pairs of the kernel expectations, numpy tasks
+whose hand-overs of the interpreter lock cost more than they save on small models. Measured
+on a quiet 2-core machine (``benchmarks/propagation.py``, J + dJ/dθ with the reverse-mode
+gradient, 2 threads against 1): 1.15 x the time at the cart-pole size (n = 250, E = 4),
+0.98 x at n = 375, 0.82 x at n = 500, 0.89 x at n = 750, 0.78 x at the cart-double-pendulum
+size (sparse, M = 400, E = 6). So ``auto`` uses the cores from :data:`AUTO_MIN_SUPPORT`
+support points on (n, or M of a sparse model) and one thread below -- the cores, that is,
+which the stage's processes leave: several optimisations (a restart) in separate processes
+gain more (0.56-0.60 x the stage's time, README "Processes") than threads inside one, so
+with ``--jobs`` unset each optimisation gets its process first (:func:`auto_threads`).
 
 Processes
 ---------
@@ -414,8 +417,8 @@ def parse_size(text: str | None) -> int | None | str:
 MAX_THREADS = 256
 
 
-#: The model support (n, or M of a sparse model) from which ``--threads auto`` uses every core.
-AUTO_MIN_SUPPORT = 1000
+#: The model support (n, or M of a sparse model) from which ``--threads auto`` uses threads.
+AUTO_MIN_SUPPORT = 400
 
 
 def _parse_count(text: str | None, option: str, noun: str) -> int | None:
@@ -470,7 +473,9 @@ def parse_jobs(text: str | None, option: str = "--jobs") -> int | None:
     return _parse_count(text, option, "processes")
 
 
-def auto_threads(threads: int | None, support: int) -> int:
+def auto_threads(
+    threads: int | None, support: int, optimisations: int = 1, jobs: int | None = None
+) -> int:
     """The threads of one optimisation: ``threads`` if given, else ``auto``'s choice.
 
     Parameters
@@ -479,18 +484,28 @@ def auto_threads(threads: int | None, support: int) -> int:
         A :func:`parse_threads` result.
     support : int
         The model's support: its n training points, or the M pseudo-inputs of a sparse model.
+    optimisations : int
+        The optimisations the stage runs (the start and its restarts).
+    jobs : int or None
+        A :func:`parse_jobs` result (None: :func:`auto_jobs` will choose).
 
     Returns
     -------
     int
-        ``threads``; for None every core (:func:`core.parallel.default_threads`) when
-        ``support >= AUTO_MIN_SUPPORT``, else 1 (module docstring, Threads: where threads pay).
+        ``threads``; for None, 1 below ``AUTO_MIN_SUPPORT`` (module docstring, Threads: where
+        threads pay), else the cores (:func:`core.parallel.default_threads`) divided among
+        the processes: ``jobs`` of them, or with ``jobs`` None one per optimisation (at most
+        one per core), at least 1.
     """
     from core.parallel import default_threads
 
     if threads is not None:
         return threads
-    return default_threads() if support >= AUTO_MIN_SUPPORT else 1
+    if support < AUTO_MIN_SUPPORT:
+        return 1
+    cores = default_threads()
+    processes = jobs if jobs is not None else min(max(1, optimisations), cores)
+    return max(1, cores // max(1, processes))
 
 
 def auto_jobs(jobs: int | None, optimisations: int, threads: int) -> int:

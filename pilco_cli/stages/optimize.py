@@ -386,7 +386,8 @@ def _optimize(
        record.
     4. Skip if done, intact and made from the same inputs (unless ``force``); else say why.
     5. Start the threads (``threads``, or :func:`pilco_cli.resources.auto_threads` from the
-       model's support size; one for particles and the BNN, which do not use them) on
+       model's support size and the processes the optimisations get; one for particles and
+       the BNN, which do not use them) on
        ``stack``; choose the processes (``jobs``, or :func:`pilco_cli.resources.auto_jobs`;
        one for particles and the BNN, whose JAX problems are not rebuilt in other processes,
        and without restarts). Refuse if the estimated peak memory
@@ -470,9 +471,9 @@ def _optimize(
     particles = config.model.propagation == "particles" and not bnn
     support = int(model_doc.get("M", model_doc["n"]))  # a sparse model's support: M points
     # (the particle and BNN problems run in JAX: no threads of ours)
-    n_threads = 1 if bnn or particles else auto_threads(threads, support)
-    workers = stack.enter_context(Workers(n_threads))
     n_restarts, restart_text = _restarts(ledger, config, start, it)
+    n_threads = 1 if bnn or particles else auto_threads(threads, support, 1 + n_restarts, jobs)
+    workers = stack.enter_context(Workers(n_threads))
     processes = 1 if bnn or particles else auto_jobs(jobs, 1 + n_restarts, n_threads)
     estimate = optimize_estimate(
         n=support,

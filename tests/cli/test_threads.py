@@ -12,6 +12,7 @@ from pilco_cli.errors import UserError
 from pilco_cli.resources import (
     AUTO_MIN_SUPPORT,
     MAX_THREADS,
+    auto_jobs,
     auto_threads,
     optimize_estimate,
     parse_threads,
@@ -36,7 +37,20 @@ def test_auto_threads_use_every_core_only_for_large_models():
     assert auto_threads(None, AUTO_MIN_SUPPORT) == default_threads()
     assert auto_threads(None, 10**6) == default_threads()
     for given in (1, 2, 3):  # a given number is kept, whatever the size
-        assert auto_threads(given, 10) == auto_threads(given, 10**6) == given
+        assert auto_threads(given, 10) == auto_threads(given, 10**6, 4, 2) == given
+
+
+def test_auto_threads_leave_the_cores_to_the_processes_of_the_optimisations(monkeypatch):
+    """Processes first: with a restart and --jobs unset, each optimisation gets a core."""
+    monkeypatch.setattr("core.parallel.default_threads", lambda: 4)
+    n = AUTO_MIN_SUPPORT
+    assert auto_threads(None, n, 1) == 4
+    assert auto_threads(None, n, 2) == 2 and auto_jobs(None, 2, 2) == 2
+    assert auto_threads(None, n, 3) == 1 and auto_jobs(None, 3, 1) == 3
+    assert auto_threads(None, n, 9) == 1 and auto_jobs(None, 9, 1) == 4
+    assert auto_threads(None, n, 2, jobs=1) == 4 and auto_jobs(1, 2, 4) == 1  # --jobs 1
+    assert auto_threads(None, n, 1, jobs=3) == 1  # --jobs 3 (of one optimisation)
+    assert auto_threads(None, n - 1, 1) == 1  # small: one thread whatever the cores
 
 
 def test_optimize_without_threads_chooses_by_the_model_size(cli, write, tmp_path, monkeypatch):
