@@ -10,7 +10,10 @@ Sizes:
   outputs on a sparse GP of M = 400 pseudo-inputs (5 random trials of 100 steps, n = 500; the
   data-scaled hyperparameters and farthest-point pseudo-inputs, untrained: the cost of an
   evaluation does not depend on their values), an RBF policy with 200 basis functions (1808
-  parameters), H = 100 (``--horizon`` shortens it; the cost per step is what matters).
+  parameters), H = 100 (``--horizon`` shortens it; the cost per step is what matters);
+* ``pendubot`` (issue 16): 4-D state (2 angles), 1 control, E = 4 on a sparse GP of M = 300
+  pseudo-inputs (8 random trials of 60 steps, n = 480; set up as for ``cdp``), an RBF policy
+  with 200 basis functions (1406 parameters), H = 60.
 
 For each size and each thread count of ``--threads`` (default 1 and 2;
 :class:`core.parallel.Workers`) it prints the median and the fastest wall time of J and of
@@ -19,8 +22,9 @@ peak memory traced (tracemalloc) during one J + dJ/dθ; at the end the peak resi
 the process. ``--iterations N`` (cart-pole only) also times an N-iteration L-BFGS-B policy
 optimisation. Run (one BLAS thread, as pilco does):
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/propagation.py [--size cartpole|cdp|all]
-        [--threads 1,2] [--repeats 5] [--horizon 100] [--iterations 0] [--mode M]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/propagation.py
+        [--size cartpole|cdp|pendubot|all] [--threads 1,2] [--repeats 5] [--horizon 100]
+        [--iterations 0] [--mode M]
 
 Reference figures on a 2-core machine (from the issue): nrontsis/PILCO (TensorFlow) 0.54 s
 for J, 1.15 s for J + dJ/dθ, 130-160 s for 50 iterations, 1.7 GB; MATLAB PILCO under Octave
@@ -121,7 +125,34 @@ def cart_double_pendulum(
     return title, problem, policy
 
 
-SIZES = {"cartpole": cartpole, "cdp": cart_double_pendulum}
+def pendubot(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, PolicyProblem, object]:
+    """The pendubot problem: sparse GP, M = 300, E = 4, 200 basis functions, H = 60
+    (``trials`` is the cart-pole's)."""
+    rng = np.random.default_rng(0)
+    std = np.array([0.1, 0.1, 0.01, 0.01])
+    system = make_system("pendubot", init_std=std, noise_std=0.01)
+    trials = [run_trial(system, random_controller(rng, system.u_max), 60, rng) for _ in range(8)]
+    X, Y = training_data(trials, system.angle_indices, tuple(range(4)))
+    h = data_scaled_start(X, Y)
+    D = X.shape[1]
+    U = initial_inducing(X, 300, rng, method="farthest", scale=np.exp(h[0, :D]))
+    gp = SparseGP(X, Y, U, h[:, :D], h[:, D], h[:, D + 1])
+    imap = InputMap(4, 1, system.angle_indices)
+    mu0, Sigma0 = np.zeros(4), np.diag(std**2)
+    m0, s0 = augmented_gaussian(mu0, Sigma0, imap)
+    policy = init_rbf_policy(rng, m0, s0, 200, 1, np.log([1, 1, 0.7, 0.7, 0.7, 0.7]))
+    cost = embed(links_tip_cost([0.5, 0.5], 0.25), [2, 3, 4, 5], imap.D_aug)
+    H = horizon or 60
+    problem = PolicyProblem(system.u_max, GPBlock(gp, mode), cost, imap, mu0, Sigma0, H=H)
+    title = (
+        f"pendubot: sparse GP, M = {U.shape[0]} pseudo-inputs (n = {gp.n}), GP "
+        f"input {gp.D}-D, {gp.E} outputs, {policy.n_basis} basis functions "
+        f"({policy.n_params} parameters), H = {H}, mode {mode}"
+    )
+    return title, problem, policy
+
+
+SIZES = {"cartpole": cartpole, "cdp": cart_double_pendulum, "pendubot": pendubot}
 
 
 def main() -> None:
@@ -129,7 +160,7 @@ def main() -> None:
     ap.add_argument("--size", choices=[*SIZES, "all"], default="all")
     ap.add_argument("--threads", default="1,2", help="comma-separated thread counts")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--horizon", type=int, default=None, help="H (default 40 / 100)")
+    ap.add_argument("--horizon", type=int, default=None, help="H (default 40 / 100 / 60)")
     ap.add_argument("--mode", choices=MODES, default="moment_matching")
     ap.add_argument("--iterations", type=int, default=0, help="cart-pole optimisation (0: none)")
     ap.add_argument(

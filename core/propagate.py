@@ -207,14 +207,14 @@ def predict_trajectory(
     log_p_safe = None if risk is None else np.empty(H + 1)
     log_q = None if risk is None else 0.0
     dlogq = None
-    ops: list = []  # the tape (with grad)
+    tape: list = []  # with grad: what the backward sweep needs, in order
     angles = np.asarray(imap.angle_indices, dtype=int)
 
-    def step_append(block, idx, ops, param_slice=None):
+    def step_append(block, idx, param_slice=None):
         nonlocal m, s
         m, s, mom, s_I = grow(m, s, block, idx, grad=grad)
         if grad:
-            ops.append(("append", np.asarray(idx, int), s_I, mom, block.n_params, param_slice))
+            tape.append(("append", np.asarray(idx, int), s_I, mom, block.n_params, param_slice))
         return mom
 
     for t in range(H + 1):
@@ -222,7 +222,7 @@ def predict_trajectory(
         # 1) trig features of the angles; the risk on [x_t, sin/cos]
         start = m.size
         if angles.size:
-            step_append(TrigBlock(), angles, ops)
+            step_append(TrigBlock(), angles)
         aug = imap.policy_input_indices(start)
         if risk is not None:
             rv = risk(m, s, grad=grad)
@@ -230,9 +230,9 @@ def predict_trajectory(
             if t > 0:
                 log_q += rv.log_p
                 if grad:
-                    ops.append(("risk", np.arange(m.size), np.asarray(rv.dm, float), rv.ds))
+                    tape.append(("risk", np.arange(m.size), np.asarray(rv.dm, float), rv.ds))
         # 2) immediate cost at x_t
-        step_append(cost, aug, ops)
+        step_append(cost, aug)
         c = m.size - 1
         cost_mean[t], cost_var[t] = m[c], max(s[c, c], 0.0)
         if t > 0:
@@ -244,18 +244,18 @@ def predict_trajectory(
                 if std > 0:
                     w_s = exploration / (2.0 * std)
             if grad:
-                ops.append(("cost", c, w_s))
+                tape.append(("cost", c, w_s))
         if t < H:
             # 3) policy and squashing
             start = m.size
-            step_append(policy, aug, ops, param_slice=slice(0, P))
+            step_append(policy, aug, param_slice=slice(0, P))
             pre = np.arange(start, m.size)
             start = m.size
-            step_append(squash, pre, ops)
+            step_append(squash, pre)
             u_idx = np.arange(start, m.size)
             # 4) GP on [augmented state, u]
             start = m.size
-            step_append(dynamics, np.concatenate([aug, u_idx]), ops)
+            step_append(dynamics, np.concatenate([aug, u_idx]))
             delta = np.arange(start, m.size)
             # 5) x_{t+1} = x_t + Δ_t
             A = np.zeros((D, m.size))
@@ -265,12 +265,12 @@ def predict_trajectory(
             s = A @ s @ A.T
             s = 0.5 * (s + s.T)
             if grad:
-                ops.append(("linear", A))
+                tape.append(("linear", A))
     # 6) the backward sweep
     if grad:
         # two adjoints always (log Q's zero without constraints), so that dJ/dθ is the same
         # bit for bit with and without box constraints
-        g = _backward(ops, m.size, P, 2)
+        g = _backward(tape, m.size, P, 2)
         dJdp = g[:, 0].copy()
         dlogq = None if risk is None else g[:, 1].copy()
     return Prediction(

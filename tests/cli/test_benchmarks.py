@@ -619,3 +619,23 @@ def test_the_bnn_policy_benchmark_scores_the_policy_on_fresh_draws_and_the_syste
     )
     with pytest.raises(Exception, match="not KEY=VALUE"):
         bp.parse_setting("x=bnn.resample")
+
+
+@pytest.mark.parametrize("size", ["cartpole", "cdp", "pendubot"])
+def test_the_propagation_benchmark_builds_each_size_and_checks_the_threads(
+    size, capsys, monkeypatch
+):
+    """Each problem of benchmarks/propagation.py at 2 steps: J and dJ/dθ finite, identical on
+    1 and 2 threads, and the title names the sizes the README's table reports."""
+    prop = bench("propagation")
+    title, problem, policy = prop.SIZES[size]("moment_matching", 2)
+    want = {"cartpole": "305 parameters", "cdp": "1808 parameters", "pendubot": "1406 parameters"}
+    assert want[size] in title and "H = 2" in title
+    pred = problem.predict(policy, grad=True)
+    assert np.isfinite(pred.J) and np.all(np.isfinite(pred.dJdp)) and np.any(pred.dJdp != 0)
+    argv = ["propagation.py", "--size", size, "--horizon", "2", "--repeats", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    prop.main()
+    out = capsys.readouterr().out
+    assert out.count("identical to 1 thread(s): True") == 2, out
+    assert f"J = {pred.J:.10g}" in out
