@@ -79,7 +79,16 @@ from pilco_cli.sweep import (
 )
 from pilco_cli.systems import build_system
 
-__all__ = ["BLAS_ENV", "EVENTS", "RunCrashed", "extend_seeds", "run_figures", "run_task", "sweep"]
+__all__ = [
+    "BLAS_ENV",
+    "DROP_ENV",
+    "EVENTS",
+    "RunCrashed",
+    "extend_seeds",
+    "run_figures",
+    "run_task",
+    "sweep",
+]
 
 #: One BLAS / OpenMP thread in every run, one pilco thread (``--threads``) and one process
 #: (``--jobs``): the sweep already runs one run per core.
@@ -93,6 +102,13 @@ BLAS_ENV = {
     "VECLIB_MAXIMUM_THREADS": "1",
     "NUMEXPR_NUM_THREADS": "1",
 }
+#: Variables of the worker's environment that a run does not inherit. Dask's nanny sets
+#: ``MALLOC_TRIM_THRESHOLD_=65536`` for its workers (to hand freed memory back to the system
+#: quickly); inherited by a run it fixes glibc's thresholds, so that every numpy temporary of
+#: 128 KiB or more is mapped and unmapped afresh: 70-110 thousand page faults and 27-37 %
+#: system time per second of a pendubot policy optimisation, 0.70-0.89 s per J + dJ/dθ
+#: against 0.48 s without it (README, "Sweeps").
+DROP_ENV = ("MALLOC_TRIM_THRESHOLD_",)
 #: The Dask event topic on which the tasks announce their start.
 EVENTS = "pilco-sweep"
 #: How long a task waits for a run's lock held by another live process (a killed worker's
@@ -190,7 +206,8 @@ def run_task(
        run before it starts, naming both.
     2. Wait for the run's lock if a live process still holds it.
     3. ``pilco run DIR/config.toml --run DIR/RID --seed SEED --set ITEM ...`` through
-       :mod:`pilco_cli.child`, one BLAS thread, output appended to ``DIR/RID.log``.
+       :mod:`pilco_cli.child`, one BLAS thread (:data:`BLAS_ENV`), without the worker's
+       :data:`DROP_ENV`, output appended to ``DIR/RID.log``.
     4. Exit 0: the run's figures, unless its stages were made by code other than the
        worker's (:func:`_code_mismatch`: failed, saying so, rather than figures read by other
        code); 1 or 2: failed with the error line; else raise :class:`RunCrashed` (Dask
@@ -230,7 +247,7 @@ def run_task(
     cmd += [str(base / BASE_CONFIG), "--run", str(run_path), "--seed", str(seed)]
     for item in items:
         cmd += ["--set", item]
-    env = {**os.environ, **BLAS_ENV}
+    env = {k: v for k, v in os.environ.items() if k not in DROP_ENV} | BLAS_ENV
     log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with open(log, "ab") as f:

@@ -377,6 +377,34 @@ def test_a_worker_with_other_code_than_the_client_fails_the_run_before_it_starts
     assert not (out / RUNS[0]).exists()  # nothing was started
 
 
+def test_a_run_gets_one_blas_thread_and_not_the_nannys_malloc_trim_threshold(
+    reference, tmp_path, monkeypatch
+):
+    """Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers; the run's process must
+    not inherit it (every numpy temporary of 128 KiB or more would be mapped afresh)."""
+    import subprocess
+
+    import pilco_cli.stages.sweep as sweep_stage
+
+    ref, _ = reference
+    out = tmp_path / "E"
+    shutil.copytree(ref, out)
+    seen = {}
+
+    def fake_run(cmd, **kw):
+        seen.update(kw["env"])
+        return subprocess.CompletedProcess(cmd, 1)
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    monkeypatch.setenv("PILCO_SWEEP_TEST_KEPT", "yes")
+    monkeypatch.setattr(sweep_stage.subprocess, "run", fake_run)
+    res = sweep_stage.run_task(str(out), RUNS[0], 0, point_items_of(out, 0))
+    assert res["state"] == "failed" and res["rc"] == 1
+    assert "MALLOC_TRIM_THRESHOLD_" not in seen
+    assert seen["PILCO_SWEEP_TEST_KEPT"] == "yes"  # the rest of the environment is passed on
+    assert all(seen[k] == v for k, v in sweep_stage.BLAS_ENV.items())
+
+
 def test_a_run_made_by_other_code_than_the_workers_is_failed_saying_so(
     reference, tmp_path, monkeypatch
 ):
