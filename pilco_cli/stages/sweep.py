@@ -107,7 +107,7 @@ BLAS_ENV = {
 #: quickly); inherited by a run it fixes glibc's thresholds, so that every numpy temporary of
 #: 128 KiB or more is mapped and unmapped afresh: 70-110 thousand page faults and 27-37 %
 #: system time per second of a pendubot policy optimisation, 0.70-0.89 s per J + dJ/dθ
-#: against 0.48 s without it (README, "Sweeps").
+#: against 0.48 s without it (README, "Sweeps: many seeds and settings on Dask").
 DROP_ENV = ("MALLOC_TRIM_THRESHOLD_",)
 #: The Dask event topic on which the tasks announce their start.
 EVENTS = "pilco-sweep"
