@@ -183,7 +183,7 @@ def predict_trajectory(
     For t = 0..H, on the joint's moments (with ``grad``, recording on the tape what the
     chain rule needs):
     1) append sin/cos of the angles (docs/maths.md §trig-augmentation); (risk) ``log P_t``
-       on ``[x_t, sin/cos]`` and its chain to θ (:func:`core.chain.scalar_grad`'s form);
+       on ``[x_t, sin/cos]``, its derivatives in (m, s) on the tape (log Q's adjoint);
     2) the cost block on the augmented state: E[c(x_t)], var[c(x_t)] and their derivatives;
     3) (t < H) the policy on the augmented state, then the sine squashing
        (docs/maths.md §sine-squashing);

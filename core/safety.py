@@ -26,7 +26,8 @@ standard deviations from the mean gives a large negative ``log P`` and finite de
 never an underflow to 0 followed by NaN.
 
 Derivatives are with respect to ``(m, s)`` in the symmetric convention of
-:mod:`core.moments`; :func:`core.chain.scalar_grad` carries them to the policy parameters.
+:mod:`core.moments`; the backward sweep of :func:`core.propagate.predict_trajectory` carries
+them to the policy parameters (:func:`core.chain.scalar_grad` in forward mode).
 """
 
 from __future__ import annotations
