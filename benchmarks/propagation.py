@@ -96,60 +96,95 @@ def cartpole(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, Pol
     return title, problem, policy
 
 
+def _sparse_problem(
+    name: str,
+    label: str,
+    std: list[float],
+    trials: int,
+    steps: int,
+    M: int,
+    log_ell: list[float],
+    cost,
+    cost_idx: list[int],
+    H: int,
+    mode: str,
+) -> tuple[str, PolicyProblem, object]:
+    """A two-link problem on a sparse GP: ``trials`` random trials of ``steps`` steps of the
+    MuJoCo system ``name``, the data-scaled hyperparameters and M farthest-point pseudo-inputs
+    (untrained: the cost of an evaluation does not depend on their values), a 200-basis RBF
+    policy of log length scales ``log_ell`` and the cost on the augmented entries
+    ``cost_idx``."""
+    rng = np.random.default_rng(0)
+    std = np.asarray(std)
+    D_x = std.size
+    system = make_system(name, init_std=std, noise_std=0.01)
+    rollouts = [
+        run_trial(system, random_controller(rng, system.u_max), steps, rng) for _ in range(trials)
+    ]
+    X, Y = training_data(rollouts, system.angle_indices, tuple(range(D_x)))
+    h = data_scaled_start(X, Y)
+    D = X.shape[1]
+    U = initial_inducing(X, M, rng, method="farthest", scale=np.exp(h[0, :D]))
+    gp = SparseGP(X, Y, U, h[:, :D], h[:, D], h[:, D + 1])
+    imap = InputMap(D_x, 1, system.angle_indices)
+    mu0, Sigma0 = np.zeros(D_x), np.diag(std**2)
+    m0, s0 = augmented_gaussian(mu0, Sigma0, imap)
+    policy = init_rbf_policy(rng, m0, s0, 200, 1, np.asarray(log_ell))
+    problem = PolicyProblem(
+        system.u_max, GPBlock(gp, mode), embed(cost, cost_idx, imap.D_aug), imap, mu0, Sigma0, H=H
+    )
+    title = (
+        f"{label}: sparse GP, M = {U.shape[0]} pseudo-inputs (n = {gp.n}), GP "
+        f"input {gp.D}-D, {gp.E} outputs, {policy.n_basis} basis functions "
+        f"({policy.n_params} parameters), H = {H}, mode {mode}"
+    )
+    return title, problem, policy
+
+
 def cart_double_pendulum(
     mode: str, horizon: int | None, trials: int = 10
 ) -> tuple[str, PolicyProblem, object]:
     """The cart-double-pendulum problem: sparse GP, M = 400, E = 6, 200 basis functions
-    (``trials`` is the cart-pole's)."""
-    rng = np.random.default_rng(0)
-    std = np.array([0.1, 0.1, 0.1, 0.1, 0.01, 0.01])
-    system = make_system("cart_double_pendulum", init_std=std, noise_std=0.01)
-    trials = [run_trial(system, random_controller(rng, system.u_max), 100, rng) for _ in range(5)]
-    X, Y = training_data(trials, system.angle_indices, tuple(range(6)))
-    h = data_scaled_start(X, Y)
-    D = X.shape[1]
-    U = initial_inducing(X, 400, rng, method="farthest", scale=np.exp(h[0, :D]))
-    gp = SparseGP(X, Y, U, h[:, :D], h[:, D], h[:, D + 1])
-    imap = InputMap(6, 1, system.angle_indices)
-    mu0, Sigma0 = np.zeros(6), np.diag(std**2)
-    m0, s0 = augmented_gaussian(mu0, Sigma0, imap)
-    policy = init_rbf_policy(rng, m0, s0, 200, 1, np.log([1, 1, 1, 1, 0.7, 0.7, 0.7, 0.7]))
-    cost = embed(links_tip_cost([0.6, 0.6], 0.5, cart=True), [0, 4, 5, 6, 7], imap.D_aug)
+    (``trials`` is the cart-pole's; 5 random trials of 100 steps)."""
     H = horizon or 100
-    problem = PolicyProblem(system.u_max, GPBlock(gp, mode), cost, imap, mu0, Sigma0, H=H)
-    title = (
-        f"cart-double-pendulum: sparse GP, M = {U.shape[0]} pseudo-inputs (n = {gp.n}), GP "
-        f"input {gp.D}-D, {gp.E} outputs, {policy.n_basis} basis functions "
-        f"({policy.n_params} parameters), H = {H}, mode {mode}"
+    log_ell = np.log([1, 1, 1, 1, 0.7, 0.7, 0.7, 0.7])
+    cost = links_tip_cost([0.6, 0.6], 0.5, cart=True)
+    std = [0.1, 0.1, 0.1, 0.1, 0.01, 0.01]
+    return _sparse_problem(
+        "cart_double_pendulum",
+        "cart-double-pendulum",
+        std,
+        trials=5,
+        steps=100,
+        M=400,
+        log_ell=log_ell,
+        cost=cost,
+        cost_idx=[0, 4, 5, 6, 7],
+        H=H,
+        mode=mode,
     )
-    return title, problem, policy
 
 
 def pendubot(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, PolicyProblem, object]:
     """The pendubot problem: sparse GP, M = 300, E = 4, 200 basis functions, H = 60
-    (``trials`` is the cart-pole's)."""
-    rng = np.random.default_rng(0)
-    std = np.array([0.1, 0.1, 0.01, 0.01])
-    system = make_system("pendubot", init_std=std, noise_std=0.01)
-    trials = [run_trial(system, random_controller(rng, system.u_max), 60, rng) for _ in range(8)]
-    X, Y = training_data(trials, system.angle_indices, tuple(range(4)))
-    h = data_scaled_start(X, Y)
-    D = X.shape[1]
-    U = initial_inducing(X, 300, rng, method="farthest", scale=np.exp(h[0, :D]))
-    gp = SparseGP(X, Y, U, h[:, :D], h[:, D], h[:, D + 1])
-    imap = InputMap(4, 1, system.angle_indices)
-    mu0, Sigma0 = np.zeros(4), np.diag(std**2)
-    m0, s0 = augmented_gaussian(mu0, Sigma0, imap)
-    policy = init_rbf_policy(rng, m0, s0, 200, 1, np.log([1, 1, 0.7, 0.7, 0.7, 0.7]))
-    cost = embed(links_tip_cost([0.5, 0.5], 0.25), [2, 3, 4, 5], imap.D_aug)
+    (``trials`` is the cart-pole's; 8 random trials of 60 steps)."""
     H = horizon or 60
-    problem = PolicyProblem(system.u_max, GPBlock(gp, mode), cost, imap, mu0, Sigma0, H=H)
-    title = (
-        f"pendubot: sparse GP, M = {U.shape[0]} pseudo-inputs (n = {gp.n}), GP "
-        f"input {gp.D}-D, {gp.E} outputs, {policy.n_basis} basis functions "
-        f"({policy.n_params} parameters), H = {H}, mode {mode}"
+    log_ell = np.log([1, 1, 0.7, 0.7, 0.7, 0.7])
+    cost = links_tip_cost([0.5, 0.5], 0.25)
+    std = [0.1, 0.1, 0.01, 0.01]
+    return _sparse_problem(
+        "pendubot",
+        "pendubot",
+        std,
+        trials=8,
+        steps=60,
+        M=300,
+        log_ell=log_ell,
+        cost=cost,
+        cost_idx=[2, 3, 4, 5],
+        H=H,
+        mode=mode,
     )
-    return title, problem, policy
 
 
 SIZES = {"cartpole": cartpole, "cdp": cart_double_pendulum, "pendubot": pendubot}
