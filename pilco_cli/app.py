@@ -30,6 +30,7 @@ from typer.core import TyperArgument, TyperCommand, TyperGroup, TyperOption
 
 from pilco_cli import __version__
 from pilco_cli.errors import EXIT_USER_ERROR, UserError, environment_error, os_error_message
+from pilco_cli.resources import AUTO_MIN_SUPPORT
 
 #: Exit status after Ctrl-C (128 + SIGINT).
 EXIT_INTERRUPTED = 130
@@ -221,9 +222,9 @@ ThreadsOpt = Annotated[
         metavar="N",
         envvar="PILCO_THREADS",
         help="Threads for one evaluation of J and dJ/dθ (the GP's output pairs): a number, "
-        "all (every core of this machine) or auto (the default: for a model of 400 or more "
-        "support points, where they pay, the cores that the processes of --jobs leave, else "
-        "1). The results are the same for any N.",
+        "all (every core of this machine) or auto (the default: for a model of "
+        f"{AUTO_MIN_SUPPORT} or more support points, where they pay, the cores that the "
+        "processes of --jobs leave, else 1). The results are the same for any N.",
     ),
 ]
 
