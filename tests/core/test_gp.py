@@ -28,14 +28,17 @@ from core.gp import (
     predict,
 )
 from core.moments import Block
-from tests.blockcheck import assert_psd, fd_block, max_rel_err, mc_check, random_gaussian
+from tests.blockcheck import assert_psd, fd_block_5pt, max_rel_err, mc_check, random_gaussian
 
 TOL = 1e-6
-# Step of the central differences of the blocks. The moment-matching variance term
-# α² - tr(K̃⁻¹ Q) cancels n² products with |K̃⁻¹| ~ 1/σ_ε² ~ 1e2, so the round-off of a central
-# difference, ~ eps·|K̃⁻¹|·n²/h, is ~1e-5 relative at h = 1e-6; h = 1e-5 (near the optimal
-# eps^(1/3) of central differences) keeps truncation and round-off both below 1e-7.
-H_BLOCK = 1e-5
+# Step of the five-point differences of the blocks and of the predictive. The moment-matching
+# variance term α² - tr(K̃⁻¹ Q) cancels n² products with |K̃⁻¹| ~ 1/σ_ε² ~ 1e2, so the
+# round-off of a difference quotient, ~ eps·|K̃⁻¹|·n²/h, is ~1e-5 relative at h = 1e-6 and
+# still ~1e-6 at h = 1e-5, where plain central differences' truncation error is ~1e-7: the
+# two together sat at the 1e-6 tolerance, and a fresh install of 2026-12-24 (numpy 2.4.6,
+# OpenBLAS 0.3.31) pushed them over it. The five-point stencil's O(h⁴) truncation allows
+# h = 1e-3, where both errors are below 1e-8 (measured: 2e-11 to 3e-9 on these problems).
+H_5PT = 1e-3
 
 
 def _fd_grad(f, x, h=1e-6):
@@ -45,6 +48,18 @@ def _fd_grad(f, x, h=1e-6):
         e = np.zeros_like(x)
         e[k] = h
         cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def _fd5_grad(f, x, h=H_5PT):
+    """Five-point central differences (error O(h⁴)) of an array function of a vector."""
+    cols = []
+    for k in range(x.size):
+        e = np.zeros_like(x)
+        e[k] = h
+        up = np.asarray(f(x + e)) - np.asarray(f(x - e))
+        dn = np.asarray(f(x + 2 * e)) - np.asarray(f(x - 2 * e))
+        cols.append((8 * up - dn) / (12 * h))
     return np.stack(cols, axis=-1)
 
 
@@ -333,9 +348,9 @@ def test_predict_derivatives_fd(seed):
     gp = _random_gp(rng)
     x = rng.normal(size=gp.D)
     p = predict(gp, x, grad=True)
-    assert max_rel_err(p.dmean, _fd_grad(lambda v: predict(gp, v).mean, x)) <= TOL
-    assert max_rel_err(p.dvar, _fd_grad(lambda v: predict(gp, v).var, x)) <= TOL
-    assert max_rel_err(p.d2mean, _fd_grad(lambda v: predict(gp, v, grad=True).dmean, x)) <= TOL
+    assert max_rel_err(p.dmean, _fd5_grad(lambda v: predict(gp, v).mean, x)) <= TOL
+    assert max_rel_err(p.dvar, _fd5_grad(lambda v: predict(gp, v).var, x)) <= TOL
+    assert max_rel_err(p.d2mean, _fd5_grad(lambda v: predict(gp, v, grad=True).dmean, x)) <= TOL
     np.testing.assert_array_equal(p.d2mean, np.swapaxes(p.d2mean, 1, 2))
 
 
@@ -365,7 +380,7 @@ def test_block_derivatives_fd(mode, seed):
     for name, shape in shapes.items():
         assert getattr(d, name).shape == shape, name
     assert d.dMdp is None and d.dSdp is None and d.dCdp is None
-    errs = fd_block(lambda m_, s_: block(m_, s_), m, s, d, h=H_BLOCK)
+    errs = fd_block_5pt(lambda m_, s_: block(m_, s_), m, s, d, h=H_5PT)
     assert max(errs.values()) <= TOL, errs
     # the no-derivative path gives the same moments
     plain = block(m, s)

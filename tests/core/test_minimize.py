@@ -83,7 +83,9 @@ def test_quadratic_minimum_to_tolerance(directions):
     res = minimize_cg(
         lambda x: (0.5 * x @ A @ x - b @ x, A @ x - b), np.zeros(30), 200, directions=directions
     )
-    assert np.linalg.norm(res.x - x_star) <= 1e-8 * np.linalg.norm(x_star)
+    # a line search on function values resolves x to about sqrt(eps) ~ 1.5e-8 relative (f's
+    # change there, ~ eps |f|, is its round-off), so ask for 1e-7; f itself to 1e-12
+    assert np.linalg.norm(res.x - x_star) <= 1e-7 * np.linalg.norm(x_star)
     assert res.f == pytest.approx(-0.5 * b @ x_star, rel=1e-12)
 
 

@@ -14,10 +14,10 @@ from core.gp import GP, MODES, GPBlock, predict
 from core.kernels import se_kernel
 from core.moments import Block
 from core.sparse import SparseGP, fit_sparse, fitc_nll, initial_inducing
-from tests.blockcheck import assert_psd, fd_block, max_rel_err, mc_check, random_gaussian
+from tests.blockcheck import assert_psd, fd_block_5pt, max_rel_err, mc_check, random_gaussian
 
 TOL = 1e-6
-H_BLOCK = 1e-5  # the step of tests/core/test_gp.py's block checks (same round-off argument)
+H_5PT = 1e-3  # the five-point step of tests/core/test_gp.py's block checks (same argument)
 
 
 def _data(rng, n=40, D=3, E=2, noise=0.1):
@@ -186,7 +186,7 @@ def test_sparse_block_derivatives_fd(mode, seed):
     assert isinstance(block, Block)
     m, s = random_gaussian(rng, sp.D)
     mom = block(m, s, grad=True)
-    errs = fd_block(lambda m_, s_: block(m_, s_), m, s, mom.d, h=H_BLOCK)
+    errs = fd_block_5pt(lambda m_, s_: block(m_, s_), m, s, mom.d, h=H_5PT)
     assert max(errs.values()) <= TOL, errs
     plain = block(m, s)
     for key in ("M", "S", "C"):
