@@ -12,10 +12,11 @@ For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
   given up after ``--full-limit`` = 300 s) and the sparse GP as ``pilco fit`` trains it: the
   full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1000 points when n is
   larger), then the pseudo-inputs (first chosen by ``--inducing-init``, farthest-point by
-  default) by the FITC likelihood (:func:`core.sparse.fit_sparse`, ``--inducing-max-iter``
-  = 20 iterations, 0 for none: a measurement ``pilco fit`` does not offer;
-  hyperparameters held; with M >= n the training inputs, untrained); the two phases are
-  shown separately;
+  default; ``residual``: the greedy selection on the full GP's posterior mean, conditioned
+  on all n points or on ``--residual-subset`` of them) trained by the FITC likelihood
+  (:func:`core.sparse.fit_sparse`, ``--inducing-train`` = pseudo_inputs with the
+  hyperparameters held, ``--inducing-max-iter`` = 20 iterations, 0 for none; with M >= n
+  the training inputs, untrained); the two phases are shown separately;
 * one moment-matching call (:class:`core.gp.GPBlock`, ``moment_matching``) at a Gaussian
   input, without and with derivatives (median of repeated calls), and at the end all of them
   again back to back (the machine's load varies over a run);
@@ -48,7 +49,7 @@ import numpy as np
 from core.dataset import training_data
 from core.gp import GP, GPBlock, fit, predict
 from core.rollout import random_controller, run_trial
-from core.sparse import SparseGP, fit_sparse, initial_inducing
+from core.sparse import SparseGP, fit_sparse, initial_inducing, posterior_mean
 from core.systems import make_system
 
 STEPS = 40
@@ -123,15 +124,26 @@ def train_sparse(X, Y, args):
         sp, t_u, peak_u = _traced(lambda: SparseGP(X, Y, X, H[:, :D], H[:, D], H[:, D + 1]))
         return sp, 0, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
     D = X.shape[1]
-    U0 = initial_inducing(
-        X, args.M, rng, method=args.inducing_init, scale=np.exp(H[:, :D].min(axis=0))
-    )
-    if args.inducing_max_iter == 0:  # the first pseudo-inputs, untrained (a measurement)
+
+    def first():
+        values = None
+        if args.inducing_init == "residual":  # as pilco fit: the mean on (a subset of) all n
+            m = args.residual_subset
+            rows = np.sort(rng.choice(n, size=m, replace=False)) if n > m else slice(None)
+            (values,) = posterior_mean(X[rows], Y[rows], H, X)
+        scale = np.exp(H[:, :D].min(axis=0))
+        return initial_inducing(
+            X, args.M, rng, method=args.inducing_init, scale=scale, hyp=H, values=values
+        )
+
+    U0, t_0, peak_0 = _traced(first)
+    if args.inducing_max_iter == 0:  # the first pseudo-inputs, untrained
         sp, t_u, peak_u = _traced(lambda: SparseGP(X, Y, U0, H[:, :D], H[:, D], H[:, D + 1]))
-        return sp, 0, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
+        return sp, 0, t_hyp, t_0 + t_u, max(peak_hyp, peak_0, peak_u), Xh.shape[0]
     (sp, info), t_u, peak_u = _traced(
-        lambda: fit_sparse(X, Y, H, U0, max_iter=args.inducing_max_iter)
+        lambda: fit_sparse(X, Y, H, U0, max_iter=args.inducing_max_iter, train=args.inducing_train)
     )
+    t_u, peak_u = t_0 + t_u, max(peak_0, peak_u)
     return sp, info.n_evals, t_hyp, t_u, max(peak_hyp, peak_u), Xh.shape[0]
 
 
@@ -217,7 +229,15 @@ def main() -> None:
     ap.add_argument("--full-limit", type=float, default=300.0, help="seconds")
     ap.add_argument("--max-iter", type=int, default=300)
     ap.add_argument("--inducing-max-iter", type=int, default=20)
-    ap.add_argument("--inducing-init", choices=("farthest", "random"), default="farthest")
+    ap.add_argument(
+        "--inducing-init", choices=("farthest", "random", "residual"), default="farthest"
+    )
+    ap.add_argument(
+        "--inducing-train",
+        choices=("pseudo_inputs", "hyperparameters", "joint"),
+        default="pseudo_inputs",
+    )
+    ap.add_argument("--residual-subset", type=int, default=4000)
     ap.add_argument("--hyp-subset", type=int, default=1000)
     ap.add_argument("--restarts", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=15)
@@ -232,7 +252,8 @@ def main() -> None:
     print(
         f"cart-pole transitions, D = 6 inputs, E = 4 outputs, M = {args.M}, held-out {len(Xt)}; "
         f"restarts = {args.restarts}, max_iter = {args.max_iter}, inducing_max_iter = "
-        f"{args.inducing_max_iter}, hyp_subset = {args.hyp_subset}"
+        f"{args.inducing_max_iter}, hyp_subset = {args.hyp_subset}, inducing_init = "
+        f"{args.inducing_init}, inducing_train = {args.inducing_train}"
     )
     models = {}
     for n in args.n:

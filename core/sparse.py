@@ -38,9 +38,10 @@ Contents
 * :func:`fitc_nll` -- FITC negative log marginal likelihood of one output, with its gradient
   with respect to the pseudo-inputs and the hyperparameters.
 * :func:`fit_sparse` -- training of the pseudo-inputs (hyperparameters held, as the
-  reference) or of both jointly, by L-BFGS-B.
+  reference), of the hyperparameters (pseudo-inputs held) or of both jointly, by L-BFGS-B.
 * :func:`initial_inducing` -- the first pseudo-inputs: a seeded random subset of the training
-  inputs or a farthest-point selection among them, or a warm start completed by one.
+  inputs, a farthest-point selection among them, or a greedy selection by the residual of a
+  posterior mean (:func:`residual_inducing`), or a warm start completed by one.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from core.gp import (
     SEModel,
     _chol,
     _chol_inverse,
+    _chol_solve,
     _readonly,
     _split,
     _validate_se,
@@ -75,6 +77,8 @@ __all__ = [
     "fit_sparse",
     "fitc_nll",
     "initial_inducing",
+    "posterior_mean",
+    "residual_inducing",
 ]
 
 #: Relative jitter ρ of Kmm (times α²), part of the sparse model's definition.
@@ -380,6 +384,9 @@ def initial_inducing(
     *,
     method: str = "random",
     scale: np.ndarray | None = None,
+    hyp: np.ndarray | None = None,
+    values: np.ndarray | None = None,
+    warm_values: np.ndarray | None = None,
 ) -> np.ndarray:
     """The first pseudo-inputs of a training, of shape (min(M, n), D).
 
@@ -395,16 +402,27 @@ def initial_inducing(
     warm : ndarray of shape (M', D), optional
         The previous model's pseudo-inputs: its first min(M', M) rows are kept and the rest
         are chosen from X.
-    method : {"random", "farthest"}
+    method : {"random", "farthest", "residual"}
         ``random``: a random subset of the training inputs (the reference's start).
         ``farthest``: greedy farthest-point selection in the distance
         ``‖(x - x') / scale‖``: each new pseudo-input is the training input farthest from
         those chosen so far (from the warm rows, if any, else from one input drawn by
         ``rng``), which spreads them over the region the data cover instead of
         concentrating them where the data are dense.
+        ``residual``: :func:`residual_inducing` on ``values`` (deterministic; ``rng`` unused):
+        each new pseudo-input is the training input where the kernel interpolant of the
+        mean on those chosen so far is furthest from it, which puts them where the
+        function the model has learned changes, not only where the data are.
     scale : ndarray of shape (D,), optional
         Length scales of the distance for ``farthest`` (e.g. the smallest length scale of
         each input over the outputs); default: ones.
+    hyp : ndarray of shape (E, D + 2), optional
+        ``residual`` only (required): the hyperparameters of each output's kernel.
+    values : ndarray of shape (n, E), optional
+        ``residual`` only (required): the function whose residual drives the selection, at X
+        (the posterior mean of a GP, :func:`posterior_mean`).
+    warm_values : ndarray of shape (M', E), optional
+        ``residual`` with ``warm`` only (required): the function at the warm rows.
 
     Returns
     -------
@@ -420,8 +438,12 @@ def initial_inducing(
     n, D = X.shape
     if M < 1:
         raise ValueError(f"need at least one pseudo-input, got M = {M}")
-    if method not in ("random", "farthest"):
-        raise ValueError(f"method must be 'random' or 'farthest', got {method!r}")
+    if method not in ("random", "farthest", "residual"):
+        raise ValueError(f"method must be 'random', 'farthest' or 'residual', got {method!r}")
+    if method == "residual" and (
+        hyp is None or values is None or (warm is not None and warm_values is None)
+    ):
+        raise ValueError("method 'residual' needs hyp, values and (with warm rows) warm_values")
     M = min(M, n)
     # 1) warm rows
     keep = np.zeros((0, D)) if warm is None else np.asarray(warm, dtype=float)[:M]
@@ -431,6 +453,9 @@ def initial_inducing(
     if rest == 0:
         return keep.copy()
     # 2) the rest
+    if method == "residual":
+        F_keep = None if keep.shape[0] == 0 else np.asarray(warm_values, dtype=float)[:M]
+        return residual_inducing(X, values, hyp, M, keep, F_keep)
     if method == "random":
         idx = np.sort(rng.choice(n, size=rest, replace=False))
         return np.vstack([keep, X[idx]])
@@ -453,6 +478,169 @@ def initial_inducing(
     return np.vstack([keep, X[np.sort(chosen)]])
 
 
+def posterior_mean(
+    X: np.ndarray, Y: np.ndarray, hyp: np.ndarray, *Z: np.ndarray
+) -> list[np.ndarray]:
+    """The full GP's posterior mean ``k(z, X) K̃⁻¹ y`` per output at each array of inputs.
+
+    The mean of :class:`core.gp.GP` (docs/maths.md §gp-model) without its E n × n inverses:
+    one Cholesky factorisation of K̃_a at a time (with the same growing jitter), so the
+    memory is two n × n arrays whatever E is.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, D)
+    Y : ndarray of shape (n, E)
+    hyp : ndarray of shape (E, D + 2)
+    *Z : ndarray of shape (k_i, D)
+        The inputs to predict at.
+
+    Returns
+    -------
+    list of ndarray of shape (k_i, E)
+
+    Raises
+    ------
+    core.gp.GPError
+        Where K̃_a cannot be factorised even with jitter.
+    """
+    X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
+    H = np.asarray(hyp, dtype=float)
+    n, D = X.shape
+    centre = X.mean(axis=0)
+    Xc = X - centre
+    out = [np.empty((np.shape(z)[0], Y.shape[1])) for z in Z]
+    for a in range(Y.shape[1]):
+        log_ell, log_sf, log_sn = _split(H[a], D)
+        sf2 = np.exp(2.0 * log_sf)
+        with np.errstate(over="ignore", invalid="ignore"):
+            Kt = se_kernel(Xc, Xc, log_ell, sf2)
+            Kt[np.diag_indices(n)] += np.exp(2.0 * log_sn)
+        L, _ = cholesky_jitter(Kt, what=f"GP output {a}: the noisy Gram matrix K̃")
+        del Kt
+        beta = _chol_solve(L, Y[:, a])
+        del L
+        for z, o in zip(Z, out, strict=True):
+            o[:, a] = se_kernel(np.asarray(z, dtype=float) - centre, Xc, log_ell, sf2) @ beta
+    return out
+
+
+#: Conditional variances below this fraction of α² mark a point as already represented by
+#: an output's kernel: a pivot there updates nothing for that output, and a candidate so
+#: represented for every output (a duplicate of a chosen one) is not chosen.
+_PIVOT_TOL = 1e-8
+
+
+def residual_inducing(
+    X: np.ndarray,
+    F: np.ndarray,
+    hyp: np.ndarray,
+    M: int,
+    warm: np.ndarray | None = None,
+    F_warm: np.ndarray | None = None,
+) -> np.ndarray:
+    """Pseudo-inputs chosen greedily where the kernel interpolant of F is worst.
+
+    The f-greedy selection of kernel interpolation, summed over the outputs: with S the
+    points chosen so far and, per output a, its kernel k_a (hyperparameters ``hyp[a]``), the
+    interpolant of F on S is ``k_a(x, S) k_a(S, S)⁻¹ F_a(S)`` and its residual at the
+    training inputs
+
+        r_a = F_a(X) - k_a(X, S) k_a(S, S)⁻¹ F_a(S);
+
+    the next point is the training input of largest ``Σ_a r_a² / α_a²``. With F the posterior
+    mean of a GP trained on (X, Y), the pseudo-inputs go where the mean they must reproduce
+    changes (a fast swing of the pole, say), where a selection by the inputs alone spreads
+    them evenly. Deterministic: ties go to the lowest index.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, D)
+        Training inputs (the candidates).
+    F : ndarray of shape (n, E)
+        The function's values at X.
+    hyp : ndarray of shape (E, D + 2)
+        ``[log ℓ (D), log α, log σ_ε]`` per output (σ_ε unused).
+    M : int
+        Number of pseudo-inputs wanted, warm rows included (at most ``len(warm) + n`` are
+        returned).
+    warm : ndarray of shape (k, D), optional
+        Rows chosen before the greedy ones (the previous model's pseudo-inputs), in order.
+    F_warm : ndarray of shape (k, E), optional
+        The function's values at ``warm`` (required with it).
+
+    Returns
+    -------
+    ndarray of shape (min(M, k + n), D)
+        The warm rows, then the chosen training inputs in the order of X.
+
+    Steps
+    -----
+    1) per output, a pivoted partial Cholesky factor G_a of k_a on [warm; X], with the
+       residual r_a and the conditional variance v_a = k_a(x, x) - Σ_j G_a(x, j)² kept up
+       to date (O(E (k + n) j) for the j-th pivot);
+    2) the warm rows as the first pivots (a row with v_a ≤ tol α_a² updates nothing);
+    3) each further pivot the candidate of largest Σ_a r_a² / α_a² among those not chosen
+       with v_a > tol α_a² for some a (where none is left: the remaining candidates in
+       order, which duplicate chosen ones; a candidate an output's smooth kernel already
+       represents stays a candidate for the others).
+    """
+    X = np.asarray(X, dtype=float)
+    F = np.asarray(F, dtype=float)
+    n, D = X.shape
+    H = np.asarray(hyp, dtype=float)
+    E = H.shape[0]
+    if F.shape != (n, E) or H.shape != (E, D + 2):
+        raise ValueError(
+            f"residual_inducing needs F of shape ({n}, E) and hyp of shape (E, {D + 2}), "
+            f"got {F.shape} and {H.shape}"
+        )
+    Wr = np.zeros((0, D)) if warm is None else np.asarray(warm, dtype=float)
+    k = Wr.shape[0]
+    Fw = np.zeros((0, E)) if k == 0 else np.asarray(F_warm, dtype=float)
+    if Wr.shape != (k, D) or Fw.shape != (k, E):
+        raise ValueError(f"warm rows of shape {Wr.shape} need F_warm of shape ({k}, {E})")
+    M = min(M, k + n)
+    Z = np.vstack([Wr, X])
+    ell, sf2 = np.exp(H[:, :D]), np.exp(2.0 * H[:, D])
+    # 1) factors, residuals and conditional variances on all k + n points
+    G = np.zeros((E, k + n, max(M, 1)))
+    r = np.vstack([Fw, F]).T.copy()  # (E, k + n)
+    v = np.repeat(sf2[:, None], k + n, axis=1)
+    tol = _PIVOT_TOL * sf2
+
+    def pivot(i: int, j: int) -> None:
+        for a in range(E):
+            if v[a, i] <= tol[a]:
+                continue  # already represented: G[a, :, j] stays 0
+            kz = sf2[a] * np.exp(-0.5 * (((Z - Z[i]) / ell[a]) ** 2).sum(axis=1))
+            g = (kz - G[a, :, :j] @ G[a, i, :j]) / np.sqrt(v[a, i])
+            G[a, :, j] = g
+            r[a] -= g * (r[a, i] / g[i])
+            v[a] -= g**2
+            v[a, i] = 0.0  # exactly represented now (not left to round-off)
+            r[a, i] = 0.0
+
+    # 2) the warm rows first
+    for j in range(min(k, M)):
+        pivot(j, j)
+    # 3) greedy pivots among the training inputs
+    free = np.ones(k + n, dtype=bool)
+    free[:k] = False
+    chosen: list[int] = []
+    for j in range(min(k, M), M):
+        ok = free & np.any(v > tol[:, None], axis=0)
+        if not ok.any():  # every remaining candidate duplicates a chosen point
+            chosen.extend(np.flatnonzero(free)[: M - j].tolist())
+            break
+        score = np.where(ok, (r**2 / sf2[:, None]).sum(axis=0), -np.inf)
+        i = int(np.argmax(score))
+        chosen.append(i)
+        free[i] = False
+        pivot(i, j)
+    return np.vstack([Wr[:M], Z[np.sort(np.asarray(chosen, dtype=int))]])
+
+
 @dataclass(frozen=True, eq=False)
 class SparseFitInfo:
     """What :func:`fit_sparse` did.
@@ -462,14 +650,15 @@ class SparseFitInfo:
     nll : ndarray of shape (E,)
         FITC negative log marginal likelihood per output of the kept model (no penalty).
     objective_start, objective : float
-        The minimised objective (Σ_a FITC nll, plus the hyperparameter penalty when training
-        jointly) at the start and at the kept result (``objective <= objective_start``).
+        The minimised objective (Σ_a FITC nll, plus the hyperparameter penalty where the
+        hyperparameters are trained) at the start and at the kept result
+        (``objective <= objective_start``).
     n_evals : int
         Objective evaluations.
     time : float
         Wall-clock seconds.
-    joint : bool
-        Whether the hyperparameters were trained too.
+    train : {"pseudo_inputs", "hyperparameters", "joint"}
+        What was trained (:func:`fit_sparse`), or ``"none"`` for an untrained model.
     """
 
     nll: np.ndarray
@@ -477,7 +666,7 @@ class SparseFitInfo:
     objective: float
     n_evals: int
     time: float
-    joint: bool
+    train: str
 
 
 def fit_sparse(
@@ -487,16 +676,18 @@ def fit_sparse(
     U0: np.ndarray,
     *,
     max_iter: int = 50,
-    joint: bool = False,
+    train: str = "pseudo_inputs",
     ridge: float = RIDGE,
     snr_max: float = 500.0,
     ls_max: float = 100.0,
 ) -> tuple[SparseGP, SparseFitInfo]:
-    """Train the pseudo-inputs (and optionally the hyperparameters) by the FITC likelihood.
+    """Train the pseudo-inputs, the hyperparameters or both by the FITC likelihood.
 
-    The reference's procedure: the hyperparameters come from the full GP (:func:`core.gp.fit`)
-    and are held while the shared pseudo-inputs minimise Σ_a FITC nll_a. With ``joint`` the
-    hyperparameters are trained too, under the full GP's soft penalty
+    The reference's procedure (``train = "pseudo_inputs"``): the hyperparameters come from the
+    full GP (:func:`core.gp.fit`) and are held while the shared pseudo-inputs minimise
+    Σ_a FITC nll_a. ``"hyperparameters"`` holds the pseudo-inputs and trains the
+    hyperparameters on all n points instead (where the full GP's were trained on a subset),
+    ``"joint"`` trains both; these two add the full GP's soft penalty
     (:func:`core.gp.penalty`, relative to the spread of X).
 
     Parameters
@@ -509,8 +700,8 @@ def fit_sparse(
         First pseudo-inputs (:func:`initial_inducing`).
     max_iter : int
         L-BFGS-B iterations (at most 3 · max_iter evaluations).
-    joint : bool
-        Train the hyperparameters jointly with the pseudo-inputs.
+    train : {"pseudo_inputs", "hyperparameters", "joint"}
+        What the likelihood trains.
     ridge : float
         Relative jitter of Kmm (:data:`RIDGE`).
     snr_max, ls_max : float
@@ -523,7 +714,7 @@ def fit_sparse(
 
     Steps
     -----
-    1) the parameter vector ``[U (M D)]`` or ``[U (M D), hyp (E (D + 2))]``;
+    1) the parameter vector ``[U (M D)]``, ``[hyp (E (D + 2))]`` or both;
     2) L-BFGS-B on the objective (:data:`core.gp.FAIL_VALUE` where a factorisation fails);
        a run ending above its start keeps the start;
     3) build the :class:`SparseGP`.
@@ -538,14 +729,21 @@ def fit_sparse(
         raise ValueError(f"fit_sparse needs U0 of shape (M, {D}), got {U0.shape}")
     if max_iter < 1:
         raise ValueError("fit_sparse needs max_iter >= 1")
+    if train not in ("pseudo_inputs", "hyperparameters", "joint"):
+        raise ValueError(
+            f"train must be 'pseudo_inputs', 'hyperparameters' or 'joint', got {train!r}"
+        )
+    train_U, train_H = train != "hyperparameters", train != "pseudo_inputs"
     t0 = time.perf_counter()
     x_std = np.std(X, axis=0)
     x_std = np.where(x_std > 1e-12 * (1.0 + np.max(np.abs(X), axis=0)), x_std, 1.0)
 
     # 1) parameter vector
+    nU = M * D if train_U else 0
+
     def unpack(p):
-        U = p[: M * D].reshape(M, D)
-        H = p[M * D :].reshape(E, D + 2) if joint else H0
+        U = p[:nU].reshape(M, D) if train_U else U0
+        H = p[nU:].reshape(E, D + 2) if train_H else H0
         return U, H
 
     def objective(p):
@@ -558,18 +756,18 @@ def fit_sparse(
                     f += fa
                     gU += dU
                     gH[a] = dh
-                    if joint:
+                    if train_H:
                         pa, gpa = penalty(H[a], x_std, ls_max=ls_max, snr_max=snr_max)
                         f += pa
                         gH[a] += gpa
         except np.linalg.LinAlgError:
             return FAIL_VALUE, np.zeros(p.size)
-        g = np.concatenate([gU.ravel(), gH.ravel()]) if joint else gU.ravel()
+        g = np.concatenate(([gU.ravel()] if train_U else []) + ([gH.ravel()] if train_H else []))
         if not (np.isfinite(f) and np.all(np.isfinite(g))) or f > FAIL_VALUE:
             return FAIL_VALUE, np.zeros(p.size)
         return f, g
 
-    p0 = np.concatenate([U0.ravel(), H0.ravel()]) if joint else U0.ravel().copy()
+    p0 = np.concatenate(([U0.ravel()] if train_U else []) + ([H0.ravel()] if train_H else []))
     # 2) L-BFGS-B, never worse than the start
     f_start = objective(p0)[0]
     res = minimize(
@@ -592,6 +790,6 @@ def fit_sparse(
         objective=f_end,
         n_evals=int(res.nfev) + 1,
         time=time.perf_counter() - t0,
-        joint=joint,
+        train=train,
     )
     return gp, info

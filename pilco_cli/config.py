@@ -421,17 +421,21 @@ class ModelConfig(_Section):
     inducing: int = Field(
         300, ge=1, description="number M of pseudo-inputs of the sparse GP (the reference's 300)"
     )
-    inducing_train: Literal["pseudo_inputs", "joint"] = Field(
+    inducing_train: Literal["pseudo_inputs", "hyperparameters", "joint"] = Field(
         "pseudo_inputs",
         description="what the FITC likelihood trains: the 'pseudo_inputs' with the full GP's "
-        "hyperparameters held (the reference), or both 'joint'ly",
+        "hyperparameters held (the reference), the 'hyperparameters' on all n points with "
+        "the pseudo-inputs held, or both 'joint'ly",
     )
-    inducing_init: Literal["farthest", "random"] = Field(
+    inducing_init: Literal["farthest", "random", "residual"] = Field(
         "farthest",
         description="first pseudo-inputs of the sparse GP: 'farthest'-point selection among "
         "the training inputs (in units of the shortest length scale of each input; more "
-        "accurate on held-out cart-pole transitions in every case measured, README) or a "
-        "'random' subset (the reference)",
+        "accurate than 'random' on held-out cart-pole transitions in every case measured, "
+        "README), a 'random' subset (the reference), or the greedy 'residual' selection: "
+        "each the training input where the kernel interpolant of the full GP's posterior "
+        "mean on those chosen so far is worst (README: with inducing_train = "
+        "'hyperparameters' the most accurate measured)",
     )
     inducing_max_iter: int = Field(
         20,
@@ -446,6 +450,13 @@ class ModelConfig(_Section):
         description="sparse GP only: when n exceeds it, the full GP's hyperparameters are "
         "trained on a seeded random subset of this many training points",
     )
+    residual_subset: int = Field(
+        4000,
+        ge=2,
+        description="inducing_init = 'residual' only: the posterior mean it interpolates is "
+        "the full GP's conditioned on all n training points, or on a seeded random subset of "
+        "this many when n is larger (one Cholesky factorisation of that size per output)",
+    )
 
     @field_validator("targets")
     @classmethod
@@ -456,10 +467,10 @@ class ModelConfig(_Section):
 
     @model_validator(mode="after")
     def _joint_needs_training(self) -> ModelConfig:
-        if self.inducing_train == "joint" and self.inducing_max_iter == 0:
+        if self.inducing_train != "pseudo_inputs" and self.inducing_max_iter == 0:
             raise ValueError(
-                "model.inducing_train = 'joint' trains the hyperparameters with the "
-                "pseudo-inputs: it needs model.inducing_max_iter >= 1"
+                f"model.inducing_train = '{self.inducing_train}' trains the hyperparameters "
+                "by the FITC likelihood: it needs model.inducing_max_iter >= 1"
             )
         return self
 

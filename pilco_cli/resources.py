@@ -164,7 +164,14 @@ class Available:
 
 
 def fit_estimate(
-    n: int, D: int, E: int, *, M: int | None = None, n_hyp: int | None = None, stage: str = "fit"
+    n: int,
+    D: int,
+    E: int,
+    *,
+    M: int | None = None,
+    n_hyp: int | None = None,
+    n_mean: int | None = None,
+    stage: str = "fit",
 ) -> Estimate:
     """Peak memory of ``pilco fit``: training E GP outputs on n points of D inputs.
 
@@ -176,7 +183,9 @@ def fit_estimate(
     hyperparameters on ``n_hyp`` points (a subset; None: all n), so its n x n matrices are
     n_hyp x n_hyp, and then holds :data:`_FITC_NM` n x M and :data:`_FITC_MM` E x M x M
     arrays of the FITC likelihood, its gradient and the sparse model
-    (:mod:`core.sparse`).
+    (:mod:`core.sparse`). The residual selection (``n_mean``: the points its posterior mean
+    is conditioned on) adds that mean's two n_mean x n_mean arrays and its n x n_mean
+    kernel (:func:`core.sparse.posterior_mean`), and the E x n x M factor of the selection.
 
     Returns
     -------
@@ -187,6 +196,8 @@ def fit_estimate(
     nn = FLOAT * m * m * k
     if M is not None:
         nn += FLOAT * (n * M * (_FITC_NM + D) + E * M * M * _FITC_MM)
+    if M is not None and n_mean is not None:
+        nn += FLOAT * (2 * n_mean * n_mean + n * n_mean + E * (n + M) * M)
     linear = FLOAT * n * (D + E) * 8
     sparse = f", M = {M} pseudo-inputs (hyperparameters on {m} points)" if M is not None else ""
     return Estimate(

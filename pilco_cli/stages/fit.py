@@ -27,16 +27,18 @@ min(model.inducing, n) pseudo-inputs shared by the outputs, :mod:`core.sparse`) 
 the ridge, :data:`core.sparse.RIDGE`), as the reference does not train FITC then. A sparse fit
 is the reference's two phases: the full GP's hyperparameters as above -- on a random subset of
 ``model.hyp_subset`` points when n exceeds it --, then the pseudo-inputs by the FITC likelihood
-with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``) or both
+with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``), the
+hyperparameters on all n points with the pseudo-inputs held (``"hyperparameters"``) or both
 (``"joint"``). The subset and the first pseudo-inputs are drawn from a second generator
 ``RunDir.rng("fit", III, 1)`` (the full GP's stream is the same as for a full fit); the first
 pseudo-inputs are the previous iteration's model's (when it is sparse and its fit is done),
-completed by random training inputs when M grew. model.json records ``model_kind``, ``M``, the
-FITC NLL per output (``nll``), the full GP's NLL on all n points at its hyperparameters
-(``nll_full``) and their difference ``nll_gap`` = Σ nll - Σ nll_full (the reference's "sparse -
-full"). ``"bnn"`` trains DeepPILCO's dropout network instead of a GP
-(:mod:`pilco_cli.deepmodel`, same training pairs, same model.npz + model.json names, kind
-``pilco.bnn``).
+completed by ``model.inducing_init``'s selection when M grew (``"residual"``: the greedy
+selection on the full GP's posterior mean, :func:`core.sparse.residual_inducing`).
+model.json records ``model_kind``, ``M``, the FITC NLL per output (``nll``), the full GP's
+NLL on all n points at its hyperparameters (``nll_full``) and their difference ``nll_gap`` =
+Σ nll - Σ nll_full (the reference's "sparse - full"). ``"bnn"`` trains DeepPILCO's dropout
+network instead of a GP (:mod:`pilco_cli.deepmodel`, same training pairs, same model.npz +
+model.json names, kind ``pilco.bnn``).
 
 Idempotence
 -----------
@@ -62,7 +64,7 @@ from rich.table import Table
 from core.dataset import training_data
 from core.gp import GP, FitInfo, GPError, neg_log_likelihood
 from core.gp import fit as gp_fit
-from core.sparse import SparseFitInfo, SparseGP, fit_sparse, initial_inducing
+from core.sparse import SparseFitInfo, SparseGP, fit_sparse, initial_inducing, posterior_mean
 from pilco_cli.artifacts import gp_input_names, read_model, save_model, training_set_hash
 from pilco_cli.config import ModelConfig
 from pilco_cli.deepmodel import fit_bnn
@@ -372,8 +374,10 @@ def fit(
     sparse = mc.kind == "sparse" or (mc.kind == "auto" and n > mc.inducing)
     M = min(mc.inducing, n) if sparse else None
     subset = mc.hyp_subset if sparse and n > mc.hyp_subset else None
+    n_mean = min(n, mc.residual_subset) if sparse and mc.inducing_init == "residual" else None
     check_memory(
-        fit_estimate(n, D, E, M=M, n_hyp=subset, stage=f"fit of iteration {it}"), max_memory
+        fit_estimate(n, D, E, M=M, n_hyp=subset, n_mean=n_mean, stage=f"fit of iteration {it}"),
+        max_memory,
     )
     typer.echo(
         f"iteration {it}: fitting {E} GP output(s) on n = {n} transitions from "
@@ -386,7 +390,7 @@ def fit(
                 if M == n
                 else " (warm start)"
                 if warm_U is not None
-                else " (random subset)"
+                else f" ({mc.inducing_init} selection)"
             )
             + (f", hyperparameters on a random subset of {subset} points" if subset else "")
             if sparse
@@ -526,7 +530,7 @@ def _fit_sparse(
     mc: ModelConfig,
     console: Console,
 ) -> tuple[SparseGP, np.ndarray, dict]:
-    """The sparse phase of a fit: pseudo-inputs (and, if joint, hyperparameters) by FITC.
+    """The sparse phase of a fit: pseudo-inputs and/or hyperparameters by FITC.
 
     Parameters
     ----------
@@ -561,8 +565,10 @@ def _fit_sparse(
     Steps
     -----
     1) the first pseudo-inputs (:func:`core.sparse.initial_inducing` by
-       ``model.inducing_init``, in the distance of the shortest length scale of each input
-       over the outputs; warm if given); with
+       ``model.inducing_init``: ``farthest`` in the distance of the shortest length scale of
+       each input over the outputs, ``residual`` on the posterior mean of the full GP with
+       hyperparameters H, conditioned on all n points or on a seeded subset of
+       ``model.residual_subset`` of them; warm if given); with
        M = n the training inputs themselves, and no training (step 2 skipped: the sparse
        model is then the full GP up to the ridge);
     2) :func:`core.sparse.fit_sparse`, unless ``model.inducing_max_iter`` is 0 (the first
@@ -576,7 +582,7 @@ def _fit_sparse(
         t0 = time.perf_counter()
         gp = SparseGP(X, Y, U, H[:, :D], H[:, D], H[:, D + 1])
         nll = gp.neg_log_likelihoods()
-        info = SparseFitInfo(nll, float(nll.sum()), float(nll.sum()), 0, 0.0, False)
+        info = SparseFitInfo(nll, float(nll.sum()), float(nll.sum()), 0, 0.0, "none")
         return gp, replace(info, time=time.perf_counter() - t0)
 
     if M == n:
@@ -586,7 +592,27 @@ def _fit_sparse(
     else:
         # 1) first pseudo-inputs
         scale = np.exp(H[:, :D].min(axis=0))  # the shortest length scale of each input
-        U0 = initial_inducing(X, M, rng, warm=warm_U, method=mc.inducing_init, scale=scale)
+        values = warm_values = None
+        if mc.inducing_init == "residual":
+            rows = (
+                np.sort(rng.choice(n, size=mc.residual_subset, replace=False))
+                if n > mc.residual_subset
+                else slice(None)
+            )
+            at = (X,) if warm_U is None else (X, warm_U)
+            values, *rest = posterior_mean(X[rows], Y[rows], H, *at)
+            warm_values = rest[0] if rest else None
+        U0 = initial_inducing(
+            X,
+            M,
+            rng,
+            warm=warm_U,
+            method=mc.inducing_init,
+            scale=scale,
+            hyp=H,
+            values=values,
+            warm_values=warm_values,
+        )
         init = "warm" if warm_U is not None else mc.inducing_init
     if M < n and mc.inducing_max_iter == 0:
         # 2) no training asked: the first pseudo-inputs as they are
@@ -595,7 +621,7 @@ def _fit_sparse(
         # 2) FITC training
         kw = {
             "max_iter": mc.inducing_max_iter,
-            "joint": mc.inducing_train == "joint",
+            "train": mc.inducing_train,
             "snr_max": mc.snr_max,
             "ls_max": mc.lengthscale_max_factor,
         }

@@ -118,6 +118,17 @@ def test_the_estimate_of_a_sparse_fit_bounds_its_peak(cli, write, tmp_path):
     assert est < fit_estimate(n, D + A + F, D).bytes
 
 
+def test_the_estimate_of_a_residual_selection_bounds_its_peak(cli, write, tmp_path):
+    """The residual selection's posterior mean on n_mean of the n points, then FITC."""
+    sets = ("model.kind=sparse", "model.inducing=40", "model.hyp_subset=150")
+    residual = ("model.inducing_init=residual", "model.residual_subset=300")
+    run = pendulum_run(cli, write, tmp_path, 30, 15, *sets, *residual, "model.inducing_max_iter=5")
+    n = 30 * 15
+    peak = traced_peak(fit, run, iteration=1, max_memory="none")
+    est = fit_estimate(n, D + A + F, D, M=40, n_hyp=150, n_mean=300).bytes
+    assert peak <= est <= 3 * peak + resources.OVERHEAD, (peak, est)
+
+
 def test_estimates_grow_with_the_sizes():
     small = fit_estimate(1000, 6, 4).bytes
     assert fit_estimate(2000, 6, 4).bytes > 3.5 * (small - resources.OVERHEAD)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from core.gp import GP, neg_log_likelihood, predict
-from core.sparse import SparseGP
+from core.sparse import SparseGP, posterior_mean, residual_inducing
 from pilco_cli.artifacts import load_model
 from pilco_cli.rundir import RunDir
 from tests.cli.conftest import PENDULUM, user_error
@@ -194,7 +194,14 @@ def test_benchmark_helpers_on_a_tiny_problem():
     Xt, Yt = b.transitions(30, seed=1)
     assert not np.isin(Xt[:, 0], X[:, 0]).any()  # other trials
     args = argparse.Namespace(
-        M=10, hyp_subset=40, max_iter=5, restarts=0, inducing_max_iter=5, inducing_init="farthest"
+        M=10,
+        hyp_subset=40,
+        max_iter=5,
+        restarts=0,
+        inducing_max_iter=5,
+        inducing_init="farthest",
+        inducing_train="pseudo_inputs",
+        residual_subset=30,
     )
     sp, evals, t_hyp, t_u, peak, n_hyp = b.train_sparse(X, Y, args)
     assert isinstance(sp, SparseGP) and sp.M == 10 and n_hyp == 40 and evals >= 1
@@ -213,6 +220,14 @@ def test_benchmark_helpers_on_a_tiny_problem():
     sp, evals, *_ = b.train_sparse(X, Y, args)
     assert evals == 0 and sp.M == 10 and not np.array_equal(sp.U, U_trained)
     assert np.isin(sp.U, X).all(axis=1).all()  # training inputs
+    # the residual selection (its mean on a subset of 30 points), hyperparameters trained
+    args.inducing_init, args.inducing_train, args.inducing_max_iter = (
+        "residual",
+        "hyperparameters",
+        5,
+    )
+    sp, evals, *_ = b.train_sparse(X, Y, args)
+    assert evals >= 1 and sp.M == 10 and np.isin(sp.U, X).all(axis=1).all()
     args.M = 60  # M >= n: the training inputs, untrained
     sp, evals, *_ = b.train_sparse(X, Y, args)
     assert evals == 0 and np.array_equal(sp.U, X)
@@ -294,3 +309,28 @@ def test_joint_training_of_pseudo_inputs_and_hyperparameters(cli, tmp_path):
     ]
     assert not np.allclose(full, [doc["nll_full"][o] for o in doc["output_names"]])
     assert doc["fit"]["sparse"]["objective"] <= doc["fit"]["sparse"]["objective_start"]
+
+
+def test_residual_selection_and_hyperparameter_training(cli, tmp_path):
+    """model.inducing_init = 'residual': the pseudo-inputs are core.sparse's greedy selection
+    on the full GP's posterior mean (checked against it, untrained); inducing_train =
+    'hyperparameters' then holds them and moves the hyperparameters only."""
+    sets = ("model.kind=sparse", "model.inducing=6", "model.inducing_init=residual")
+    run0 = make_run(cli, tmp_path, *sets, "model.inducing_max_iter=0", name="R0")
+    runh = make_run(cli, tmp_path, *sets, "model.inducing_train=hyperparameters", name="RH")
+    ok(cli("fit", run0))
+    ok(cli("fit", runh))
+    sp0 = load_model(run0 / "iter-001" / "model.npz")
+    sph = load_model(runh / "iter-001" / "model.npz")
+    H = sp0.hyp_matrix()  # untrained: the full GP's hyperparameters
+    (F,) = posterior_mean(sp0.X, sp0.Y, H, sp0.X)
+    np.testing.assert_array_equal(sp0.U, residual_inducing(sp0.X, F, H, 6))
+    doc0, doch = model_doc(run0, 1)["fit"]["sparse"], model_doc(runh, 1)["fit"]["sparse"]
+    assert (doc0["init"], doch["init"], doch["train"]) == (
+        "residual",
+        "residual",
+        "hyperparameters",
+    )
+    np.testing.assert_array_equal(sph.U, sp0.U)  # held
+    assert not np.allclose(sph.hyp_matrix(), H)
+    assert doch["objective"] < doch["objective_start"]

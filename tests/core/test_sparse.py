@@ -1,7 +1,8 @@
 """Tests of core.sparse: the FITC likelihood and its gradient, the sparse predictive and blocks.
 
 Tolerances (stated once, as tests/core/test_gp.py):
-* derivatives: central differences, relative error <= 1e-6 (tests/blockcheck.max_rel_err);
+* derivatives: central (five-point for the blocks) differences, relative error <= 1e-6
+  (tests/blockcheck.max_rel_err);
 * moments: 1e5 Monte-Carlo samples of the sparse predictive, within 3 standard errors;
 * M = n with U = X: equal to the full GP to 1e-8, with the ridge (the documented jitter of
   Kmm, core.sparse.RIDGE) set to 1e-14 instead of its default 1e-6.
@@ -13,7 +14,14 @@ import pytest
 from core.gp import GP, MODES, GPBlock, predict
 from core.kernels import se_kernel
 from core.moments import Block
-from core.sparse import SparseGP, fit_sparse, fitc_nll, initial_inducing
+from core.sparse import (
+    SparseGP,
+    fit_sparse,
+    fitc_nll,
+    initial_inducing,
+    posterior_mean,
+    residual_inducing,
+)
 from tests.blockcheck import assert_psd, fd_block_5pt, max_rel_err, mc_check, random_gaussian
 
 TOL = 1e-6
@@ -290,21 +298,137 @@ def test_farthest_point_inducing_inputs():
         initial_inducing(X, 5, rng, method="farthest", scale=np.array([1.0, 0.0]))
 
 
-@pytest.mark.parametrize("joint", [False, True])
-def test_fit_sparse_lowers_the_fitc_nll(joint):
+@pytest.mark.parametrize("train", ["pseudo_inputs", "hyperparameters", "joint"])
+def test_fit_sparse_lowers_the_fitc_nll(train):
     rng = np.random.default_rng(14)
     X, Y = _data(rng, n=80, D=2, E=2)
     H = _hyp(rng, 2, 2)
     U0 = initial_inducing(X, 8, rng)
-    sp, info = fit_sparse(X, Y, H, U0, max_iter=30, joint=joint)
-    assert isinstance(sp, SparseGP) and sp.M == 8 and info.joint == joint
+    sp, info = fit_sparse(X, Y, H, U0, max_iter=30, train=train)
+    assert isinstance(sp, SparseGP) and sp.M == 8 and info.train == train
     start = sum(fitc_nll(U0, H[a], X, Y[:, a], grad=False)[0] for a in range(2))
     assert sp.neg_log_likelihoods().sum() < start - 1.0
     assert info.objective <= info.objective_start
     np.testing.assert_allclose(info.nll, sp.neg_log_likelihoods())
-    if joint:
-        assert not np.allclose(sp.hyp_matrix(), H)
-    else:
+    if train == "pseudo_inputs":
         np.testing.assert_array_equal(sp.hyp_matrix(), H)  # hyperparameters held
-    again, _ = fit_sparse(X, Y, H, U0, max_iter=30, joint=joint)
+    else:
+        assert not np.allclose(sp.hyp_matrix(), H)
+    if train == "hyperparameters":
+        np.testing.assert_array_equal(sp.U, U0)  # pseudo-inputs held
+    else:
+        assert not np.allclose(sp.U, U0)
+    again, _ = fit_sparse(X, Y, H, U0, max_iter=30, train=train)
     np.testing.assert_array_equal(again.U, sp.U)  # deterministic
+    np.testing.assert_array_equal(again.hyp_matrix(), sp.hyp_matrix())
+    with pytest.raises(ValueError, match="train must be"):
+        fit_sparse(X, Y, H, U0, max_iter=30, train="both")
+
+
+# ------------------------------------------------------------------------------------------
+# the residual selection (f-greedy kernel interpolation of the posterior mean)
+# ------------------------------------------------------------------------------------------
+
+
+def _se(A, B, h):
+    D = A.shape[1]
+    return np.exp(2 * h[D]) * np.exp(
+        -0.5 * (((A[:, None, :] - B[None, :, :]) / np.exp(h[:D])) ** 2).sum(-1)
+    )
+
+
+def _residual_greedy_by_solves(X, F, H, M, warm=None, F_warm=None):
+    """The selection written out: at each step, solve for every output's interpolant."""
+    E = H.shape[0]
+    S = np.zeros((0, X.shape[1])) if warm is None else warm.copy()
+    FS = np.zeros((0, E)) if warm is None else F_warm.copy()
+    chosen = []
+    while S.shape[0] < M:
+        score = np.zeros(len(X))
+        for a in range(E):
+            r = F[:, a].copy()
+            if S.shape[0]:
+                r -= _se(X, S, H[a]) @ np.linalg.solve(_se(S, S, H[a]), FS[:, a])
+            score += r**2 / np.exp(2 * H[a, X.shape[1]])
+        score[chosen] = -np.inf
+        i = int(np.argmax(score))
+        chosen.append(i)
+        S, FS = np.vstack([S, X[i]]), np.vstack([FS, F[i]])
+    return chosen
+
+
+def test_residual_selection_is_the_greedy_interpolation_of_the_mean():
+    """Each pick is the input of largest summed squared residual of the interpolant of F on
+    the points chosen before it (checked against explicit solves), warm rows first."""
+    rng = np.random.default_rng(31)
+    X, Y = _data(rng, n=60, D=2, E=2)
+    H = _hyp(rng, 2, 2)
+    (F,) = posterior_mean(X, Y, H, X)
+    U = residual_inducing(X, F, H, 7)
+    ref = _residual_greedy_by_solves(X, F, H, 7)
+    np.testing.assert_array_equal(U, X[np.sort(ref)])
+    # the first pick: the largest Σ_a F_a² / α_a² (nothing chosen yet)
+    assert ref[0] == int(np.argmax((F**2 / np.exp(2 * H[:, 2])).sum(1)))
+    # warm rows (not training inputs) are kept in order and the rest chosen given them
+    warm = rng.normal(size=(3, 2))
+    (Fw,) = posterior_mean(X, Y, H, warm)
+    U = residual_inducing(X, F, H, 7, warm, Fw)
+    np.testing.assert_array_equal(U[:3], warm)
+    ref = _residual_greedy_by_solves(X, F, H, 7, warm, Fw)
+    np.testing.assert_array_equal(U[3:], X[np.sort(ref)])
+    # through initial_inducing: the same, and no random draw (any generator, the same rows)
+    U2 = initial_inducing(
+        X,
+        7,
+        np.random.default_rng(0),
+        warm=warm,
+        method="residual",
+        hyp=H,
+        values=F,
+        warm_values=Fw,
+    )
+    np.testing.assert_array_equal(U2, U)
+    with pytest.raises(ValueError, match="needs hyp, values"):
+        initial_inducing(X, 7, rng, method="residual", hyp=H)
+
+
+def test_residual_selection_with_duplicates_and_m_at_least_n():
+    """Duplicated inputs are not chosen twice while others are left; M >= n gives every
+    input; an interpolated F has no residual left at the chosen points."""
+    rng = np.random.default_rng(32)
+    X0, Y0 = _data(rng, n=10, D=2, E=2)
+    X, Y = np.vstack([X0, X0[:4]]), np.vstack([Y0, Y0[:4]])
+    H = _hyp(rng, 2, 2)
+    (F,) = posterior_mean(X, Y, H, X)
+    U = residual_inducing(X, F, H, 10)
+    assert np.unique(U, axis=0).shape[0] == 10  # the 10 distinct inputs, each once
+    U = residual_inducing(X, F, H, 30)
+    assert U.shape == (14, 2) and np.all(np.isfinite(U))
+    np.testing.assert_array_equal(np.unique(U, axis=0), np.unique(X, axis=0))
+
+
+def test_posterior_mean_is_the_full_gps():
+    rng = np.random.default_rng(33)
+    X, Y = _data(rng, n=30, D=3, E=2)
+    H = _hyp(rng, 3, 2)
+    Z = rng.normal(size=(9, 3))
+    gp = GP(X, Y, H[:, :3], H[:, 3], H[:, 4])
+    a, b = posterior_mean(X, Y, H, Z, X[:5])
+    np.testing.assert_allclose(a, predict(gp, Z).mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(b, predict(gp, X[:5]).mean, rtol=1e-10, atol=1e-12)
+
+
+def test_residual_selection_is_not_stopped_by_a_smooth_output():
+    """An output whose smooth kernel represents every input after a few pivots (ℓ = 50)
+    leaves the others to choose: with its values zero, the selection is the other output's
+    own."""
+    rng = np.random.default_rng(34)
+    X, Y = _data(rng, n=60, D=2, E=1)
+    H1 = _hyp(rng, 2, 1)
+    (F1,) = posterior_mean(X, Y, H1, X)
+    smooth = np.array([[np.log(50.0), np.log(50.0), 0.0, np.log(0.1)]])
+    H = np.vstack([smooth, H1])
+    F = np.column_stack([np.zeros(len(X)), F1[:, 0]])
+    U = residual_inducing(X, F, H, 15)
+    np.testing.assert_array_equal(U, residual_inducing(X, F1, H1, 15))
+    np.testing.assert_array_equal(U, X[np.sort(_residual_greedy_by_solves(X, F1, H1, 15))])
