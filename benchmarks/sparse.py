@@ -11,12 +11,13 @@ For each n (default 300, 1000, 2000, 4000) and M = 300 it prints:
 * training time: the full GP (:func:`core.gp.fit`, all n points; run in a child process and
   given up after ``--full-limit`` = 300 s) and the sparse GP as ``pilco fit`` trains it: the
   full GP's hyperparameters (on a random subset of ``--hyp-subset`` = 1000 points when n is
-  larger), then the pseudo-inputs (first chosen by ``--inducing-init``, farthest-point by
-  default; ``residual``: the greedy selection on the full GP's posterior mean, conditioned
-  on all n points or on ``--residual-subset`` of them) trained by the FITC likelihood
-  (:func:`core.sparse.fit_sparse`, ``--inducing-train`` = pseudo_inputs with the
-  hyperparameters held, ``--inducing-max-iter`` = 20 iterations, 0 for none; with M >= n
-  the training inputs, untrained); the two phases are shown separately;
+  larger), then the pseudo-inputs (chosen by ``--inducing-init``, by default ``residual``:
+  the greedy selection on the full GP's posterior mean, conditioned on all n points or on
+  ``--residual-subset`` of them; or ``farthest``, ``random``) and the FITC likelihood
+  (:func:`core.sparse.fit_sparse`: ``--inducing-train`` = hyperparameters with the
+  pseudo-inputs held, ``--inducing-max-iter`` = 40 iterations, 0 for none; with M >= n the
+  training inputs, untrained), as ``pilco fit``'s defaults; the two phases are shown
+  separately;
 * one moment-matching call (:class:`core.gp.GPBlock`, ``moment_matching``) at a Gaussian
   input, without and with derivatives (median of repeated calls), and at the end all of them
   again back to back (the machine's load varies over a run);
@@ -228,14 +229,14 @@ def main() -> None:
     ap.add_argument("--M", type=int, default=300)
     ap.add_argument("--full-limit", type=float, default=300.0, help="seconds")
     ap.add_argument("--max-iter", type=int, default=300)
-    ap.add_argument("--inducing-max-iter", type=int, default=20)
+    ap.add_argument("--inducing-max-iter", type=int, default=40)
     ap.add_argument(
-        "--inducing-init", choices=("farthest", "random", "residual"), default="farthest"
+        "--inducing-init", choices=("farthest", "random", "residual"), default="residual"
     )
     ap.add_argument(
         "--inducing-train",
         choices=("pseudo_inputs", "hyperparameters", "joint"),
-        default="pseudo_inputs",
+        default="hyperparameters",
     )
     ap.add_argument("--residual-subset", type=int, default=4000)
     ap.add_argument("--hyp-subset", type=int, default=1000)

@@ -422,27 +422,27 @@ class ModelConfig(_Section):
         300, ge=1, description="number M of pseudo-inputs of the sparse GP (the reference's 300)"
     )
     inducing_train: Literal["pseudo_inputs", "hyperparameters", "joint"] = Field(
-        "pseudo_inputs",
-        description="what the FITC likelihood trains: the 'pseudo_inputs' with the full GP's "
-        "hyperparameters held (the reference), the 'hyperparameters' on all n points with "
-        "the pseudo-inputs held, or both 'joint'ly",
+        "hyperparameters",
+        description="what the FITC likelihood trains: the 'hyperparameters' on all n points "
+        "with the pseudo-inputs held (with the residual selection the most accurate "
+        "measured, README), the 'pseudo_inputs' with the full GP's hyperparameters held "
+        "(the reference), or both 'joint'ly",
     )
     inducing_init: Literal["farthest", "random", "residual"] = Field(
-        "farthest",
-        description="first pseudo-inputs of the sparse GP: 'farthest'-point selection among "
-        "the training inputs (in units of the shortest length scale of each input; more "
-        "accurate than 'random' on held-out cart-pole transitions in every case measured, "
-        "README), a 'random' subset (the reference), or the greedy 'residual' selection: "
-        "each the training input where the kernel interpolant of the full GP's posterior "
-        "mean on those chosen so far is worst (README: with inducing_train = "
-        "'hyperparameters' the most accurate measured)",
+        "residual",
+        description="first pseudo-inputs of the sparse GP: the greedy 'residual' selection "
+        "(each the training input where the kernel interpolant of the full GP's posterior "
+        "mean on those chosen so far is worst; the most accurate measured, README), "
+        "'farthest'-point selection among the training inputs (in units of the shortest "
+        "length scale of each input) or a 'random' subset (the reference)",
     )
     inducing_max_iter: int = Field(
-        20,
+        40,
         ge=0,
-        description="L-BFGS-B iterations of the sparse GP's FITC training (20: on held-out "
-        "cart-pole transitions more were no more accurate, README; 0: the first pseudo-inputs "
-        "are kept untrained, which was more accurate there in mean squared error, README)",
+        description="L-BFGS-B iterations of the sparse GP's FITC training (40: with the "
+        "residual selection, 20 left the d_x error of the hyperparameter subset, README; 0: "
+        "no FITC training, the first pseudo-inputs and the full GP's hyperparameters as "
+        "they are, whatever inducing_train says)",
     )
     hyp_subset: int = Field(
         1000,
@@ -464,15 +464,6 @@ class ModelConfig(_Section):
         if v is not None and (not v or len(set(v)) != len(v)):
             raise ValueError("must be a non-empty list of distinct state names")
         return v
-
-    @model_validator(mode="after")
-    def _joint_needs_training(self) -> ModelConfig:
-        if self.inducing_train != "pseudo_inputs" and self.inducing_max_iter == 0:
-            raise ValueError(
-                f"model.inducing_train = '{self.inducing_train}' trains the hyperparameters "
-                "by the FITC likelihood: it needs model.inducing_max_iter >= 1"
-            )
-        return self
 
 
 class PolicyConfig(_Section):

@@ -557,10 +557,12 @@ def _fit_sparse(
     nll : ndarray of shape (E,)
         FITC NLL per output.
     doc : dict
-        ``init`` ("warm", "random", "farthest" or "training_inputs"), ``train``, ``max_iter``,
-        ``hyp_subset`` (size or None), ``n_evals``, ``seconds``, ``objective_start``,
-        ``objective``, ``nll_full`` (per output, None where K̃ cannot be factorised) and
-        ``nll_gap`` (Σ nll - Σ nll_full, or None).
+        ``init`` ("warm", "random", "farthest", "residual" or "training_inputs"), ``train``,
+        ``max_iter``, ``hyp_subset`` (size or None), ``n_evals``, ``seconds``,
+        ``objective_start``, ``objective``, ``hyp_full`` (the full GP's hyperparameters H,
+        E rows of ``[log ℓ (D), log α, log σ_ε]``, where the FITC training started), ``nll_full``
+        (per output at H, None where K̃ cannot be factorised) and ``nll_gap`` (Σ nll -
+        Σ nll_full, or None).
 
     Steps
     -----
@@ -657,6 +659,7 @@ def _fit_sparse(
         "objective": info.objective,
         "nll_full": nll_full,
         "nll_gap": gap,
+        "hyp_full": H.tolist(),
     }
     return gp, info.nll, doc
 

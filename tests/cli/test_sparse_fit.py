@@ -17,7 +17,7 @@ from core.gp import GP, neg_log_likelihood, predict
 from core.sparse import SparseGP, posterior_mean, residual_inducing
 from pilco_cli.artifacts import load_model
 from pilco_cli.rundir import RunDir
-from tests.cli.conftest import PENDULUM, user_error
+from tests.cli.conftest import PENDULUM
 from tests.cli.test_fit import add_policy_trial, make_run, model_doc
 from tests.cli.test_run import DRIVER, check_intact, env, killed_at, npz, ok, stage_state, tiny
 
@@ -68,15 +68,16 @@ def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(auto_run, t
     assert isinstance(load_model(ref / "iter-001" / "model.npz"), GP)
     sp = load_model(ref / "iter-002" / "model.npz")
     assert isinstance(sp, SparseGP) and sp.U.shape == (15, 4)
-    # the recorded NLLs: FITC per output, the full GP's at the same hyperparameters, the gap
+    # the recorded NLLs: FITC per output, the full GP's at its own hyperparameters (recorded:
+    # the FITC training moved the sparse model's), the gap
     nll = sp.neg_log_likelihoods()
     np.testing.assert_allclose([d2["nll"][o] for o in d2["output_names"]], nll, rtol=1e-12)
-    full = [
-        neg_log_likelihood(sp.hyp_matrix()[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(2)
-    ]
+    H = np.asarray(d2["fit"]["sparse"]["hyp_full"])
+    assert H.shape == (2, 6) and not np.allclose(H, sp.hyp_matrix())
+    full = [neg_log_likelihood(H[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(2)]
     np.testing.assert_allclose([d2["nll_full"][o] for o in d2["output_names"]], full, rtol=1e-9)
     assert abs(d2["nll_gap"] - (nll.sum() - sum(full))) < 1e-9
-    assert d2["fit"]["model_kind"] == "sparse" and d2["fit"]["sparse"]["init"] == "farthest"
+    assert d2["fit"]["model_kind"] == "sparse" and d2["fit"]["sparse"]["init"] == "residual"
     assert d2["fit"]["sparse"]["hyp_subset"] is None and d2["fit"]["sparse"]["n_evals"] > 1
     figs = RunDir.open(ref).ledger.iterations[2].stages["fit"].figures
     assert figs["model_kind"] == "sparse" and figs["M"] == 15
@@ -120,9 +121,8 @@ def test_sparse_kind_subset_warm_start_and_force(cli, tmp_path):
     assert doc["model_kind"] == "sparse" and doc["M"] == 6
     assert doc["fit"]["sparse"]["hyp_subset"] == 8
     sp = load_model(run / "iter-001" / "model.npz")
-    full = [
-        neg_log_likelihood(sp.hyp_matrix()[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(4)
-    ]
+    H = np.asarray(doc["fit"]["sparse"]["hyp_full"])  # the full GP's, from the subset
+    full = [neg_log_likelihood(H[a], sp.X, sp.Y[:, a], grad=False)[0] for a in range(4)]
     np.testing.assert_allclose([doc["nll_full"][o] for o in doc["output_names"]], full, rtol=1e-9)
     # refitting reproduces the model exactly
     before = npz(run / "iter-001" / "model.npz")
@@ -255,44 +255,33 @@ def test_benchmark_excess_locates_the_extra_error():
 
 
 def test_untrained_pseudo_inputs(cli, tmp_path):
-    """model.inducing_max_iter = 0: the farthest-point pseudo-inputs (training inputs) are
-    kept as chosen, no FITC evaluation; the same run with training moves them. 'joint' with
-    no iterations is refused."""
+    """model.inducing_max_iter = 0: the first pseudo-inputs (training inputs, by the default
+    residual selection) and the full GP's hyperparameters are kept as they are, no FITC
+    evaluation, whatever model.inducing_train says; the same run with training changes the
+    model."""
     docs, models = {}, {}
-    for its in (0, 20):
+    for its, train in ((0, "joint"), (20, "pseudo_inputs")):
         run = make_run(
             cli,
             tmp_path,
             "model.kind=sparse",
             "model.inducing=6",
             f"model.inducing_max_iter={its}",
+            f"model.inducing_train={train}",
             name=f"R{its}",
         )
         ok(cli("fit", run))
         docs[its] = model_doc(run, 1)["fit"]["sparse"]
         models[its] = load_model(run / "iter-001" / "model.npz")
     d0, sp = docs[0], models[0]
-    assert (d0["n_evals"], d0["max_iter"], d0["init"]) == (0, 0, "farthest")
+    assert (d0["n_evals"], d0["max_iter"], d0["init"]) == (0, 0, "residual")
     assert d0["objective"] == d0["objective_start"]
     assert isinstance(sp, SparseGP) and sp.M == 6
     rows = {tuple(x) for x in sp.X}
     assert all(tuple(u) in rows for u in sp.U)  # training inputs, as selected
     assert docs[20]["n_evals"] >= 1 and docs[20]["objective"] < docs[20]["objective_start"]
     assert np.array_equal(models[20].X, sp.X) and not np.array_equal(models[20].U, sp.U)
-    err = user_error(
-        cli(
-            "init",
-            PENDULUM,
-            "--run",
-            tmp_path / "J",
-            "--set",
-            "model.inducing_train=joint",
-            "--set",
-            "model.inducing_max_iter=0",
-        ),
-        "model.inducing_train = 'joint' trains the hyperparameters",
-    )
-    assert "needs model.inducing_max_iter >= 1" in err and not (tmp_path / "J").exists()
+    np.testing.assert_array_equal(models[20].hyp_matrix(), sp.hyp_matrix())  # both the full GP's
 
 
 def test_joint_training_of_pseudo_inputs_and_hyperparameters(cli, tmp_path):
