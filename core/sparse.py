@@ -417,12 +417,13 @@ def initial_inducing(
         Length scales of the distance for ``farthest`` (e.g. the smallest length scale of
         each input over the outputs); default: ones.
     hyp : ndarray of shape (E, D + 2), optional
-        ``residual`` only (required): the hyperparameters of each output's kernel.
+        ``residual`` only (required where rows remain to be chosen): the hyperparameters of
+        each output's kernel.
     values : ndarray of shape (n, E), optional
-        ``residual`` only (required): the function whose residual drives the selection, at X
-        (the posterior mean of a GP, :func:`posterior_mean`).
+        ``residual`` only (required as ``hyp``): the function whose residual drives the
+        selection, at X (the posterior mean of a GP, :func:`posterior_mean`).
     warm_values : ndarray of shape (M', E), optional
-        ``residual`` with ``warm`` only (required): the function at the warm rows.
+        ``residual`` with ``warm`` only (required as ``hyp``): the function at the warm rows.
 
     Returns
     -------
@@ -440,10 +441,6 @@ def initial_inducing(
         raise ValueError(f"need at least one pseudo-input, got M = {M}")
     if method not in ("random", "farthest", "residual"):
         raise ValueError(f"method must be 'random', 'farthest' or 'residual', got {method!r}")
-    if method == "residual" and (
-        hyp is None or values is None or (warm is not None and warm_values is None)
-    ):
-        raise ValueError("method 'residual' needs hyp, values and (with warm rows) warm_values")
     M = min(M, n)
     # 1) warm rows
     keep = np.zeros((0, D)) if warm is None else np.asarray(warm, dtype=float)[:M]
@@ -454,6 +451,8 @@ def initial_inducing(
         return keep.copy()
     # 2) the rest
     if method == "residual":
+        if hyp is None or values is None or (keep.shape[0] and warm_values is None):
+            raise ValueError("method 'residual' needs hyp, values and (with warm rows) warm_values")
         F_keep = None if keep.shape[0] == 0 else np.asarray(warm_values, dtype=float)[:M]
         return residual_inducing(X, values, hyp, M, keep, F_keep)
     if method == "random":

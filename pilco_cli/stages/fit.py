@@ -595,7 +595,8 @@ def _fit_sparse(
         # 1) first pseudo-inputs
         scale = np.exp(H[:, :D].min(axis=0))  # the shortest length scale of each input
         values = warm_values = None
-        if mc.inducing_init == "residual":
+        # the residual selection's mean, unless the warm rows are all the pseudo-inputs
+        if mc.inducing_init == "residual" and (warm_U is None or len(warm_U) < M):
             rows = (
                 np.sort(rng.choice(n, size=mc.residual_subset, replace=False))
                 if n > mc.residual_subset
