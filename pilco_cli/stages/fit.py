@@ -31,9 +31,12 @@ with the hyperparameters held (``model.inducing_train = "pseudo_inputs"``), the
 hyperparameters on all n points with the pseudo-inputs held (``"hyperparameters"``) or both
 (``"joint"``). The subset and the first pseudo-inputs are drawn from a second generator
 ``RunDir.rng("fit", III, 1)`` (the full GP's stream is the same as for a full fit); the first
-pseudo-inputs are the previous iteration's model's (when it is sparse and its fit is done),
-completed by ``model.inducing_init``'s selection when M grew (``"residual"``: the greedy
-selection on the full GP's posterior mean, :func:`core.sparse.residual_inducing`).
+pseudo-inputs are the previous iteration's model's (when it is sparse, its fit is done and
+the FITC training moves them: ``inducing_train`` = ``"pseudo_inputs"`` or ``"joint"``),
+completed by ``model.inducing_init``'s selection when M grew; where they are held (the default
+``"hyperparameters"``, or ``inducing_max_iter`` = 0) they are selected afresh each iteration
+(``"residual"``: the greedy selection on the full GP's posterior mean,
+:func:`core.sparse.residual_inducing`).
 model.json records ``model_kind``, ``M``, the FITC NLL per output (``nll``), the full GP's
 NLL on all n points at its hyperparameters (``nll_full``) and their difference ``nll_gap`` =
 Σ nll - Σ nll_full (the reference's "sparse - full"). ``"bnn"`` trains DeepPILCO's dropout
@@ -360,7 +363,11 @@ def fit(
                 f"`pilco fit {arg(rd.path)} --iteration {it - 1} --force`"
             )
         H0 = np.column_stack([prev["log_ell"], prev["log_sf"], prev["log_sn"]])
-        warm_U = prev.get("U")
+        # the pseudo-inputs start from the previous ones only where FITC moves them; held
+        # (inducing_train = "hyperparameters" or no iterations) they would never follow the
+        # data, so they are selected afresh from this iteration's training inputs
+        moves_U = mc.inducing_train != "hyperparameters" and mc.inducing_max_iter > 0
+        warm_U = prev.get("U") if moves_U else None
         init = {
             "kind": "warm",
             "iteration": it - 1,

@@ -129,13 +129,33 @@ def test_sparse_kind_subset_warm_start_and_force(cli, tmp_path):
     ok(cli("fit", run, "--force"))
     after = npz(run / "iter-001" / "model.npz")
     assert all(np.array_equal(before[k], after[k]) for k in before)
-    # iteration 2 starts from iteration 1's pseudo-inputs
+    # iteration 2: the default holds the pseudo-inputs, so they are selected afresh from the
+    # 20 points (the hyperparameters start warm from iteration 1's)
+    add_policy_trial(run, 1)
+    out = ok(cli("fit", run))
+    assert "(residual selection)" in out
+    doc2 = model_doc(run, 2)
+    assert doc2["fit"]["sparse"]["init"] == "residual" and doc2["fit"]["init"]["kind"] == "warm"
+    assert doc2["M"] == 6 and doc2["n"] == 20
+    sp2 = load_model(run / "iter-002" / "model.npz")
+    H = np.asarray(doc2["fit"]["sparse"]["hyp_full"])
+    (F,) = posterior_mean(sp2.X, sp2.Y, H, sp2.X)
+    np.testing.assert_array_equal(sp2.U, residual_inducing(sp2.X, F, H, 6))
+
+
+def test_trained_pseudo_inputs_start_warm(cli, tmp_path):
+    """inducing_train = 'pseudo_inputs': iteration 2 starts from iteration 1's pseudo-inputs."""
+    sets = ("model.kind=sparse", "model.inducing=6", "model.inducing_train=pseudo_inputs")
+    run = make_run(cli, tmp_path, *sets)
+    ok(cli("fit", run))
+    U1 = load_model(run / "iter-001" / "model.npz").U
     add_policy_trial(run, 1)
     out = ok(cli("fit", run))
     assert "(warm start)" in out
     doc2 = model_doc(run, 2)
     assert doc2["fit"]["sparse"]["init"] == "warm" and doc2["fit"]["init"]["kind"] == "warm"
-    assert doc2["M"] == 6 and doc2["n"] == 20
+    U2 = load_model(run / "iter-002" / "model.npz").U
+    assert U2.shape == U1.shape and not np.array_equal(U2, U1)  # started there, then trained
 
 
 def test_sparse_kind_with_few_points_uses_every_input(cli, tmp_path):
