@@ -50,6 +50,7 @@ __all__ = [
     "data_scaled_start",
     "fit",
     "neg_log_likelihood",
+    "noisy_gram_factor",
     "objective",
     "penalty",
     "predict",
@@ -162,6 +163,35 @@ def cholesky_jitter(A: np.ndarray, what: str = "matrix") -> tuple[np.ndarray, fl
 # --------------------------------------------------------------------------------------------
 # kernel
 # --------------------------------------------------------------------------------------------
+
+
+def noisy_gram_factor(
+    Xc: np.ndarray, log_ell: np.ndarray, log_sf: float, log_sn: float, a: int = 0
+) -> tuple[np.ndarray, float]:
+    """Cholesky factor of one output's noisy Gram matrix K̃ = K + σ_ε² I, with its jitter.
+
+    docs/maths.md §gp-model; shared by :class:`GP` and :func:`core.sparse.posterior_mean`.
+
+    Parameters
+    ----------
+    Xc : ndarray of shape (n, D)
+        Training inputs, centred (the kernel's distance expansion then loses nothing).
+    log_ell : ndarray of shape (D,)
+    log_sf, log_sn : float
+    a : int
+        The output's index (for the error message).
+
+    Returns
+    -------
+    L : ndarray of shape (n, n)
+    jitter : float
+        What :func:`cholesky_jitter` added to the diagonal.
+    """
+    n = Xc.shape[0]
+    with np.errstate(over="ignore", invalid="ignore"):
+        Kt = se_kernel(Xc, Xc, log_ell, np.exp(2.0 * log_sf))
+        Kt[np.diag_indices(n)] += np.exp(2.0 * log_sn)
+    return cholesky_jitter(Kt, what=f"GP output {a}: the noisy Gram matrix K̃")
 
 
 def _split(hyp_a: np.ndarray, D: int) -> tuple[np.ndarray, float, float]:
@@ -404,10 +434,7 @@ class GP(SEModel):
         jitter = np.empty(E)
         Xc = X - X.mean(axis=0)  # centred: the kernel's distance expansion loses nothing
         for a in range(E):
-            with np.errstate(over="ignore", invalid="ignore"):
-                Kt = se_kernel(Xc, Xc, log_ell[a], np.exp(2.0 * log_sf[a]))
-                Kt[np.diag_indices(n)] += np.exp(2.0 * log_sn[a])
-            L, jitter[a] = cholesky_jitter(Kt, what=f"GP output {a}: the noisy Gram matrix K̃")
+            L, jitter[a] = noisy_gram_factor(Xc, log_ell[a], log_sf[a], log_sn[a], a)
             iK[a] = _chol_inverse(L)
             beta[a] = _chol_solve(L, Y[:, a])
         object.__setattr__(self, "iK", _readonly(iK))

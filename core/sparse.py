@@ -65,6 +65,7 @@ from core.gp import (
     _split,
     _validate_se,
     cholesky_jitter,
+    noisy_gram_factor,
     penalty,
 )
 from core.kernels import se_kernel
@@ -505,20 +506,16 @@ def posterior_mean(
     """
     X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
     H = np.asarray(hyp, dtype=float)
-    n, D = X.shape
+    D = X.shape[1]
     centre = X.mean(axis=0)
     Xc = X - centre
     out = [np.empty((np.shape(z)[0], Y.shape[1])) for z in Z]
     for a in range(Y.shape[1]):
         log_ell, log_sf, log_sn = _split(H[a], D)
-        sf2 = np.exp(2.0 * log_sf)
-        with np.errstate(over="ignore", invalid="ignore"):
-            Kt = se_kernel(Xc, Xc, log_ell, sf2)
-            Kt[np.diag_indices(n)] += np.exp(2.0 * log_sn)
-        L, _ = cholesky_jitter(Kt, what=f"GP output {a}: the noisy Gram matrix K̃")
-        del Kt
+        L, _ = noisy_gram_factor(Xc, log_ell, log_sf, log_sn, a)
         beta = _chol_solve(L, Y[:, a])
         del L
+        sf2 = np.exp(2.0 * log_sf)
         for z, o in zip(Z, out, strict=True):
             o[:, a] = se_kernel(np.asarray(z, dtype=float) - centre, Xc, log_ell, sf2) @ beta
     return out

@@ -564,7 +564,8 @@ def _fit_sparse(
     nll : ndarray of shape (E,)
         FITC NLL per output.
     doc : dict
-        ``init`` ("warm", "random", "farthest", "residual" or "training_inputs"), ``train``,
+        ``init`` ("warm", "random", "farthest", "residual" or "training_inputs"), ``train``
+        (what FITC trained: ``model.inducing_train``, or "none" where nothing was),
         ``max_iter``, ``hyp_subset`` (size or None), ``n_evals``, ``seconds``,
         ``objective_start``, ``objective``, ``hyp_full`` (the full GP's hyperparameters H,
         E rows of ``[log ℓ (D), log α, log σ_ε]``, where the FITC training started), ``nll_full``
@@ -658,7 +659,7 @@ def _fit_sparse(
     )
     doc = {
         "init": init,
-        "train": mc.inducing_train,
+        "train": info.train,
         "max_iter": mc.inducing_max_iter,
         "hyp_subset": mc.hyp_subset if on_subset else None,
         "n_evals": info.n_evals,

@@ -295,6 +295,7 @@ def test_untrained_pseudo_inputs(cli, tmp_path):
         models[its] = load_model(run / "iter-001" / "model.npz")
     d0, sp = docs[0], models[0]
     assert (d0["n_evals"], d0["max_iter"], d0["init"]) == (0, 0, "residual")
+    assert (d0["train"], docs[20]["train"]) == ("none", "pseudo_inputs")  # what was trained
     assert d0["objective"] == d0["objective_start"]
     assert isinstance(sp, SparseGP) and sp.M == 6
     rows = {tuple(x) for x in sp.X}
