@@ -28,7 +28,11 @@ Numerics
   of the augmented rows ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``.
 
 Cost per output pair: one n x n product and exponential, plus (derivatives only) one or two
-n x n x (D + 1) products. Nothing of size n x n x D x D is formed.
+n x n x (D + 1) products (the second only for off-diagonal pairs of the policy's parameter
+derivatives; a diagonal pair of the GP weights Q^{aa} by ``Wv_a = beta_a beta_a^T - iK_a``
+element-wise instead). Nothing of size n x n x D x D is formed. Everything of size n x D per
+pair is computed for all pairs at once, before and after them: only the n x n work is one task
+per pair (for :mod:`core.parallel`).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.moments import Derivatives, Moments, symmetrize
-from core.parallel import Workers, run_tasks
+from core.parallel import Workers, run_tasks_alongside
 
 __all__ = ["se_kernel", "se_moments"]
 
@@ -104,6 +108,7 @@ def se_moments(
     s: np.ndarray,
     *,
     iK: np.ndarray | None = None,
+    Wv: np.ndarray | None = None,
     grad: bool = False,
     param_grad: bool = False,
     workers: Workers | None = None,
@@ -138,6 +143,11 @@ def se_moments(
         Inverse noisy Gram matrices ``(K_a + sigma_a^2 I)^{-1}``. When given, the GP model
         variance term is included. It is an independent input: parameter derivatives hold it
         fixed.
+    Wv : ndarray of shape (E, n, n), optional
+        ``beta_a beta_a^T - iK_a``, the weights of ``Q^{aa}`` in ``S_aa`` (only with ``iK``).
+        Computed here when not given; a caller that evaluates one model at many inputs passes
+        it once computed (:class:`core.gp.GPBlock` does). It must be computed from the same
+        ``beta`` and ``iK``.
     grad : bool
         Fill ``dMdm`` (E, D), ``dMds`` (E, D, D), ``dSdm`` (E, E, D), ``dSds`` (E, E, D, D),
         ``dCdm`` (D, E, D), ``dCds`` (D, E, D, D).
@@ -159,17 +169,19 @@ def se_moments(
     1) per output: ``P_a``, ``r_a``, ``w_a = beta_a * r_a``, ``M`` and ``C``; per output pair
        ``a <= b``: ``R = s T + I``, ``G`` and (grad) ``R^{-T}``, ``R^{-T} T`` (the inverses
        and log-determinants of the ``B_a`` and of every ``R`` in one batched call);
-    2) (grad) input derivatives of M and C (per output), docs/maths.md §moment-matching;
-    3) (param_grad) their parameter derivatives; ``nu_i = x_i - m`` so ``d/dx_i`` is ``-d/dm``
-       restricted to term ``i``, and ``Lambda_a`` enters ``M_a``, ``C_a`` only through
-       ``s + Lambda_a`` and ``|Lambda_a|``;
-    4) per output pair ``a <= b``, one task each (on ``workers``): the separable log-space
-       factors of ``log Q^{ab}``;
-       ``Q^{ab}`` (one n x n exponential), ``sum_ij W_ij`` and, for derivatives, the
-       row/column sums ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A`` of the weight
-       matrix ``W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa}``; from them the
-       input (and parameter) derivatives of ``S_ab``;
-    5) assemble ``S`` and its derivatives from the pairs.
+    2) for all pairs at once, the separable log-space factors of ``log Q^{ab}`` (the rows
+       ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``) and (grad) the right-hand
+       factors of the pairs' n x n products;
+    3) per output pair ``a <= b``, one task each (on ``workers``): ``Q^{ab}`` (one n x n
+       product and exponential), ``sum_ij W_ij`` and, for derivatives, the row/column sums
+       ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A`` of the weight matrix
+       ``W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa}``; alongside them, in the
+       calling thread, (grad) the input derivatives of M and C per output
+       (docs/maths.md §moment-matching) and (param_grad) their parameter derivatives
+       (``nu_i = x_i - m`` so ``d/dx_i`` is ``-d/dm`` restricted to term ``i``, and
+       ``Lambda_a`` enters ``M_a``, ``C_a`` only through ``s + Lambda_a`` and ``|Lambda_a|``);
+    4) assemble ``S`` and, for all pairs at once, its input derivatives from the sums of
+       step 3; (param_grad) its parameter derivatives per pair.
     """
     X = np.asarray(X, dtype=float)
     beta = np.atleast_2d(np.asarray(beta, dtype=float))
@@ -190,6 +202,11 @@ def se_moments(
         iK = np.asarray(iK, dtype=float)
         if iK.shape != (E, n, n):
             raise ValueError(f"iK has shape {iK.shape}, expected {(E, n, n)}")
+    if Wv is not None:
+        if iK is None:
+            raise ValueError("Wv (beta beta^T - iK) is given without iK")
+        if Wv.shape != (E, n, n):
+            raise ValueError(f"Wv has shape {Wv.shape}, expected {(E, n, n)}")
     grad = grad or param_grad
     eye = np.eye(D)
     log_sf2 = np.log(sf2)
@@ -199,7 +216,7 @@ def se_moments(
     il = np.exp(-log_ell)  # (E, D)  1 / ell
     lam = il * il  # (E, D)  diagonal of Lambda^{-1}
     Ba = s[None] * il[:, :, None] * il[:, None, :] + eye
-    ia, ib = np.triu_indices(E)
+    ia, ib = np.array([(a, b) for a in range(E) for b in range(a, E)]).T  # np.triu_indices(E)
     Np = ia.size
     # every output pair's R = s T + I (used in step 4), factorised with the B_a in one call
     t_p = np.sqrt(lam[ia] + lam[ib])  # (Np, D), t = T^{1/2}, T = Lambda_a^{-1} + Lambda_b^{-1}
@@ -223,8 +240,75 @@ def se_moments(
     Lnu = nu[None] * lam[:, None, :]  # (E, n, D), rows a_i = Lambda_a^{-1} nu_i
     half_nLn = 0.5 * np.einsum("eni,ni->en", Lnu, nu)  # (E, n)
 
-    # 2) (grad) input derivatives of M and C (docs/maths.md §moment-matching)
-    if grad:
+    nD, En = n * D, E * n
+    Ptot = nD + En + E * D
+    oB, oL = nD, nD + En
+
+    # 2) per output pair a <= b (docs/maths.md §moment-matching and §separable-evaluation).
+    #    The separable log-space factors of log Q^{ab} for all pairs at once (with R = s T + I
+    #    and G = R^{-1} s from step 1): rows [G a_i, kappa^a_i, 1] and [b_j, 1, kappa^b_j].
+    A_p, B_p = Lnu[ia], Lnu[ib]  # (Np, n, D), rows a_i and b_j
+    AG = A_p @ G_p  # (Np, n, D), rows G a_i (G symmetric)
+    BG = B_p @ G_p  # rows G b_j
+    kap_a = (
+        (log_sf2[ia] + log_sf2[ib] - 0.5 * logdet_R_p)[:, None]
+        - half_nLn[ia]
+        + 0.5 * np.einsum("pni,pni->pn", AG, A_p)
+    )
+    kap_b = -half_nLn[ib] + 0.5 * np.einsum("pni,pni->pn", BG, B_p)
+    ones = np.ones((Np, n, 1))
+    left = np.concatenate([AG, kap_a[:, :, None], ones], axis=2)
+    right = np.concatenate([B_p, ones, kap_b[:, :, None]], axis=2)
+    # the right-hand factors of the n x n products W [1, A] and Q diag(beta_b) [1, B],
+    # zero-padded to a multiple of 4 columns (OpenBLAS is faster at such widths); J alone
+    # takes the same products as J with derivatives, so that both give the same S bit for bit
+    width = -(-(D + 1) // 4) * 4
+    A1 = np.zeros((Np, n, width))
+    A1[:, :, 0] = 1.0
+    A1[:, :, 1 : D + 1] = A_p
+    bB1 = np.zeros((Np, n, width))
+    bB1[:, :, 0] = beta[ib]
+    bB1[:, :, 1 : D + 1] = beta[ib][:, :, None] * B_p
+    if iK is not None and Wv is None:
+        Wv = beta[:, :, None] * beta[:, None, :] - iK
+
+    def pair(p: int) -> tuple:
+        # one task: the n x n work of pair p, Q^{ab} (one product and exponential) and the
+        # sums of W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa} that S_ab and
+        # its derivatives need
+        a, b = int(ia[p]), int(ib[p])
+        Q = left[p] @ right[p].T  # log Q^{ab}, (n, n)
+        np.exp(Q, out=Q)
+        var = a == b and iK is not None  # W^{aa} = Q^{aa} * Wv_a
+        if var and not param_grad:
+            Q *= Wv[a]  # W^{aa}, symmetric
+            Y = Q @ A1[p]  # [W 1, W A]
+            W1 = Y[:, 0]
+            return (W1, W1, Y[:, 1 : D + 1]) if grad else (W1,)
+        Y = Q @ bB1[p]  # [Q beta_b, Q diag(beta_b) B]
+        q = Y[:, 0]  # Q beta_b
+        W1 = beta[a] * q  # W 1
+        if not grad:
+            return (W1,)
+        WB = beta[a][:, None] * Y[:, 1 : D + 1]  # W B
+        if var:  # (param_grad) the parameter derivatives need Q beta_a itself
+            H = (iK[a] * Q) @ A1[p]
+            W1 = W1 - H[:, 0]
+            WB = WB - H[:, 1 : D + 1]
+        if a == b:
+            return W1, W1, WB, q, q  # Q^{aa} is symmetric
+        if param_grad:
+            Yt = Q.T @ (beta[a][:, None] * A1[p])  # [Q^T beta_a, Q^T diag(beta_a) A]
+            qt = Yt[:, 0]
+            return W1, beta[b] * qt, WB, q, qt, beta[b][:, None] * Yt[:, 1 : D + 1]
+        qt = Q.T @ beta[a]
+        return W1, beta[b] * qt, WB, q, qt
+
+    def mc_derivatives() -> tuple:
+        # input (and parameter) derivatives of M and C, docs/maths.md §moment-matching; run
+        # by the caller's thread while the pairs are computed
+        if not grad:
+            return ()
         # mean: dM/dm = C^T, dM/ds = 1/2 (sum_i w_i (P nu_i)(P nu_i)^T - M P)
         Vw = np.swapaxes(wnuP, 1, 2) @ nuP  # (E, D, D)
         dCdm_e = symmetrize(Vw) - M[:, None, None] * P  # (E, D, D), also 2 dM/ds
@@ -241,13 +325,11 @@ def se_moments(
             - 0.5 * C.T[:, :, None, None] * P[:, None, :, :]
         )
         dCds = np.transpose(dCds_e, (1, 0, 2, 3))
-
-    # 3) (param_grad) parameter derivatives of M and C, p = [X (n D), beta (E n), log_ell (E D)];
-    #    nu_i = x_i - m, and Lambda_a enters M_a, C_a only through s + Lambda_a and |Lambda_a|
-    nD, En = n * D, E * n
-    Ptot = nD + En + E * D
-    oB, oL = nD, nD + En
-    if param_grad:
+        if not param_grad:
+            return dMdm, dMds, dCdm, dCds, None
+        # (param_grad) parameter derivatives of M and C, p = [X (n D), beta (E n),
+        # log_ell (E D)]; nu_i = x_i - m, and Lambda_a enters M_a, C_a only through
+        # s + Lambda_a and |Lambda_a|
         ell2 = np.exp(2.0 * log_ell)  # (E, D) diagonal of Lambda
         diag_dMds = np.diagonal(dMds, axis1=1, axis2=2)  # (E, D)
         # mean: dM_a/dx_i = -w_ai P_a nu_i, dM_a/dbeta_ai = r_ai,
@@ -270,94 +352,18 @@ def se_moments(
         for a in range(E):
             dCdp[:, a, oB + a * n : oB + (a + 1) * n] = (r[a][:, None] * nuP[a]).T
             dCdp[:, a, oL + a * D : oL + (a + 1) * D] = dCdl[a]
+        return dMdm, dMds, dCdm, dCds, (dMdX, dMdl, dMdp, dCdp)
 
-    # 4) per output pair a <= b, one task each (docs/maths.md §moment-matching and
-    #    §separable-evaluation): Q^{ab}, S_ab and, when asked, its derivatives
-    ones = np.ones((n, 1))  # shared by the tasks, read only
+    # 3) the pairs on the workers; alongside them, in this thread, the derivatives of M and C
+    res, dmc = run_tasks_alongside(workers, pair, range(Np), mc_derivatives)
+    if grad:
+        dMdm, dMds, dCdm, dCds, dp = dmc
+        if param_grad:
+            dMdX, dMdl, dMdp, dCdp = dp
 
-    def pair(p: int) -> tuple:
-        a, b = int(ia[p]), int(ib[p])
-        # R = s T + I and G = R^{-1} s (step 1), the separable log-space factors of log Q^{ab}
-        logdet_R, G = logdet_R_p[p], G_p[p]
-        A_p, B_p = Lnu[a], Lnu[b]  # (n, D)
-        AG = A_p @ G  # rows G a_i
-        BG = B_p @ G  # rows G b_j
-        kap_a = (
-            (log_sf2[a] + log_sf2[b] - 0.5 * logdet_R)
-            - half_nLn[a]
-            + 0.5 * np.einsum("ni,ni->n", AG, A_p)
-        )
-        kap_b = -half_nLn[b] + 0.5 * np.einsum("ni,ni->n", BG, B_p)
-        left = np.concatenate([AG, kap_a[:, None], ones], axis=1)  # (n, D + 2)
-        right = np.concatenate([B_p, ones, kap_b[:, None]], axis=1)
-        # Q^{ab} (one n x n exponential) and the sums of W^{ab}
-        Q = left @ right.T  # log Q^{ab}, (n, n)
-        np.exp(Q, out=Q)
-        if not grad:
-            sumW = beta[a] @ (Q @ beta[b])
-            if a == b and iK is not None:
-                sumW -= np.vdot(iK[a], Q)
-            return (sumW,)
-        A1 = np.concatenate([ones, A_p], axis=1)  # (n, D + 1)
-        B1 = np.concatenate([ones, B_p], axis=1)
-        Y = Q @ (beta[b][:, None] * B1)  # [Q beta_b, Q diag(beta_b) B]
-        q = Y[:, 0]  # Q beta_b
-        W1 = beta[a] * q  # W 1
-        WB = beta[a][:, None] * Y[:, 1:]  # W B
-        WtA = None  # W^T A
-        if a == b:
-            qt = q  # Q^{aa} is symmetric
-            if iK is not None:
-                H = (iK[a] * Q) @ A1
-                W1 = W1 - H[:, 0]
-                WB = WB - H[:, 1:]
-            Wt1 = W1
-            WtA = WB
-        elif param_grad:
-            Yt = Q.T @ (beta[a][:, None] * A1)
-            qt = Yt[:, 0]
-            Wt1 = beta[b] * qt
-            WtA = beta[b][:, None] * Yt[:, 1:]
-        else:
-            qt = Q.T @ beta[a]
-            Wt1 = beta[b] * qt
-        del Q
-        sumW = W1.sum()
-        # input derivatives of S_ab
-        Rt, RtT = Rt_p[p], RtT_p[p]  # R^{-T}, R^{-T} T (step 1)
-        zsum = W1 @ A_p + Wt1 @ B_p  # sum_ij W_ij z_ij
-        AWB = A_p.T @ WB
-        Z = (A_p * W1[:, None]).T @ A_p + (B_p * Wt1[:, None]).T @ B_p + AWB + AWB.T
-        dSdm_p = Rt @ zsum - M[b] * dMdm[a] - M[a] * dMdm[b]
-        dSds_p = symmetrize(
-            0.5 * (Rt @ Z @ Rt.T) - 0.5 * sumW * RtT - M[b] * dMds[a] - M[a] * dMds[b]
-        )
-        if not param_grad:
-            return sumW, dSdm_p, dSds_p
-        # parameter derivatives of S_ab:
-        #   d log Q_ij / d nu_i = -lam_a (ea_i - G b_j),  ea_i = nu_i - G a_i,
-        #   d log Q_ij / d nu_j = -lam_b (eb_j - G a_i),  eb_j = nu_j - G b_j,
-        #   d log Q_ij / d log ell_ad = lam_ad ((ea_i - G b_j)_d^2 + G_dd), same for b
-        ea = nu - AG
-        eb = nu - BG
-        WBG = WB @ G  # rows (W G B)_i = sum_j W_ij G b_j
-        WtAG = WtA @ G  # rows sum_i W_ij G a_i
-        dSX = -lam[a] * (W1[:, None] * ea - WBG) - lam[b] * (Wt1[:, None] * eb - WtAG)
-        diagG = np.diagonal(G)
-        dSla = lam[a] * (W1 @ (ea * ea) + Wt1 @ (BG * BG) - 2.0 * (ea * WBG).sum(0) + sumW * diagG)
-        dSlb = lam[b] * (Wt1 @ (eb * eb) + W1 @ (AG * AG) - 2.0 * (eb * WtAG).sum(0) + sumW * diagG)
-        g = np.zeros(Ptot)
-        g[:nD] = (dSX - M[b] * dMdX[a] - M[a] * dMdX[b]).ravel()
-        g[oB + a * n : oB + (a + 1) * n] += q - M[b] * r[a]
-        g[oB + b * n : oB + (b + 1) * n] += qt - M[a] * r[b]
-        g[oL + a * D : oL + (a + 1) * D] += dSla - M[b] * dMdl[a]
-        g[oL + b * D : oL + (b + 1) * D] += dSlb - M[a] * dMdl[b]
-        return sumW, dSdm_p, dSds_p, g
-
-    res = run_tasks(workers, pair, range(Np))
-
-    # 5) assemble S (and its derivatives) from the pairs
-    sumW = np.array([rp[0] for rp in res])
+    # 4) assemble S (and its derivatives) from the pairs
+    W1 = np.stack([rp[0] for rp in res])  # (Np, n), W 1
+    sumW = W1.sum(1)
     S_p = sumW - M[ia] * M[ib]
     if iK is not None:
         S_p = S_p + np.where(ia == ib, sf2[ia], 0.0)
@@ -366,12 +372,30 @@ def se_moments(
     S[ib, ia] = S_p
     if not grad:
         return Moments(M=M, S=S, C=C)
+    Wt1 = np.stack([rp[1] for rp in res])  # W^T 1
+    WB = np.stack([rp[2] for rp in res])  # (Np, n, D), W B
+    # input derivatives of S_ab, all pairs at once: sum_ij W_ij z_ij and
+    # Z = sum_ij W_ij z_ij z_ij^T with z_ij = a_i + b_j
+    zsum = np.einsum("pn,pni->pi", W1, A_p) + np.einsum("pn,pni->pi", Wt1, B_p)
+    AWB = np.swapaxes(A_p, 1, 2) @ WB
+    Z = (
+        np.swapaxes(A_p * W1[:, :, None], 1, 2) @ A_p
+        + np.swapaxes(B_p * Wt1[:, :, None], 1, 2) @ B_p
+        + AWB
+        + np.swapaxes(AWB, 1, 2)
+    )
+    Mb, Ma = M[ib][:, None], M[ia][:, None]
+    dSdm_p = np.einsum("pij,pj->pi", Rt_p, zsum) - Mb * dMdm[ia] - Ma * dMdm[ib]  # (Np, D)
+    dSds_p = symmetrize(
+        0.5 * (Rt_p @ Z @ np.swapaxes(Rt_p, 1, 2))
+        - 0.5 * sumW[:, None, None] * RtT_p
+        - Mb[:, :, None] * dMds[ia]
+        - Ma[:, :, None] * dMds[ib]
+    )  # (Np, D, D)
     dSdm = np.empty((E, E, D))
     dSds = np.empty((E, E, D, D))
-    for p, rp in enumerate(res):
-        a, b = ia[p], ib[p]
-        dSdm[a, b], dSdm[b, a] = rp[1], rp[1]
-        dSds[a, b], dSds[b, a] = rp[2], rp[2]
+    dSdm[ia, ib], dSdm[ib, ia] = dSdm_p, dSdm_p
+    dSds[ia, ib], dSds[ib, ia] = dSds_p, dSds_p
     if not param_grad:
         return Moments(
             M=M,
@@ -379,11 +403,37 @@ def se_moments(
             C=C,
             d=Derivatives(dMdm=dMdm, dMds=dMds, dSdm=dSdm, dSds=dSds, dCdm=dCdm, dCds=dCds),
         )
+    # parameter derivatives of S_ab, per pair:
+    #   d log Q_ij / d nu_i = -lam_a (ea_i - G b_j),  ea_i = nu_i - G a_i,
+    #   d log Q_ij / d nu_j = -lam_b (eb_j - G a_i),  eb_j = nu_j - G b_j,
+    #   d log Q_ij / d log ell_ad = lam_ad ((ea_i - G b_j)_d^2 + G_dd), same for b
     dSdp = np.empty((E, E, Ptot))
     for p, rp in enumerate(res):
-        a, b = ia[p], ib[p]
-        dSdp[a, b] = rp[3]
-        dSdp[b, a] = rp[3]
+        a, b = int(ia[p]), int(ib[p])
+        q, qt = rp[3], rp[4]
+        WtA = WB[p] if a == b else rp[5]  # W^T A (W^{aa} symmetric)
+        G = G_p[p]
+        AGp, BGp = AG[p], BG[p]
+        ea = nu - AGp
+        eb = nu - BGp
+        WBG = WB[p] @ G  # rows (W G B)_i = sum_j W_ij G b_j
+        WtAG = WtA @ G  # rows sum_i W_ij G a_i
+        dSX = -lam[a] * (W1[p][:, None] * ea - WBG) - lam[b] * (Wt1[p][:, None] * eb - WtAG)
+        diagG = np.diagonal(G)
+        dSla = lam[a] * (
+            W1[p] @ (ea * ea) + Wt1[p] @ (BGp * BGp) - 2.0 * (ea * WBG).sum(0) + sumW[p] * diagG
+        )
+        dSlb = lam[b] * (
+            Wt1[p] @ (eb * eb) + W1[p] @ (AGp * AGp) - 2.0 * (eb * WtAG).sum(0) + sumW[p] * diagG
+        )
+        g = np.zeros(Ptot)
+        g[:nD] = (dSX - M[b] * dMdX[a] - M[a] * dMdX[b]).ravel()
+        g[oB + a * n : oB + (a + 1) * n] += q - M[b] * r[a]
+        g[oB + b * n : oB + (b + 1) * n] += qt - M[a] * r[b]
+        g[oL + a * D : oL + (a + 1) * D] += dSla - M[b] * dMdl[a]
+        g[oL + b * D : oL + (b + 1) * D] += dSlb - M[a] * dMdl[b]
+        dSdp[a, b] = g
+        dSdp[b, a] = g
     return Moments(
         M=M,
         S=S,

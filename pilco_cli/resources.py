@@ -107,9 +107,10 @@ _FIT_BUILD_NN = 8
 # M x M arrays per output of the FITC likelihood and of the sparse model.
 _FITC_NM = 8
 _FITC_MM = 8
-# n x n matrices of one moment-matching step beyond the model's E (core.kernels.se_moments: Q
-# and iK ∘ Q), and those of building the model from model.npz (core.gp.GP: K̃, L, temporaries).
-_MM_STEP_NN = 3
+# n x n matrices of one moment-matching step beyond the model's 2 E (K̃⁻¹ and GPBlock.Wv = ββᵀ - K̃⁻¹;
+# core.kernels.se_moments: Q^ab and a temporary, per thread), and those of building the model
+# from model.npz (core.gp.GP: K̃, L, temporaries).
+_MM_STEP_NN = 2
 _GP_BUILD_NN = 6
 # n_b x n_b matrices of the RBF policy: gram and chol of the current and the previous policy,
 # K and K + sn2 I while one is built.
@@ -274,11 +275,12 @@ def optimize_estimate(
     (E, P, n) kernel arrays of :func:`core.jaxblocks.gp_predict` are recomputed for the
     backward pass.
 
-    Dominant arrays: the model's E = D matrices K̃_a⁻¹ (E, n, n) with, while it is built from
-    model.npz, :data:`_GP_BUILD_NN` more and, in each moment-matching step
-    (:func:`core.kernels.se_moments`), :data:`_MM_STEP_NN` per thread (Q, iK ∘ Q of the output
-    pair each of the ``threads`` threads works on; linearisation and the mean mode need
-    none); the RBF policy's n_b x n_b matrices (:func:`_policy_terms`); the
+    Dominant arrays: the model's E = D matrices K̃_a⁻¹ (E, n, n) (and for moment matching E
+    more, :attr:`core.gp.GPBlock.Wv`) with, while it is built from model.npz,
+    :data:`_GP_BUILD_NN` more and, in each moment-matching step
+    (:func:`core.kernels.se_moments`), :data:`_MM_STEP_NN` per thread (Q and a temporary of
+    the output pair each of the ``threads`` threads works on; linearisation and the mean mode
+    need none); the RBF policy's n_b x n_b matrices (:func:`_policy_terms`); the
     reverse-mode tape of the prediction (:func:`_tape_floats`: every step's block
     derivatives, the policy's (F + F² + (D + A) F) P of them, kept until the backward sweep)
     and the sweep's :data:`_ADJOINT_NN` adjoints of the joint (N, N, 2); the (pairs, n, D_gp)
@@ -294,8 +296,10 @@ def optimize_estimate(
     pairs = E * (E + 1) // 2
     P, policy = _policy_terms(policy_kind, n_basis, D_pol, F)
     N = 2 * D + 2 * A + 1 + 2 * F
-    extra_nn = _MM_STEP_NN if propagation == "moment_matching" else 1
-    gp = FLOAT * n * n * (E + max(_GP_BUILD_NN, extra_nn * min(threads, pairs)))
+    mm = propagation == "moment_matching"
+    extra_nn = _MM_STEP_NN if mm else 1
+    model_nn = 2 * E if mm else E
+    gp = FLOAT * n * n * (model_nn + max(_GP_BUILD_NN, extra_nn * min(threads, pairs)))
     per_point = FLOAT * n * (pairs * (D_gp + 2) * 12 + E * D_gp * 4 + D_gp + E)
     joint = FLOAT * ((H + 1) * _tape_floats(D, A, F, P, N) + _ADJOINT_NN * N * N * 2)
     if propagation == "particles":
@@ -310,8 +314,9 @@ def optimize_estimate(
         + f"P = {P} policy parameters, H = {H} steps, {propagation}"
         + (f" of {particles} particles" if propagation == "particles" else "")
     )
+    step_nn = max(_GP_BUILD_NN, extra_nn * min(threads, pairs))
     parts = {
-        f"the model's {E} + {max(_GP_BUILD_NN, extra_nn)} n x n matrices": gp,
+        f"the model's {model_nn} + {step_nn} n x n matrices": gp,
         "the policy's n_basis x n_basis matrices": policy,
         (
             f"the {particles} particles' kernel arrays (H x E x P x n) and JAX's runtime"

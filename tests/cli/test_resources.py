@@ -132,7 +132,8 @@ def test_the_estimate_of_a_residual_selection_bounds_its_peak(cli, write, tmp_pa
 def test_estimates_grow_with_the_sizes():
     small = fit_estimate(1000, 6, 4).bytes
     assert fit_estimate(2000, 6, 4).bytes > 3.5 * (small - resources.OVERHEAD)
-    kw = dict(n=500, D=4, A=1, F=1, policy_kind="rbf", H=40, propagation="moment_matching")
+    # (n = 400: the policy's n_b x n_b matrices, not the model's 2 E n x n, set the ratio)
+    kw = dict(n=400, D=4, A=1, F=1, policy_kind="rbf", H=40, propagation="moment_matching")
     assert (
         optimize_estimate(n_basis=2000, **kw).bytes > 8 * optimize_estimate(n_basis=200, **kw).bytes
     )

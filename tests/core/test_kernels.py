@@ -279,3 +279,32 @@ def test_shape_errors():
         se_moments(X, beta, log_ell, sf2, np.zeros(3), s)
     with pytest.raises(ValueError, match="iK"):
         se_moments(X, beta, log_ell, sf2, m, s, iK=iK[:1])
+    Wv = beta[:, :, None] * beta[:, None, :] - iK
+    with pytest.raises(ValueError, match="without iK"):
+        se_moments(X, beta, log_ell, sf2, m, s, Wv=Wv)
+    with pytest.raises(ValueError, match="Wv has shape"):
+        se_moments(X, beta, log_ell, sf2, m, s, iK=iK, Wv=Wv[:1])
+
+
+@pytest.mark.parametrize("kw", [{}, {"grad": True}, {"param_grad": True}])
+def test_precomputed_variance_weights_and_paths_agree_exactly(kw):
+    # Wv = beta beta^T - iK given (as GPBlock passes it) or computed inside: the same moments
+    # bit for bit; and M, S, C without derivatives are those with them, bit for bit (the
+    # J-only path takes the same products)
+    rng = np.random.default_rng(11)
+    X, beta, log_ell, sf2, iK, m, s = _problem(rng, 30, 5, 3)
+    Wv = beta[:, :, None] * beta[:, None, :] - iK
+    a = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, **kw)
+    b = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, Wv=Wv, **kw)
+    for name in ("M", "S", "C"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    if a.d is not None:
+        for name in ("dMdm", "dMds", "dSdm", "dSds", "dCdm", "dCds", "dMdp", "dSdp", "dCdp"):
+            x, y = getattr(a.d, name), getattr(b.d, name)
+            assert (x is None and y is None) or np.array_equal(x, y), name
+    if not kw:
+        return
+    plain = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
+    if "grad" in kw:
+        for name in ("M", "S", "C"):
+            assert np.array_equal(getattr(a, name), getattr(plain, name)), name

@@ -19,7 +19,7 @@ from core.dataset import InputMap, training_data
 from core.gp import GP, MODES, GPBlock
 from core.kernels import se_moments
 from core.learn import PolicyProblem, augmented_gaussian
-from core.parallel import Workers, run_tasks
+from core.parallel import Workers, run_tasks, run_tasks_alongside
 from core.policy import LinearPolicy, init_rbf_policy
 from core.rollout import random_controller, run_trial
 from core.safety import BoxConstraints
@@ -50,6 +50,39 @@ def test_workers_map_keeps_order_and_uses_threads():
         assert w1.map(f, range(5)) == [0, 1, 4, 9, 16]
         assert seen == {threading.get_ident()}  # one thread: no pool at all
     assert run_tasks(None, f, [2, 3]) == [4, 9]
+
+
+def test_map_alongside_runs_other_in_the_caller_and_keeps_order():
+    where = {}
+
+    def other():
+        where["other"] = threading.get_ident()
+        return "done"
+
+    for th in (1, 2, 3):
+        with Workers(th) as w:
+            for items in (range(7), range(1), []):
+                where.clear()
+                res, extra = w.map_alongside(lambda k: 2 * k, items, other)
+                assert res == [2 * k for k in items] and extra == "done"
+                assert where["other"] == threading.get_ident()
+            assert w.map_alongside(lambda k: k, range(3), None) == ([0, 1, 2], None)
+    assert run_tasks_alongside(None, lambda k: -k, [1, 2], lambda: 5) == ([-1, -2], 5)
+
+
+def test_an_error_alongside_is_raised_after_the_groups_finish():
+    finished = []
+
+    def task(k):
+        finished.append(k)
+        return k
+
+    def other():
+        raise KeyError("alongside")
+
+    with Workers(2) as w, pytest.raises(KeyError, match="alongside"):
+        w.map_alongside(task, range(6), other)
+    assert sorted(finished) == [0, 2, 4]  # the pool's group ran to its end; the caller's not
 
 
 def test_workers_raise_task_errors_and_reject_bad_counts():

@@ -98,11 +98,9 @@ def test_dJdp_matches_finite_differences_over_40_steps(name, kind, mode):
 
     p = policy.params
     pred = predict_trajectory(policy, system.u_max, dyn, cost, imap, mu0, S0, H, grad=True)
-    # the same J with and without derivatives, to rounding: the two paths share the maths
-    # but not every BLAS call's operand shapes, and 40 steps amplify the round-off (the
-    # pendulum's linear policy in mean mode: 1.6e-12 relative with numpy 2.4.6's OpenBLAS
-    # where the other cases are below 6e-13); a wrong term would differ by far more
-    assert pred.J == pytest.approx(J(p), rel=1e-10)
+    # the same J with and without derivatives, bit for bit: both paths take the same products
+    # for the values (core.kernels.se_moments computes S from the same sums either way)
+    assert pred.J == J(p)
     _check_gradient(pred.dJdp, _fd5(J, p))
 
 
