@@ -40,15 +40,16 @@ are the same for any N. Each extra thread holds its own moment-matching matrices
 :func:`optimize_estimate` counts.
 
 Why ``auto``: the threads share out the output pairs of the kernel expectations, numpy tasks
-whose hand-overs of the interpreter lock cost more than they save on small models. Measured
-on a quiet 2-core machine (``benchmarks/propagation.py``, J + dJ/dθ with the reverse-mode
-gradient, 2 threads against 1): 1.15 x the time at the cart-pole size (n = 250, E = 4),
-0.98 x at n = 375, 0.82 x at n = 500, 0.89 x at n = 750, 0.78 x at the cart-double-pendulum
-size (sparse, M = 400, E = 6). So ``auto`` uses the cores from :data:`AUTO_MIN_SUPPORT`
-support points on (n, or M of a sparse model) and one thread below -- the cores, that is,
-which the stage's processes leave: several optimisations (a restart) in separate processes
-gain more (0.56-0.60 x the stage's time, README "Processes") than threads inside one, so
-with ``--jobs`` unset each optimisation gets its process first (:func:`auto_threads`).
+that pay only where they are large enough to outweigh handing them over. Measured on the
+2-core machine with nothing else running (``benchmarks/propagation.py``, J + dJ/dθ, 2 threads
+against 1, since the pairs' n x n work alone became the tasks): 1.07 x the time at n = 100
+(cart-pole sizes, E = 4), 1.01 x at n = 150, 0.93 x at n = 200, 0.83 x at the cart-pole size
+(n = 250), 0.58 x at n = 500, 0.68 x at the cart-double-pendulum size (sparse, M = 400,
+E = 6). So ``auto`` uses the cores from :data:`AUTO_MIN_SUPPORT` support points on (n, or M
+of a sparse model) and one thread below -- the cores, that is, which the stage's processes
+leave: several optimisations (a restart) in separate processes gain more (0.56-0.60 x the
+stage's time, README "Processes") than threads inside one, so with ``--jobs`` unset each
+optimisation gets its process first (:func:`auto_threads`).
 
 Processes
 ---------
@@ -434,7 +435,7 @@ MAX_THREADS = 256
 
 
 #: The model support (n, or M of a sparse model) from which ``--threads auto`` uses threads.
-AUTO_MIN_SUPPORT = 400
+AUTO_MIN_SUPPORT = 200
 
 
 def _parse_count(text: str | None, option: str, noun: str) -> int | None:
