@@ -170,8 +170,8 @@ def se_moments(
        ``a <= b``: ``R = s T + I``, ``G`` and (grad) ``R^{-T}``, ``R^{-T} T`` (the inverses
        and log-determinants of the ``B_a`` and of every ``R`` in one batched call);
     2) for all pairs at once, the separable log-space factors of ``log Q^{ab}`` (the rows
-       ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``) and (grad) the right-hand
-       factors of the pairs' n x n products;
+       ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``) and the right-hand factors
+       of the pairs' n x n products;
     3) per output pair ``a <= b``, one task each (on ``workers``): ``Q^{ab}`` (one n x n
        product and exponential), ``sum_ij W_ij`` and, for derivatives, the row/column sums
        ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A`` of the weight matrix
@@ -218,7 +218,7 @@ def se_moments(
     Ba = s[None] * il[:, :, None] * il[:, None, :] + eye
     ia, ib = np.array([(a, b) for a in range(E) for b in range(a, E)]).T  # np.triu_indices(E)
     Np = ia.size
-    # every output pair's R = s T + I (used in step 4), factorised with the B_a in one call
+    # every output pair's R = s T + I (steps 2 and 4), factorised with the B_a in one call
     t_p = np.sqrt(lam[ia] + lam[ib])  # (Np, D), t = T^{1/2}, T = Lambda_a^{-1} + Lambda_b^{-1}
     tt_p = t_p[:, :, None] * t_p[:, None, :]
     tst_p = s[None] * tt_p  # (Np, D, D)
