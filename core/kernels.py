@@ -269,7 +269,7 @@ def se_moments(
     bB1 = np.zeros((Np, n, width))
     bB1[:, :, 0] = beta[ib]
     bB1[:, :, 1 : D + 1] = beta[ib][:, :, None] * B_p
-    if iK is not None and Wv is None:
+    if iK is not None and Wv is None and not param_grad:  # (param_grad keeps Q beta_a, below)
         Wv = beta[:, :, None] * beta[:, None, :] - iK
 
     def pair(p: int) -> tuple:

@@ -289,8 +289,8 @@ def test_shape_errors():
 @pytest.mark.parametrize("kw", [{}, {"grad": True}, {"param_grad": True}])
 def test_precomputed_variance_weights_and_paths_agree_exactly(kw):
     # Wv = beta beta^T - iK given (as GPBlock passes it) or computed inside: the same moments
-    # bit for bit; and M, S, C without derivatives are those with them, bit for bit (the
-    # J-only path takes the same products)
+    # bit for bit; and with input derivatives (grad, what GPBlock asks), M, S, C are those
+    # without derivatives bit for bit (the J-only path takes the same products)
     rng = np.random.default_rng(11)
     X, beta, log_ell, sf2, iK, m, s = _problem(rng, 30, 5, 3)
     Wv = beta[:, :, None] * beta[:, None, :] - iK
@@ -302,9 +302,7 @@ def test_precomputed_variance_weights_and_paths_agree_exactly(kw):
         for name in ("dMdm", "dMds", "dSdm", "dSds", "dCdm", "dCds", "dMdp", "dSdp", "dCdp"):
             x, y = getattr(a.d, name), getattr(b.d, name)
             assert (x is None and y is None) or np.array_equal(x, y), name
-    if not kw:
-        return
-    plain = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
     if "grad" in kw:
+        plain = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
         for name in ("M", "S", "C"):
             assert np.array_equal(getattr(a, name), getattr(plain, name)), name
