@@ -57,6 +57,7 @@ __all__ = [
     "SystemConfig",
     "apply_overrides",
     "config_hash",
+    "config_values_hash",
     "load_config",
     "parse_override",
     "to_toml",
@@ -1149,6 +1150,26 @@ def config_hash(config: Config) -> str:
     """
     text = json.dumps(
         _prune(config.model_dump(mode="json", exclude_defaults=True)),
+        sort_keys=True,
+        separators=(",", ":"),
+        allow_nan=False,
+    )
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def config_values_hash(config: Config) -> str:
+    """SHA-256 (hex) of the canonical JSON of the values the config's file sets.
+
+    A run's config.toml is the full validated set that ``pilco init`` writes, so read back it
+    sets every value the run was made with, and this hash depends on those values alone, not
+    on pilco's defaults: a later version of pilco that changes a default (which changes
+    :func:`config_hash` of the same file, whose values now differ from the new defaults) or
+    adds a key (absent from the file, so left out) leaves it as it was, while an edited value
+    changes it. (A value pilco writes by leaving it out of the file, a ``None``, is not
+    covered: a later default for it applies.)
+    """
+    text = json.dumps(
+        _prune(config.model_dump(mode="json", exclude_unset=True)),
         sort_keys=True,
         separators=(",", ":"),
         allow_nan=False,

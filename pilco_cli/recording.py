@@ -85,7 +85,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pilco_cli.artifacts import load_prediction, load_rollout, read_model
-from pilco_cli.config import Config, config_hash, load_config
+from pilco_cli.config import Config, load_config
 from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
 from pilco_cli.rundir import (
@@ -95,6 +95,7 @@ from pilco_cli.rundir import (
     TrialRecord,
     atomic_write_bytes,
     predicted_J,
+    snapshot_matches,
 )
 from pilco_cli.trials import Trial, read_trial
 
@@ -281,7 +282,7 @@ def load_run_content(run_path: str | Path) -> RunContent:
     rd = RunDir.open(run_path)
     ledger = rd.ledger
     config = load_config(rd.config_path)
-    config_matches = config_hash(config) == ledger.config_hash
+    config_matches = snapshot_matches(config, ledger)
     # 2) trials
     if not ledger.trials:
         raise UserError(

@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError
 from typing_extensions import TypedDict
 
 from pilco_cli import __code_id__
-from pilco_cli.config import Config, config_hash, load_config
+from pilco_cli.config import Config, config_hash, config_values_hash, load_config
 from pilco_cli.errors import UserError, name_path
 from pilco_cli.hints import arg
 
@@ -57,6 +57,7 @@ __all__ = [
     "ledger_problems",
     "now",
     "package_versions",
+    "snapshot_matches",
 ]
 
 LEDGER_FORMAT = 1
@@ -295,6 +296,21 @@ def predicted_J(figures: dict[str, Any]) -> float:
     return float(figures.get("predicted_J", figures.get("J", np.nan)))
 
 
+def snapshot_matches(config: Config, ledger: Ledger) -> bool:
+    """Whether a run's config snapshot, read back as ``config``, is the one ``pilco init`` wrote.
+
+    It is when its :func:`~pilco_cli.config.config_hash` is the ledger's, or, failing that
+    (this version of pilco has other defaults than the one that made the run), when its
+    :func:`~pilco_cli.config.config_values_hash` is: the file then holds the run's own values,
+    and every stage reads those.
+    """
+    if config_hash(config) == ledger.config_hash:
+        return True
+    return ledger.config_values_hash is not None and (
+        config_values_hash(config) == ledger.config_values_hash
+    )
+
+
 class Ledger(_Record):
     """The content of run.json."""
 
@@ -302,6 +318,10 @@ class Ledger(_Record):
     created: str
     config_source: str | None = None
     config_hash: str
+    #: :func:`pilco_cli.config.config_values_hash` of config.toml as ``pilco init`` wrote it
+    #: (None in runs made before it was recorded): what shows config.toml unedited when a
+    #: later pilco's changed defaults have changed ``config_hash`` of the same values.
+    config_values_hash: str | None = None
     seed: _Count
     versions: dict[str, str]
     stages: dict[str, StageRecord] = Field(default_factory=dict)
@@ -503,12 +523,20 @@ class RunDir:
             If config.toml is invalid or was edited after ``pilco init``.
         """
         config = load_config(self.config_path)
-        if config_hash(config) != self.ledger.config_hash:
+        if not snapshot_matches(config, self.ledger):
+            init = self.ledger.stages.get("init")
+            made_by = init.code if init is not None else None
+            other = (
+                f"; or this run was made by another version of pilco (code {made_by}, this is "
+                f"{__code_id__}) whose defaults differ: continue it with that version"
+                if self.ledger.config_values_hash is None and made_by not in (None, __code_id__)
+                else ""
+            )
             raise UserError(
                 f"{self.config_path} was changed after `pilco init` (its hash no longer "
                 f"matches {self.ledger_path}); restore it, or edit the source config and run "
                 f"`pilco init CONFIG --run {arg(self.path)} --force` (which deletes the run's "
-                "trials and results)"
+                f"trials and results){other}"
             )
         return config
 

@@ -7,9 +7,17 @@ from pathlib import Path
 import typer
 
 from pilco_cli import __code_id__
-from pilco_cli.config import config_hash, load_config, to_toml
+from pilco_cli.config import Config, config_hash, config_values_hash, load_config, to_toml
 from pilco_cli.errors import UserError
-from pilco_cli.rundir import Ledger, RunDir, StageRecord, atomic_write_text, now, package_versions
+from pilco_cli.rundir import (
+    Ledger,
+    RunDir,
+    StageRecord,
+    atomic_write_text,
+    now,
+    package_versions,
+    snapshot_matches,
+)
 from pilco_cli.systems import build_system
 
 __all__ = ["default_run_path", "init_run"]
@@ -35,8 +43,11 @@ def init_run(
     1. Load and validate the config, with ``--set`` items and ``--seed`` (= ``run.seed``).
     2. Build the system once, which checks the config against it.
     3. Compare with an existing run: same config → nothing to do; different → refuse unless
-       ``force`` (which deletes the old run's artifacts).
-    4. Write config.toml (the validated snapshot), then run.json (its presence marks a run).
+       ``force`` (which deletes the old run's artifacts). The same config: the same hash, or
+       (where this version of pilco has other defaults than the one that made the run) an
+       unedited snapshot whose values are the config's (:func:`_same_as_snapshot`).
+    4. Write config.toml (the validated snapshot), then run.json (its presence marks a run)
+       with the config's hash and the snapshot's values hash.
 
     Raises
     ------
@@ -53,7 +64,7 @@ def init_run(
     rd = RunDir(run if run is not None else default_run_path(config_path))
     if rd.ledger_path.exists() and not force:
         old = rd.load_ledger()
-        if old.config_hash == digest:
+        if old.config_hash == digest or _same_as_snapshot(rd, old, config):
             typer.echo(f"{rd.path} is already initialised with this config: nothing to do")
             rd.ledger = old
             return rd
@@ -78,11 +89,13 @@ def init_run(
         "Every stage of the run reads this file; edit the source config and re-init instead."
     )
     atomic_write_text(rd.config_path, to_toml(config, header))
+    values = config_values_hash(load_config(rd.config_path))
     t = now()
     rd.ledger = Ledger(
         created=t,
         config_source=str(config_path),
         config_hash=digest,
+        config_values_hash=values,
         seed=config.run.seed,
         versions=package_versions(),
         stages={
@@ -93,6 +106,22 @@ def init_run(
     rd.save_ledger()
     typer.echo(f"initialised {rd.path} from {config_path} (seed {config.run.seed})")
     return rd
+
+
+def _same_as_snapshot(rd: RunDir, ledger: Ledger, config: Config) -> bool:
+    """Whether the run's unedited config snapshot has every value of ``config``.
+
+    Only for runs that recorded their snapshot's values hash (``snapshot_matches`` can then
+    tell an unedited snapshot from an edited one whatever the defaults); a snapshot that is
+    missing or invalid is not the same config.
+    """
+    if ledger.config_values_hash is None:
+        return False
+    try:
+        snapshot = load_config(rd.config_path)
+    except UserError:
+        return False
+    return snapshot_matches(snapshot, ledger) and snapshot.model_dump() == config.model_dump()
 
 
 def _empty_or_interrupted_init(rd: RunDir) -> bool:

@@ -11,6 +11,7 @@ from pilco_cli.config import (
     Config,
     apply_overrides,
     config_hash,
+    config_values_hash,
     load_config,
     parse_override,
     to_toml,
@@ -109,6 +110,38 @@ def test_a_key_added_with_its_default_leaves_older_hashes_alone(write):
     grown = create_model("Config", __base__=Config, added_later=(int, 0))
     assert config_hash(grown(**cfg.model_dump())) == config_hash(cfg)
     assert config_hash(grown(**cfg.model_dump(), added_later=1)) != config_hash(cfg)
+
+
+def _other_defaults(**model_defaults):
+    """A Config whose [model] section has other defaults (a later pilco, simulated)."""
+    from pydantic import create_model
+
+    from pilco_cli.config import ModelConfig
+
+    fields = {k: (type(v), v) for k, v in model_defaults.items()}
+    model = create_model("ModelConfig", __base__=ModelConfig, **fields)
+    return create_model("Config", __base__=Config, model=(model, model()))
+
+
+def test_values_hash_of_a_snapshot_ignores_changed_defaults(write, tmp_path):
+    """A full snapshot read by a pilco whose default of model.restarts changed from 2 to 3:
+    config_hash changes (the file's 2 is now not the default), config_values_hash does not;
+    an edited value changes both; a key added later (absent from the file) changes neither."""
+    from pydantic import create_model
+
+    path = tmp_path / "snap.toml"
+    path.write_text(to_toml(load_config(write("a.toml", SYSTEM))))
+    cfg = load_config(path)
+    later = _other_defaults(restarts=3).model_validate(tomllib.loads(path.read_text()))
+    assert later.model.restarts == 2 == cfg.model.restarts
+    assert config_hash(later) != config_hash(cfg)
+    assert config_values_hash(later) == config_values_hash(cfg)
+    grown = create_model("Config", __base__=Config, added_later=(int, 0))
+    data = tomllib.loads(path.read_text())
+    assert config_values_hash(grown.model_validate(data)) == config_values_hash(cfg)
+    edited = load_config(path, ["model.restarts=3"])
+    assert config_values_hash(edited) != config_values_hash(cfg)
+    assert config_hash(edited) != config_hash(cfg)
 
 
 def test_misspelled_key_names_file_key_and_suggestion(write):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from pilco_cli.config import config_hash, load_config
+from pilco_cli.config import config_hash, config_values_hash, load_config
 from pilco_cli.rundir import RunDir
 from tests.cli.conftest import CARTPOLE, PYTHON_SYSTEM, user_error
 
@@ -18,6 +18,7 @@ def test_init_writes_snapshot_and_ledger(cli, tmp_path):
     assert snap == load_config(CARTPOLE)
     ledger = json.loads((run / "run.json").read_text())
     assert ledger["config_hash"] == config_hash(snap)
+    assert ledger["config_values_hash"] == config_values_hash(snap)
     assert ledger["seed"] == 0
     assert ledger["stages"]["init"]["state"] == "done"
     assert ledger["stages"]["collect"]["state"] == "pending"
@@ -155,3 +156,47 @@ def test_python_system(cli, write, tmp_path):
         user_error(cli("init", path, "--run", tmp_path / cls), needle)
     path = write("m.toml", PYTHON_SYSTEM.format(cls="X").replace("tests.cli.fakesys", "no_mod"))
     user_error(cli("init", path), "cannot import module 'no_mod'")
+
+
+def _recorded_by_other_defaults(run, values_hash: bool = True, code: str | None = None):
+    """Make run.json look written by a pilco with other defaults: its config_hash is not this
+    version's hash of the (unedited) snapshot, as after a default changed; without
+    ``values_hash`` also as a run made before the values hash was recorded."""
+    data = json.loads((run / "run.json").read_text())
+    data["config_hash"] = "f" * 64
+    if not values_hash:
+        del data["config_values_hash"]
+    if code is not None:
+        data["stages"]["init"]["code"] = code
+    (run / "run.json").write_text(json.dumps(data))
+
+
+def test_a_run_made_under_other_defaults_goes_on(cli, tmp_path):
+    """After an upgrade that changed a default, a run's unedited snapshot (which holds the
+    run's own values) is still its config: stages run, re-init is a no-op, nothing is
+    damaged; an edited snapshot is still refused."""
+    run = tmp_path / "R"
+    assert cli("init", CARTPOLE, "--run", run).exit_code == 0
+    _recorded_by_other_defaults(run)
+    r = cli("init", CARTPOLE, "--run", run)
+    assert r.exit_code == 0 and "nothing to do" in r.stdout, r.output
+    assert cli("collect", run, "--random").exit_code == 0
+    r = cli("status", run)
+    assert r.exit_code == 0 and "healthy" in r.stdout, r.output
+    user_error(cli("init", CARTPOLE, "--run", run, "--seed", 1), "different config")
+    snap = run / "config.toml"
+    snap.write_text(snap.read_text().replace("restarts = 2", "restarts = 3"))
+    err = user_error(cli("collect", run, "--random"), "was changed after `pilco init`")
+    assert "another version of pilco" not in err
+    user_error(cli("init", CARTPOLE, "--run", run), "different config")
+
+
+def test_a_run_without_values_hash_names_the_other_version(cli, tmp_path):
+    """A run made before the values hash was recorded cannot tell an edit from changed
+    defaults: refused, naming both causes and the code that made it."""
+    run = tmp_path / "R"
+    assert cli("init", CARTPOLE, "--run", run).exit_code == 0
+    _recorded_by_other_defaults(run, values_hash=False, code="0123456789abcdef")
+    err = user_error(cli("collect", run, "--random"), "was changed after `pilco init`")
+    assert "another version of pilco (code 0123456789abcdef" in err
+    user_error(cli("init", CARTPOLE, "--run", run), "different config")
