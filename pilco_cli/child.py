@@ -12,6 +12,12 @@ program: it asks for SIGNAL (a number) on the parent's end, then replaces itself
 PROGRAM (``os.execvp``; the request survives the exec). ``pilco view`` starts the rerun
 server this way (:func:`exec_argv`), instead of a ``preexec_fn``, which would run Python in
 the forked child of a process that may have threads (JAX's).
+
+Either way the child runs the pilco of the process that starts it: :func:`python_argv` starts
+Python with ``-P`` (``-m`` alone would put the current directory first on the child's import
+path, so a checkout of another pilco there would run instead) and :func:`python_env` puts
+the directory this process imported ``pilco_cli`` from first on ``PYTHONPATH`` unless it is an
+installed package's site directory.
 """
 
 from __future__ import annotations
@@ -19,7 +25,10 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import site
 import sys
+from collections.abc import Mapping
+from pathlib import Path
 
 #: prctl option: the signal the process gets when its parent thread ends.
 PR_SET_PDEATHSIG = 1
@@ -34,13 +43,31 @@ def die_with_parent(parent: int, sig: int = signal.SIGKILL) -> None:
         os._exit(128 + int(sig))
 
 
+def python_argv(*args: str) -> list[str]:
+    """``python -P -m pilco_cli.child ARGS...``: no current directory on the child's path."""
+    return [sys.executable, "-P", "-m", "pilco_cli.child", *args]
+
+
+def python_env(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """``env`` (default this process's) for a :func:`python_argv` child: ``PYTHONPATH`` led by
+    the directory holding this process's ``pilco_cli`` (a checkout, or wherever it was
+    imported from), unless that is a site directory, where the child finds it anyway."""
+    env = dict(os.environ if env is None else env)
+    root = str(Path(__file__).resolve().parent.parent)
+    sites = {str(Path(p).resolve()) for p in [*site.getsitepackages(), site.getusersitepackages()]}
+    if root not in sites:
+        rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != root]
+        env["PYTHONPATH"] = os.pathsep.join([root, *rest])
+    return env
+
+
 def exec_argv(argv: list[str], sig: int) -> list[str]:
     """The command line that runs ``argv`` as a program ending with this process (by ``sig``)
-    on Linux; ``argv`` itself elsewhere (no parent-death signal there)."""
+    on Linux; ``argv`` itself elsewhere (no parent-death signal there). Start it with
+    :func:`python_env`'s environment."""
     if not sys.platform.startswith("linux"):
         return list(argv)
-    head = [sys.executable, "-m", "pilco_cli.child", str(os.getpid()), "--exec", str(int(sig))]
-    return [*head, *argv]
+    return [*python_argv(str(os.getpid()), "--exec", str(int(sig))), *argv]
 
 
 def main() -> None:

@@ -45,7 +45,6 @@ import os
 import queue
 import statistics
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
@@ -56,6 +55,7 @@ import typer
 from rich.console import Console
 
 from pilco_cli import __code_id__
+from pilco_cli.child import python_argv, python_env
 from pilco_cli.config import config_hash, load_config, to_toml
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
@@ -243,16 +243,16 @@ def run_task(
     # 2) a killed attempt's process may still be ending
     _wait_for_lock(run_path)
     # 3) the run
-    cmd = [sys.executable, "-m", "pilco_cli.child", str(os.getpid()), "run"]
+    cmd = python_argv(str(os.getpid()), "run")
     cmd += [str(base / BASE_CONFIG), "--run", str(run_path), "--seed", str(seed)]
     for item in items:
         cmd += ["--set", item]
-    env = {k: v for k, v in os.environ.items() if k not in DROP_ENV} | BLAS_ENV
+    env = python_env({k: v for k, v in os.environ.items() if k not in DROP_ENV} | BLAS_ENV)
     log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with open(log, "ab") as f:
         start = f.tell()
-        f.write(f"--- {now()} pilco {' '.join(cmd[4:])}\n".encode())
+        f.write(f"--- {now()} pilco {' '.join(cmd[5:])}\n".encode())
         f.flush()
         rc = subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=f, env=env).returncode
     wall = time.perf_counter() - t0

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import typer
 
-from pilco_cli.child import exec_argv
+from pilco_cli.child import exec_argv, python_env
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.recording import (
@@ -178,9 +178,9 @@ def _cannot_start(program: str, why: object) -> UserError:
     )
 
 
-def _popen(argv: Sequence[str], **kwargs) -> subprocess.Popen:
+def _popen(argv: Sequence[str], env: dict[str, str] | None = None, **kwargs) -> subprocess.Popen:
     try:
-        return subprocess.Popen(list(argv), env=viewer_env(), **kwargs)
+        return subprocess.Popen(list(argv), env=viewer_env() if env is None else env, **kwargs)
     except OSError as e:
         raise _cannot_start(argv[0], e) from None
 
@@ -283,7 +283,7 @@ def serve_web(argv: Sequence[str], grpc_port: int, web_port: int) -> int:
     try:
         if shutil.which(argv[0]) is None:  # the trampoline would only fail after starting
             raise _cannot_start(argv[0], "not found or not executable")
-        proc = _popen(exec_argv(list(argv), signal.SIGTERM))
+        proc = _popen(exec_argv(list(argv), signal.SIGTERM), env=python_env(viewer_env()))
         # 3) ready: both ports listen
         deadline = time.monotonic() + READY_TIMEOUT_S
         while not (_listening(grpc_port) and _listening(web_port)):
