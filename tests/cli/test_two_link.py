@@ -47,6 +47,9 @@ def test_published_pendubot_settings():
     assert c.policy.n_basis == 200
     assert (c.cost.form, c.cost.width, c.cost.lengths) == ("double_pendulum_tip", 0.25, [0.5, 0.5])
     assert (c.optimizer.max_iter, c.optimizer.max_evals) == (150, 150 * 20)
+    # the reference's optimiser and GP training (README: seed 1 learned with them)
+    assert c.optimizer.method == "minimize-BFGS" and c.policy.lengthscale_range == []
+    assert c.model.restarts == 0
     assert c.loop.iterations == 40
 
 
