@@ -1148,13 +1148,7 @@ def config_hash(config: Config) -> str:
     directories of that earlier version look edited. (A changed default would; the ledger
     records the package versions that made a run.)
     """
-    text = json.dumps(
-        _prune(config.model_dump(mode="json", exclude_defaults=True)),
-        sort_keys=True,
-        separators=(",", ":"),
-        allow_nan=False,
-    )
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return _sha256_of(config.model_dump(mode="json", exclude_defaults=True))
 
 
 def config_values_hash(config: Config) -> str:
@@ -1168,12 +1162,12 @@ def config_values_hash(config: Config) -> str:
     changes it. (A value pilco writes by leaving it out of the file, a ``None``, is not
     covered: a later default for it applies.)
     """
-    text = json.dumps(
-        _prune(config.model_dump(mode="json", exclude_unset=True)),
-        sort_keys=True,
-        separators=(",", ":"),
-        allow_nan=False,
-    )
+    return _sha256_of(config.model_dump(mode="json", exclude_unset=True))
+
+
+def _sha256_of(dump: dict[str, Any]) -> str:
+    """SHA-256 (hex) of a config dump's canonical JSON, empty sections left out."""
+    text = json.dumps(_prune(dump), sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
