@@ -243,16 +243,16 @@ def run_task(
     # 2) a killed attempt's process may still be ending
     _wait_for_lock(run_path)
     # 3) the run
-    cmd = python_argv(str(os.getpid()), "run")
-    cmd += [str(base / BASE_CONFIG), "--run", str(run_path), "--seed", str(seed)]
+    args = ["run", str(base / BASE_CONFIG), "--run", str(run_path), "--seed", str(seed)]
     for item in items:
-        cmd += ["--set", item]
+        args += ["--set", item]
+    cmd = python_argv(str(os.getpid()), *args)
     env = python_env({k: v for k, v in os.environ.items() if k not in DROP_ENV} | BLAS_ENV)
     log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with open(log, "ab") as f:
         start = f.tell()
-        f.write(f"--- {now()} pilco {' '.join(cmd[5:])}\n".encode())
+        f.write(f"--- {now()} pilco {' '.join(args)}\n".encode())
         f.flush()
         rc = subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=f, env=env).returncode
     wall = time.perf_counter() - t0
