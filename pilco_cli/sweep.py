@@ -11,7 +11,7 @@ point's values as ``--set`` items and the seed as ``--seed``; its output goes to
 ``DIR/<point slug>/seed-SSS.log``.
 
 sweep.json (:class:`SweepLedger`, :data:`SWEEP_FORMAT`) lists the sweep's identity (the
-base config's hash, the ``--set`` items, the grid, the seeds) and every run with its state:
+base config's hashes, the ``--set`` items, the grid, the seeds) and every run with its state:
 ``pending`` (not started), ``running`` (started by a call; a call that was killed leaves it
 so, and the next call resumes it; ``pilco sweep-report`` shows such a run ``interrupted``
 while no ``pilco sweep`` holds the directory's lock), ``done`` (``pilco run`` ended with exit
@@ -120,19 +120,36 @@ class SweepLedger(_Record):
     format_version: Literal[1] = SWEEP_FORMAT
     created: str
     config_source: str
+    #: :func:`pilco_cli.config.config_hash` of the base config (CONFIG with ``--set``).
     config_hash: str
+    #: :func:`pilco_cli.config.config_values_hash` of CONFIG with ``--set``: the values they
+    #: set, no default in it, so that a later pilco whose changed defaults change
+    #: ``config_hash`` still knows the same CONFIG and items; None in a sweep made before it
+    #: was recorded.
+    config_values_hash: str | None = None
     sets: list[str] = []
     grid: list[GridAxis] = []
     seeds: list[int]
     runs: list[SweepRun]
 
-    def identity(self) -> dict[str, Any]:
-        """What makes two sweeps the same sweep: base config hash, grid and seeds."""
-        return {
-            "config_hash": self.config_hash,
-            "grid": [a.model_dump() for a in self.grid],
-            "seeds": list(self.seeds),
-        }
+    def differences(self, other: SweepLedger) -> list[str]:
+        """What makes ``other`` (a new sweep's ledger) another sweep than this one: its base
+        config or its grid, as the error message names them; empty if it is this sweep with,
+        perhaps, other seeds (a sweep's seeds may grow).
+
+        The base configs are the same when their ``config_hash`` is, or, failing that (as
+        under a pilco with other defaults), their ``config_values_hash`` is.
+        """
+        same_config = self.config_hash == other.config_hash or (
+            self.config_values_hash is not None
+            and self.config_values_hash == other.config_values_hash
+        )
+        same_grid = [a.model_dump() for a in self.grid] == [a.model_dump() for a in other.grid]
+        return [
+            name
+            for name, same in (("config (with --set)", same_config), ("grid", same_grid))
+            if not same
+        ]
 
     def counts(self) -> dict[str, int]:
         """Runs per state."""

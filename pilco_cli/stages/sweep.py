@@ -56,7 +56,7 @@ from rich.console import Console
 
 from pilco_cli import __code_id__
 from pilco_cli.child import python_argv, python_env
-from pilco_cli.config import config_hash, load_config, to_toml
+from pilco_cli.config import config_hash, config_values_hash, load_config, to_toml
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.lock import RunLock, lock_holder
@@ -275,8 +275,9 @@ def run_task(
 # ----------------------------------------------------------------------------- the sweep
 
 
-def _base_config_text(config_path: Path, sets: list[str]) -> tuple[str, str]:
-    """The validated base config (CONFIG with ``--set``) as TOML, and its hash."""
+def _base_config_text(config_path: Path, sets: list[str]) -> tuple[str, str, str]:
+    """The validated base config (CONFIG with ``--set``) as TOML, its hash and the hash of
+    the values CONFIG and ``--set`` give (:func:`~pilco_cli.config.config_values_hash`)."""
     config = load_config(config_path, sets)
     digest = config_hash(config)
     header = (
@@ -284,7 +285,7 @@ def _base_config_text(config_path: Path, sets: list[str]) -> tuple[str, str]:
         f"sha256 of the validated config: {digest}\n"
         "Each run of the sweep is made from this file with its grid point and seed."
     )
-    return to_toml(config, header), digest
+    return to_toml(config, header), digest, config_values_hash(config)
 
 
 def _check_points(config_path: Path, sets: list[str], points: list[dict[str, Any]]) -> None:
@@ -304,7 +305,7 @@ def _new_ledger(
     """The ledger of a new sweep (every run pending) and the base config's TOML."""
     seeds = parse_seeds(seeds_text)
     grid = parse_grid(grid_items, sets)
-    text, digest = _base_config_text(config_path, sets)
+    text, digest, values_digest = _base_config_text(config_path, sets)
     points = grid_points(grid)
     slugs = [point_slug(p) for p in points]
     if len(set(slugs)) < len(slugs):  # only if two values differ by case alone, etc.
@@ -315,6 +316,7 @@ def _new_ledger(
         created=now(),
         config_source=str(config_path),
         config_hash=digest,
+        config_values_hash=values_digest,
         sets=list(sets),
         grid=grid,
         seeds=seeds,
@@ -360,24 +362,13 @@ def _resolve(
     new, text = _new_ledger(target, sets, grid, seeds)
     if (out / LEDGER).exists():
         old = load_sweep(out)
-        same_but_seeds = {**old.identity(), "seeds": None} == {**new.identity(), "seeds": None}
-        if same_but_seeds:
-            _added_seeds(out, old, new.seeds)  # checks only; added under the lock
-            return out, old
-        if old.identity() != new.identity():
-            what = [
-                name
-                for name, a, b in (
-                    ("config (with --set)", old.config_hash, new.config_hash),
-                    ("grid", old.identity()["grid"], new.identity()["grid"]),
-                    ("seeds", old.seeds, new.seeds),
-                )
-                if a != b
-            ]
+        what = old.differences(new)
+        if what:
             raise UserError(
                 f"{out} holds another sweep (its {' and '.join(what)} differ from these); pick "
                 f"another --out, or resume that one with `pilco sweep {arg(out)}`"
             )
+        _added_seeds(out, old, new.seeds)  # checks only; added under the lock
         return out, old
     if out.exists() and (not out.is_dir() or any(p.name != BASE_CONFIG for p in out.iterdir())):
         raise UserError(

@@ -130,6 +130,28 @@ def test_the_same_sweep_again_does_nothing(cli, reference, tmp_path):
     assert "4 done already" in result.stderr
 
 
+def test_the_same_sweep_under_other_defaults_is_still_the_same(cli, reference, tmp_path):
+    """After an upgrade that changed a default (simulated: sweep.json's config_hash is not
+    this version's hash of the same config), `pilco sweep CONFIG ... --out DIR` with the same
+    CONFIG and items knows its sweep by the values they set; another value is still another
+    sweep, and a sweep made before the values hash was recorded cannot tell the two apart."""
+    ref, _ = reference
+    out = tmp_path / "S"
+    shutil.copytree(ref, out)
+    data = json.loads((out / "sweep.json").read_text())
+    assert len(data["config_values_hash"]) == 64
+    data["config_hash"] = "f" * 64
+    (out / "sweep.json").write_text(json.dumps(data))
+    result = ok(cli(*sweep_args(out)))
+    assert "4 run(s), 4 done already, 0 to run" in result.stderr
+    err = user_error(cli(*sweep_args(out), "--set", "model.max_iter=21"), "holds another sweep")
+    assert "config (with --set) differ" in err
+    del data["config_values_hash"]
+    (out / "sweep.json").write_text(json.dumps(data))
+    user_error(cli(*sweep_args(out)), "holds another sweep")
+    assert json.loads((out / "sweep.json").read_text()) == data
+
+
 def _popen(args, tmp_path, name):
     err = open(tmp_path / f"{name}.stderr", "w")
     return subprocess.Popen(
