@@ -518,7 +518,11 @@ def fit(
                 seconds_sparse=round(sparse_doc["seconds"], 3),
             )
         ledger.iterations[it].figures.update({"train_nll": float(nll.sum()), "train_n": n})
-    log.end(f"NLL {nll.sum():.4g} (summed over the outputs)")
+    gap = sparse_doc["nll_gap"] if sparse_doc is not None else None
+    log.end(
+        f"NLL {nll.sum():.4g} (summed over the outputs)"
+        + ("" if gap is None else f"; sparse on M = {M}: {gap:.4g} above the full GP's NLL")
+    )
     # 7) summary
     console.print(_summary_table(gp, inputs, outputs, nll))
     typer.echo(f"iteration {it}: wrote {rel} and {rd.relative(path.with_suffix('.json'))}")

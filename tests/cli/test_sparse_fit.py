@@ -56,6 +56,7 @@ def auto_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("sparse") / "ref"
     result = CliRunner().invoke(app, ["run", str(PENDULUM), "--run", str(run), *tiny(*AUTO)])
     assert result.exit_code == 0, result.output
+    (run.parent / "stderr.txt").write_text(result.stderr)
     return run
 
 
@@ -82,6 +83,10 @@ def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(auto_run, t
     figs = RunDir.open(ref).ledger.iterations[2].stages["fit"].figures
     assert figs["model_kind"] == "sparse" and figs["M"] == 15
     assert figs["nll_gap"] == d2["nll_gap"] and figs["seconds_sparse"] >= 0
+    # the fit's end line (stderr off a terminal) names the gap of a sparse model only
+    ends = [x for x in (ref.parent / "stderr.txt").read_text().splitlines() if " fit: done " in x]
+    assert len(ends) == 2 and ends[0].endswith("(summed over the outputs)"), ends
+    assert ends[1].endswith(f"; sparse on M = 15: {d2['nll_gap']:.4g} above the full GP's NLL")
     assert RunDir.open(ref).ledger.iterations[1].stages["fit"].figures["model_kind"] == "full"
     # the policy of iteration 2 was optimised on the sparse model (GPBlock, moment matching)
     assert stage_state(RunDir.open(ref).ledger, 2, "optimize") == "done"
