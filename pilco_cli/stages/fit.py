@@ -521,7 +521,11 @@ def fit(
     gap = sparse_doc["nll_gap"] if sparse_doc is not None else None
     log.end(
         f"NLL {nll.sum():.4g} (summed over the outputs)"
-        + ("" if gap is None else f"; sparse on M = {M}: {gap:.4g} above the full GP's NLL")
+        + (
+            ""
+            if gap is None
+            else f"; sparse, M = {M}: NLL gap to the full GP (sparse - full) {gap:.4g}"
+        )
     )
     # 7) summary
     console.print(_summary_table(gp, inputs, outputs, nll))

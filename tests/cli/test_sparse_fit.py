@@ -86,7 +86,9 @@ def test_auto_switch_over_end_to_end_and_kill_during_sparse_training(auto_run, t
     # the fit's end line (stderr off a terminal) names the gap of a sparse model only
     ends = [x for x in (ref.parent / "stderr.txt").read_text().splitlines() if " fit: done " in x]
     assert len(ends) == 2 and ends[0].endswith("(summed over the outputs)"), ends
-    assert ends[1].endswith(f"; sparse on M = 15: {d2['nll_gap']:.4g} above the full GP's NLL")
+    assert ends[1].endswith(
+        f"; sparse, M = 15: NLL gap to the full GP (sparse - full) {d2['nll_gap']:.4g}"
+    )
     assert RunDir.open(ref).ledger.iterations[1].stages["fit"].figures["model_kind"] == "full"
     # the policy of iteration 2 was optimised on the sparse model (GPBlock, moment matching)
     assert stage_state(RunDir.open(ref).ledger, 2, "optimize") == "done"
