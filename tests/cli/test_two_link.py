@@ -49,7 +49,7 @@ def test_published_pendubot_settings():
     assert (c.optimizer.max_iter, c.optimizer.max_evals) == (150, 150 * 20)
     # the reference's optimiser and GP training (README: seed 1 learned with them)
     assert c.optimizer.method == "minimize-BFGS" and c.policy.lengthscale_range == []
-    assert c.model.restarts == 0
+    assert c.model.restarts == 0 and c.model.inducing == 600  # the README's deviation
     assert c.loop.iterations == 40
 
 
