@@ -351,3 +351,37 @@ def test_residual_selection_and_hyperparameter_training(cli, tmp_path):
     np.testing.assert_array_equal(sph.U, sp0.U)  # held
     assert not np.allclose(sph.hyp_matrix(), H)
     assert doch["objective"] < doch["objective_start"]
+
+
+def test_sparse_check_rebuilds_the_runs_model_and_its_prediction(auto_run, capsys):
+    """benchmarks/sparse_check.py on iteration 2 of the auto run (M = 15 of n = 20): the
+    run's model gives the recorded gap and the optimiser's J; the full GP has no gap; M = n
+    pseudo-inputs (the training inputs themselves) are the full GP up to the ridge, and few are
+    visibly worse; FITC training does not raise the NLL; a bad spec is refused."""
+    from tests.cli.test_benchmarks import bench
+
+    b = bench("sparse_check")
+    models = ["run", "train+3", "extend:20", "farthest:20", "farthest:4", "farthest:4+3", "full"]
+    header, table = b.rows(auto_run, 2, models)
+    assert "n = 20, D = 4, E = 2, M = 15" in header
+    got = {spec: (nll, gap, J) for spec, nll, gap, J, _ in table}
+    assert list(got) == models
+    doc = model_doc(auto_run, 2)
+    figures = RunDir.open(auto_run).ledger.iterations[2].figures
+    nll, gap, J = got["run"]
+    np.testing.assert_allclose(nll, [doc["nll"][o] for o in doc["output_names"]], rtol=1e-12)
+    assert gap == pytest.approx(doc["nll_gap"], rel=1e-9, abs=1e-9)
+    assert J == pytest.approx(figures["J"], rel=1e-12)
+    assert got["full"][1] == 0.0
+    # (the ridge of Kmm, 1e-6 alpha^2, is not small against a noise variance of alpha^2 / SNR^2)
+    assert abs(got["farthest:20"][1]) < 0.05 and got["farthest:20"][2] == pytest.approx(
+        got["full"][2], rel=1e-4
+    )
+    assert got["extend:20"][2] == pytest.approx(got["full"][2], rel=1e-3)
+    assert (
+        got["train+3"][0].sum() <= nll.sum()
+        and got["farthest:4+3"][0].sum() <= got["farthest:4"][0].sum()
+    )
+    assert got["farthest:4"][1] > 0.1  # 4 pseudo-inputs of 20 points: visibly worse
+    with pytest.raises(SystemExit, match="expected KIND"):
+        next(b.rows(auto_run, 2, ["nearest:5"])[1])

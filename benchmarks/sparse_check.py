@@ -1,0 +1,143 @@
+"""Is a run's sparse model good enough? Its NLL gap and predicted J against other models.
+
+For one iteration of a run whose model is sparse (FITC), rebuilt from the run's files: the
+model's training set, the full GP's hyperparameters that its fit started from
+(``model.json``'s ``fit.sparse.hyp_full``, held fixed here) and the policy the iteration
+optimised on it. For each model asked for it prints the FITC NLL per output, their sum, the
+gap to the full GP's NLL at the same hyperparameters (sparse - full, as ``pilco fit``
+records it), and J of that policy predicted by moment matching under the model (the start
+distribution of ``pilco optimize``), next to the cost of the trial the policy ran. A gap
+that grows from iteration to iteration, and a J far from the full GP's, say the pseudo-
+inputs no longer cover the data (README, "The two-link scenarios": the pendubot).
+
+Models, ``--model KIND[:M][+ITERS]`` (repeatable, in the order given):
+
+* ``run``: the run's sparse model as it is;
+* ``train+ITERS``: the run's pseudo-inputs, trained further by ITERS FITC iterations
+  (:func:`core.sparse.fit_sparse`, pseudo-inputs only, the hyperparameters held);
+* ``farthest:M``, ``residual:M``: M pseudo-inputs chosen afresh from the training inputs
+  (:func:`core.sparse.initial_inducing`; ``farthest`` from a first point drawn with
+  ``numpy.random.default_rng(0)``), untrained or ``+ITERS``;
+* ``extend:M``: the run's pseudo-inputs and M - M_run more by farthest-point selection;
+* ``full``: the full GP on all n points (its n x n inverse: memory 8 E n² bytes).
+
+Run (one core): ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/sparse_check.py RUN
+--iteration I [--model ...]`` (default models: ``run``, ``extend:2M``, ``full``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from core.gp import GP
+from core.sparse import SparseGP, fit_sparse, initial_inducing, posterior_mean
+from pilco_cli.artifacts import load_model, load_policy
+from pilco_cli.build import policy_problem
+from pilco_cli.rundir import RunDir
+from pilco_cli.systems import build_system
+
+SPEC = re.compile(r"(run|train|farthest|residual|extend|full)(?::(\d+))?(?:\+(\d+))?")
+
+
+def build(spec: str, X, Y, H, U_run, mc) -> GP | SparseGP:
+    """The model ``spec`` names (module docstring) on the training set X, Y."""
+    m = SPEC.fullmatch(spec)
+    if m is None:
+        raise SystemExit(f"--model {spec!r}: expected KIND[:M][+ITERS] (module docstring)")
+    kind, M, iters = m[1], int(m[2] or U_run.shape[0]), int(m[3] or 0)
+    D = X.shape[1]
+    if kind == "full":
+        return GP(X, Y, H[:, :D], H[:, D], H[:, D + 1])
+    if kind in ("run", "train"):
+        U0 = U_run
+    elif kind == "extend":
+        scale = np.exp(H[:, :D]).min(axis=0)
+        U0 = initial_inducing(X, M, np.random.default_rng(0), U_run, method="farthest", scale=scale)
+    else:
+        values = posterior_mean(X, Y, H, X)[0] if kind == "residual" else None
+        U0 = initial_inducing(
+            X,
+            M,
+            np.random.default_rng(0),
+            method=kind,
+            scale=np.exp(H[:, :D]).min(axis=0),
+            hyp=H,
+            values=values,
+        )
+    if iters:
+        gp, _ = fit_sparse(
+            X,
+            Y,
+            H,
+            U0,
+            max_iter=iters,
+            train="pseudo_inputs",
+            snr_max=mc.snr_max,
+            ls_max=mc.lengthscale_max_factor,
+        )
+        return gp
+    return SparseGP(X, Y, U0, H[:, :D], H[:, D], H[:, D + 1])
+
+
+def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str, Iterator]:
+    """The header line and, lazily, per model of ``specs`` (default ``run``, ``extend:2M``,
+    ``full``) ``(spec, nll per output, gap to the full GP, predicted J, seconds)``."""
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    folder = rd.iter_dir(iteration)
+    doc = json.loads((folder / "model.json").read_text())
+    if doc.get("model_kind") != "sparse":
+        raise SystemExit(f"{folder / 'model.json'}: not a sparse model")
+    run_gp = load_model(folder / "model.npz")
+    X, Y, U_run = run_gp.X, run_gp.Y, run_gp.U
+    D = X.shape[1]
+    H = np.asarray(doc["fit"]["sparse"]["hyp_full"], dtype=float)
+    policy = load_policy(folder / "policy.npz")[0]
+    trial = rd.ledger.iterations[iteration].figures.get("trial_cost")
+    full_nll = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1]).neg_log_likelihoods()
+    header = (
+        f"{run}, iteration {iteration}: n = {X.shape[0]}, D = {D}, E = {Y.shape[1]}, "
+        f"M = {U_run.shape[0]}; outputs {', '.join(doc['output_names'])}; the full GP's NLL "
+        f"{full_nll.sum():.1f}; the trial's cost "
+        + ("not recorded" if trial is None else f"{trial:.2f}")
+    )
+
+    def table() -> Iterator[tuple]:
+        for spec in specs or ["run", f"extend:{2 * U_run.shape[0]}", "full"]:
+            t0 = time.perf_counter()
+            gp = run_gp if spec == "run" else build(spec, X, Y, H, U_run, config.model)
+            nll = gp.neg_log_likelihoods()
+            scale = config.optimizer.init_std_scale
+            J = policy_problem(config, system, gp, std_scale=scale).predict(policy).J
+            yield spec, nll, float(nll.sum() - full_nll.sum()), J, time.perf_counter() - t0
+
+    return header, table()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--iteration", type=int, required=True)
+    ap.add_argument("--model", action="append", default=None, metavar="KIND[:M][+ITERS]")
+    args = ap.parse_args()
+    header, table = rows(args.run, args.iteration, args.model)
+    print(header)
+    print(f"{'model':>18}  {'NLL per output':>36}  {'sum':>9}  {'gap':>8}  {'J':>8}  {'s':>6}")
+    for spec, nll, gap, J, seconds in table:
+        per = " ".join(f"{v:8.1f}" for v in nll)
+        print(
+            f"{spec:>18}  {per:>36}  {nll.sum():9.1f}  {gap:8.1f}  {J:8.3f}  {seconds:6.1f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
