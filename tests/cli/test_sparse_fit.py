@@ -373,7 +373,7 @@ def test_sparse_check_rebuilds_the_runs_model_and_its_prediction(auto_run, capsy
     assert gap == pytest.approx(doc["nll_gap"], rel=1e-9, abs=1e-9)
     assert J == pytest.approx(figures["J"], rel=1e-12)
     assert got["full"][1] == 0.0
-    # (the ridge of Kmm, 1e-6 alpha^2, is not small against a noise variance of alpha^2 / SNR^2)
+    # (FITC on U = X equals the full GP only up to the ridge of Kmm, core.sparse.RIDGE: 0.016 here)
     assert abs(got["farthest:20"][1]) < 0.05 and got["farthest:20"][2] == pytest.approx(
         got["full"][2], rel=1e-4
     )
