@@ -21,6 +21,10 @@ Models, ``--model KIND[:M][+ITERS]`` (repeatable, in the order given):
 * ``extend:M``: the run's pseudo-inputs and M - M_run more by farthest-point selection;
 * ``full``: the full GP on all n points (its n x n inverse: memory 8 E n² bytes).
 
+Every model but ``run`` has the full GP's hyperparameters, which are the run's own where its
+fit trained the pseudo-inputs alone (``model.inducing_train = "pseudo_inputs"``, as the
+reference; the script says so where not).
+
 Run (one core): ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/sparse_check.py RUN
 --iteration I [--model ...]`` (default models: ``run``, ``extend:2M``, ``full``).
 """
@@ -44,46 +48,60 @@ from pilco_cli.rundir import RunDir
 from pilco_cli.systems import build_system
 
 SPEC = re.compile(r"(run|train|farthest|residual|extend|full)(?::(\d+))?(?:\+(\d+))?")
+#: Which kinds take a count M and training iterations (module docstring).
+TAKES = {
+    "run": (False, False),
+    "train": (False, True),
+    "farthest": (True, True),
+    "residual": (True, True),
+    "extend": (True, True),
+    "full": (False, False),
+}
 
 
-def build(spec: str, X, Y, H, U_run, mc) -> GP | SparseGP:
-    """The model ``spec`` names (module docstring) on the training set X, Y."""
+def build(spec: str, run_gp: SparseGP, H: np.ndarray, mc) -> GP | SparseGP:
+    """The model ``spec`` names (module docstring) on the training set of ``run_gp``, with
+    the full GP's hyperparameters H (E, D + 2) held."""
     m = SPEC.fullmatch(spec)
-    if m is None:
-        raise SystemExit(f"--model {spec!r}: expected KIND[:M][+ITERS] (module docstring)")
-    kind, M, iters = m[1], int(m[2] or U_run.shape[0]), int(m[3] or 0)
+    kind = m[1] if m else None
+    if m is None or (m[2] is None) == TAKES[kind][0] or (m[3] is not None and not TAKES[kind][1]):
+        raise SystemExit(
+            f"--model {spec!r}: expected run, train+ITERS, farthest:M[+ITERS], "
+            "residual:M[+ITERS], extend:M[+ITERS] or full (module docstring)"
+        )
+    X, Y, U_run = run_gp.X, run_gp.Y, run_gp.U
     D = X.shape[1]
+    if kind == "run":
+        return run_gp
     if kind == "full":
         return GP(X, Y, H[:, :D], H[:, D], H[:, D + 1])
-    if kind in ("run", "train"):
+    scale = np.exp(H[:, :D].min(axis=0))  # the shortest length scale of each input, as fit
+    if kind == "train":
         U0 = U_run
     elif kind == "extend":
-        scale = np.exp(H[:, :D]).min(axis=0)
-        U0 = initial_inducing(X, M, np.random.default_rng(0), U_run, method="farthest", scale=scale)
+        if int(m[2]) <= U_run.shape[0]:
+            raise SystemExit(f"--model {spec!r}: M must exceed the run's {U_run.shape[0]}")
+        U0 = initial_inducing(
+            X, int(m[2]), np.random.default_rng(0), U_run, method="farthest", scale=scale
+        )
     else:
         values = posterior_mean(X, Y, H, X)[0] if kind == "residual" else None
         U0 = initial_inducing(
-            X,
-            M,
-            np.random.default_rng(0),
-            method=kind,
-            scale=np.exp(H[:, :D]).min(axis=0),
-            hyp=H,
-            values=values,
+            X, int(m[2]), np.random.default_rng(0), method=kind, scale=scale, hyp=H, values=values
         )
-    if iters:
-        gp, _ = fit_sparse(
-            X,
-            Y,
-            H,
-            U0,
-            max_iter=iters,
-            train="pseudo_inputs",
-            snr_max=mc.snr_max,
-            ls_max=mc.lengthscale_max_factor,
-        )
-        return gp
-    return SparseGP(X, Y, U0, H[:, :D], H[:, D], H[:, D + 1])
+    if m[3] is None:
+        return SparseGP(X, Y, U0, H[:, :D], H[:, D], H[:, D + 1])
+    gp, _ = fit_sparse(
+        X,
+        Y,
+        H,
+        U0,
+        max_iter=int(m[3]),
+        train="pseudo_inputs",
+        snr_max=mc.snr_max,
+        ls_max=mc.lengthscale_max_factor,
+    )
+    return gp
 
 
 def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str, Iterator]:
@@ -99,6 +117,11 @@ def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str
     run_gp = load_model(folder / "model.npz")
     X, Y, U_run = run_gp.X, run_gp.Y, run_gp.U
     D = X.shape[1]
+    if doc["fit"]["sparse"]["train"] not in ("pseudo_inputs", "none"):
+        print(
+            f"note: this fit trained the hyperparameters too ({doc['fit']['sparse']['train']}); "
+            "the models other than `run` use the full GP's (fit.sparse.hyp_full)"
+        )
     H = np.asarray(doc["fit"]["sparse"]["hyp_full"], dtype=float)
     policy = load_policy(folder / "policy.npz")[0]
     trial = rd.ledger.iterations[iteration].figures.get("trial_cost")
@@ -113,7 +136,7 @@ def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str
     def table() -> Iterator[tuple]:
         for spec in specs or ["run", f"extend:{2 * U_run.shape[0]}", "full"]:
             t0 = time.perf_counter()
-            gp = run_gp if spec == "run" else build(spec, X, Y, H, U_run, config.model)
+            gp = build(spec, run_gp, H, config.model)
             nll = gp.neg_log_likelihoods()
             scale = config.optimizer.init_std_scale
             J = policy_problem(config, system, gp, std_scale=scale).predict(policy).J

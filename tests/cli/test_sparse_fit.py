@@ -357,7 +357,7 @@ def test_sparse_check_rebuilds_the_runs_model_and_its_prediction(auto_run, capsy
     """benchmarks/sparse_check.py on iteration 2 of the auto run (M = 15 of n = 20): the
     run's model gives the recorded gap and the optimiser's J; the full GP has no gap; M = n
     pseudo-inputs (the training inputs themselves) are the full GP up to the ridge, and few are
-    visibly worse; FITC training does not raise the NLL; a bad spec is refused."""
+    visibly worse; FITC training does not raise the NLL; bad specs are refused."""
     from tests.cli.test_benchmarks import bench
 
     b = bench("sparse_check")
@@ -378,10 +378,11 @@ def test_sparse_check_rebuilds_the_runs_model_and_its_prediction(auto_run, capsy
         got["full"][2], rel=1e-4
     )
     assert got["extend:20"][2] == pytest.approx(got["full"][2], rel=1e-3)
-    assert (
-        got["train+3"][0].sum() <= nll.sum()
-        and got["farthest:4+3"][0].sum() <= got["farthest:4"][0].sum()
-    )
+    # FITC training from the same start, with the same (the full GP's) hyperparameters; this
+    # run's fit also trained its hyperparameters, so "run" is not that start
+    assert got["farthest:4+3"][0].sum() <= got["farthest:4"][0].sum()
+    assert np.isfinite(got["train+3"][0]).all()
     assert got["farthest:4"][1] > 0.1  # 4 pseudo-inputs of 20 points: visibly worse
-    with pytest.raises(SystemExit, match="expected KIND"):
-        next(b.rows(auto_run, 2, ["nearest:5"])[1])
+    for bad in ("nearest:5", "run+3", "full:10", "train:20+1", "farthest", "extend:15"):
+        with pytest.raises(SystemExit, match="expected run|must exceed"):
+            next(b.rows(auto_run, 2, [bad])[1])
