@@ -13,7 +13,12 @@ Sizes:
   parameters), H = 100 (``--horizon`` shortens it; the cost per step is what matters);
 * ``pendubot`` (issue 16): 4-D state (2 angles), 1 control, E = 4 on a sparse GP of M = 300
   pseudo-inputs (8 random trials of 60 steps, n = 480; set up as for ``cdp``), an RBF policy
-  with 200 basis functions (1406 parameters), H = 60.
+  with 200 basis functions (1406 parameters), H = 60. ``configs/pendubot.toml`` ships
+  M = 600: ``--inducing 600`` times that (with 12 random trials, n = 720, as many points as
+  the shipped runs' models have when they turn sparse).
+
+``--inducing M`` sets M for the sparse sizes; where the size's random trials hold fewer than
+M + 20 % points, more trials of the same length are taken (the title says n).
 
 For each size and each thread count of ``--threads`` (default 1 and 2;
 :class:`core.parallel.Workers`) it prints the median and the fastest wall time of J and of
@@ -24,7 +29,7 @@ optimisation. Run (one BLAS thread, as pilco does):
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/propagation.py
         [--size cartpole|cdp|pendubot|all] [--threads 1,2] [--repeats 5] [--horizon 100]
-        [--iterations 0] [--mode M]
+        [--iterations 0] [--mode M] [--inducing M]
 
 Reference figures on a 2-core machine (from the issue): nrontsis/PILCO (TensorFlow) 0.54 s
 for J, 1.15 s for J + dJ/dθ, 130-160 s for 50 iterations, 1.7 GB; MATLAB PILCO under Octave
@@ -71,9 +76,11 @@ def _times(f, repeats: int) -> tuple[float, float, float]:
     return statistics.median(times), min(times), statistics.median(cpu)
 
 
-def cartpole(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, PolicyProblem, object]:
+def cartpole(
+    mode: str, horizon: int | None, trials: int = 10, inducing: int | None = None
+) -> tuple[str, PolicyProblem, object]:
     """The cart-pole problem: a trained GP on n = 25 ``trials`` points (default 250), 50 basis
-    functions, H = 40."""
+    functions, H = 40 (``inducing`` is not used: the GP is full)."""
     rng = np.random.default_rng(0)
     system = make_system("cartpole", dt=0.1, init_std=0.1, noise_std=0.01)
     trials = [
@@ -115,6 +122,7 @@ def _sparse_problem(
     policy of log length scales ``log_ell`` and the cost on the augmented entries
     ``cost_idx``."""
     rng = np.random.default_rng(0)
+    trials = max(trials, -(-int(1.2 * M) // steps))
     std = np.asarray(std)
     D_x = std.size
     system = make_system(name, init_std=std, noise_std=0.01)
@@ -142,10 +150,10 @@ def _sparse_problem(
 
 
 def cart_double_pendulum(
-    mode: str, horizon: int | None, trials: int = 10
+    mode: str, horizon: int | None, trials: int = 10, inducing: int | None = None
 ) -> tuple[str, PolicyProblem, object]:
-    """The cart-double-pendulum problem: sparse GP, M = 400, E = 6, 200 basis functions
-    (``trials`` is the cart-pole's; 5 random trials of 100 steps)."""
+    """The cart-double-pendulum problem: sparse GP, M = ``inducing`` (default 400), E = 6, 200
+    basis functions (``trials`` is the cart-pole's; 5 random trials of 100 steps)."""
     H = horizon or 100
     log_ell = np.log([1, 1, 1, 1, 0.7, 0.7, 0.7, 0.7])
     cost = links_tip_cost([0.6, 0.6], 0.5, cart=True)
@@ -156,7 +164,7 @@ def cart_double_pendulum(
         std,
         trials=5,
         steps=100,
-        M=400,
+        M=inducing or 400,
         log_ell=log_ell,
         cost=cost,
         cost_idx=[0, 4, 5, 6, 7],
@@ -165,9 +173,11 @@ def cart_double_pendulum(
     )
 
 
-def pendubot(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, PolicyProblem, object]:
-    """The pendubot problem: sparse GP, M = 300, E = 4, 200 basis functions, H = 60
-    (``trials`` is the cart-pole's; 8 random trials of 60 steps)."""
+def pendubot(
+    mode: str, horizon: int | None, trials: int = 10, inducing: int | None = None
+) -> tuple[str, PolicyProblem, object]:
+    """The pendubot problem: sparse GP, M = ``inducing`` (default 300), E = 4, 200 basis
+    functions, H = 60 (``trials`` is the cart-pole's; 8 random trials of 60 steps)."""
     H = horizon or 60
     log_ell = np.log([1, 1, 0.7, 0.7, 0.7, 0.7])
     cost = links_tip_cost([0.5, 0.5], 0.25)
@@ -178,7 +188,7 @@ def pendubot(mode: str, horizon: int | None, trials: int = 10) -> tuple[str, Pol
         std,
         trials=8,
         steps=60,
-        M=300,
+        M=inducing or 300,
         log_ell=log_ell,
         cost=cost,
         cost_idx=[2, 3, 4, 5],
@@ -204,7 +214,18 @@ def main() -> None:
         default=10,
         help="random trials of 25 steps in the cart-pole's GP (default 10: n = 250)",
     )
+    ap.add_argument(
+        "--inducing",
+        type=int,
+        default=None,
+        help="pseudo-inputs M of the sparse sizes (default: cdp 400, pendubot 300; "
+        "cartpole's GP is full and ignores it)",
+    )
     args = ap.parse_args()
+    if args.inducing is not None and args.inducing < 1:
+        ap.error(f"--inducing must be a positive number of pseudo-inputs, not {args.inducing}")
+    if args.inducing is not None and args.size == "cartpole":
+        ap.error("--inducing applies to the sparse sizes (cdp, pendubot); cartpole's GP is full")
     counts = [int(t) for t in args.threads.split(",")]
     sizes = list(SIZES) if args.size == "all" else [args.size]
     load = os.getloadavg()
@@ -214,7 +235,9 @@ def main() -> None:
     )
     for size in sizes:
         # 1) the problem
-        title, problem, policy = SIZES[size](args.mode, args.horizon, args.cartpole_trials)
+        title, problem, policy = SIZES[size](
+            args.mode, args.horizon, args.cartpole_trials, args.inducing
+        )
         print(title)
         ref = None
         for threads in counts:

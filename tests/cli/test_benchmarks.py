@@ -639,3 +639,22 @@ def test_the_propagation_benchmark_builds_each_size_and_checks_the_threads(
     out = capsys.readouterr().out
     assert out.count("identical to 1 thread(s): True") == 2, out
     assert f"J = {pred.J:.10g}" in out
+
+
+def test_the_propagation_benchmark_takes_the_pseudo_inputs_of_a_sparse_size(capsys, monkeypatch):
+    """``--inducing M`` builds the sparse sizes with M pseudo-inputs, with random trials enough
+    for n > M (the shipped pendubot config's 600: n = 720), and the cart-pole refuses it."""
+    prop = bench("propagation")
+    title, problem, policy = prop.SIZES["pendubot"]("moment_matching", 2, inducing=600)
+    assert "M = 600 pseudo-inputs (n = 720)" in title, title
+    assert problem.dynamics.gp.U.shape == (600, 7)  # GP input: 6-D state, 1 control
+    title, *_ = prop.SIZES["pendubot"]("moment_matching", 2)
+    assert "M = 300 pseudo-inputs (n = 480)" in title, title
+    for argv, err in [
+        (["--size", "cartpole", "--inducing", "50"], "cartpole's GP is full"),
+        (["--size", "pendubot", "--inducing", "0"], "must be a positive number"),
+    ]:
+        monkeypatch.setattr(sys, "argv", ["propagation.py", *argv])
+        with pytest.raises(SystemExit) as exc:
+            prop.main()
+        assert exc.value.code == 2 and err in capsys.readouterr().err
