@@ -104,6 +104,21 @@ def build(spec: str, run_gp: SparseGP, H: np.ndarray, mc) -> GP | SparseGP:
     return gp
 
 
+def full_hyperparameters(doc: dict, run_gp: SparseGP, where: Path) -> np.ndarray:
+    """The full GP's hyperparameters, of shape (E, D + 2): ``fit.sparse.hyp_full`` of the
+    model's json or, for a model written before pilco recorded it, the sparse model's own
+    where its fit trained only the pseudo-inputs (then they are the same)."""
+    sparse = doc["fit"]["sparse"]
+    if "hyp_full" in sparse:
+        return np.asarray(sparse["hyp_full"], dtype=float)
+    if sparse["train"] in ("pseudo_inputs", "none"):
+        return np.column_stack([run_gp.log_ell, run_gp.log_sf, run_gp.log_sn])
+    raise SystemExit(
+        f"{where}: fit.sparse.hyp_full is missing (a model from an older pilco) and its fit "
+        f"trained the hyperparameters too ({sparse['train']}), so the full GP's are not known"
+    )
+
+
 def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str, Iterator]:
     """The header line and, lazily, per model of ``specs`` (default ``run``, ``extend:2M``,
     ``full``) ``(spec, nll per output, gap to the full GP, predicted J, seconds)``."""
@@ -122,7 +137,7 @@ def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str
             f"note: this fit trained the hyperparameters too ({doc['fit']['sparse']['train']}); "
             "the models other than `run` use the full GP's (fit.sparse.hyp_full)"
         )
-    H = np.asarray(doc["fit"]["sparse"]["hyp_full"], dtype=float)
+    H = full_hyperparameters(doc, run_gp, folder / "model.json")
     policy = load_policy(folder / "policy.npz")[0]
     trial = rd.ledger.iterations[iteration].figures.get("trial_cost")
     full_nll = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1]).neg_log_likelihoods()

@@ -7,6 +7,7 @@ at iteration 1 (n = 10) and the sparse one at iteration 2 (n = 20).
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -386,3 +387,29 @@ def test_sparse_check_rebuilds_the_runs_model_and_its_prediction(auto_run, capsy
     for bad in ("nearest:5", "run+3", "full:10", "train:20+1", "farthest", "extend:15"):
         with pytest.raises(SystemExit, match="expected run|must exceed"):
             next(b.rows(auto_run, 2, [bad])[1])
+
+
+def test_sparse_check_takes_the_full_gps_hyperparameters_of_an_older_model(
+    auto_run, tmp_path, capsys
+):
+    """A model.json without ``fit.sparse.hyp_full`` (written before pilco recorded it): where
+    the fit trained only the pseudo-inputs the full GP's hyperparameters are the model's own;
+    where it trained the hyperparameters too, sparse_check says they are not known."""
+    from tests.cli.test_benchmarks import bench
+
+    b = bench("sparse_check")
+    run = tmp_path / "old"
+    shutil.copytree(auto_run, run)
+    path = run / "iter-002" / "model.json"
+    doc = json.loads(path.read_text())
+    del doc["fit"]["sparse"]["hyp_full"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(SystemExit, match="hyp_full is missing .* trained the hyperparameters"):
+        b.rows(run, 2, ["full"])
+    doc["fit"]["sparse"]["train"] = "pseudo_inputs"
+    path.write_text(json.dumps(doc))
+    run_gp = load_model(run / "iter-002" / "model.npz")
+    ((spec, nll, gap, J, _),) = b.rows(run, 2, ["full"])[1]
+    own = GP(run_gp.X, run_gp.Y, run_gp.log_ell, run_gp.log_sf, run_gp.log_sn)
+    np.testing.assert_array_equal(nll, own.neg_log_likelihoods())
+    assert gap == 0.0 and np.isfinite(J)
