@@ -3,22 +3,26 @@
 Model: a GP of the cart-pole's shape (4 outputs, inputs [x, ẋ, θ̇, sin θ, cos θ, u]) trained
 with fixed plausible hyperparameters on ``N_TRAIN`` random-control transitions of the MuJoCo
 cart-pole (the size of the training set after about 8 trials of 40 steps; the guard's cost
-grows linearly with it). Box: |x| <= 0.4 m and the tip height -l cos θ >= -0.45 m, as a
-[safety] section would give (:func:`pilco_cli.build.safety_constraints` builds the same
-arrays). One guard step: the GP at the measured state and the policy's control, the next
-state's Gaussian, its trig moments and the box's log-probability
-(:meth:`core.safety.OnlineGuard.unsafe`); the policy's own control (50-basis RBF policy,
-:func:`core.rollout.policy_controller`) is timed beside it.
+grows linearly with it). The guard is the one ``configs/cartpole_track.toml`` ships (``--config``
+another): its box (|x| <= 0.4 m and the tip height -l cos θ >= -0.45 m, built by
+:func:`pilco_cli.build.safety_constraints`), threshold, look-ahead and backup law
+(:func:`pilco_cli.stages.rollout.backup_controller`: u = -20 x - 5 ẋ, clipped), as
+``pilco rollout`` builds it. One guard step: the GP at the measured state and the policy's
+control, the next state's Gaussian, its trig moments and the box's log-probability, and with
+look-ahead k the k - 1 states after it along the model's mean path under the backup
+(:meth:`core.safety.OnlineGuard.unsafe`); the policy's own control (the config's initial RBF
+policy, :func:`core.rollout.policy_controller`) is timed beside it.
 
-Timing: ``CALLS`` steps after ``WARMUP`` untimed ones, each on its own state drawn from
+Timing: ``--calls`` steps after ``WARMUP`` untimed ones, each on its own state drawn from
 N(0, diag(0.1, 0.5, 2, 2)²) (fixed seed), each timed alone (``time.perf_counter_ns``);
 printed: median, 99th percentile, mean and maximum in µs.
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/guard_latency.py [--calls N]
-[--n-train N] [--lookahead K]``
+[--n-train N] [--lookahead K] [--config FILE]``, from ``benchmarks/`` (it imports
+``export_latency`` beside it).
 
-``--lookahead K`` times the guard that also checks K - 1 states along the model's mean path
-under the braking backup u = -5 ẋ (``safety.guard.lookahead``): K point predictions a step.
+``--lookahead K`` replaces the config's ``safety.guard.lookahead``: K point predictions a
+step.
 """
 
 from __future__ import annotations
@@ -34,15 +38,16 @@ from export_latency import latencies_us, summary  # a sibling script: run from b
 from core.dataset import InputMap, training_data
 from core.gp import GP
 from core.rollout import policy_controller, random_controller, run_trial
-from core.safety import BoxConstraints, OnlineGuard
-from pilco_cli.build import initial_policy
+from core.safety import OnlineGuard
+from pilco_cli.build import initial_policy, safety_constraints
 from pilco_cli.config import load_config
+from pilco_cli.stages.rollout import backup_controller
 from pilco_cli.systems import build_system
 
 CALLS = 5_000
 WARMUP = 500
 N_TRAIN = 320
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole_track.toml"
 
 
 def main() -> None:
@@ -51,11 +56,18 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=CALLS)
     parser.add_argument("--n-train", type=int, default=N_TRAIN)
     parser.add_argument(
-        "--lookahead", type=int, default=1, help="states checked (safety.guard.lookahead)"
+        "--lookahead", type=int, default=None, help="states checked (default: the config's)"
     )
+    parser.add_argument("--config", type=Path, default=CONFIG, help="a config with [safety.guard]")
     args = parser.parse_args()
     # 1) a GP of the cart-pole's size on random-control transitions
-    config = load_config(CONFIG)
+    config = load_config(args.config)
+    if not config.safety.enabled or not config.safety.guard.enabled:
+        raise SystemExit(
+            f"{args.config}: safety and safety.guard must be enabled to time the guard"
+        )
+    sg = config.safety.guard
+    lookahead = sg.lookahead if args.lookahead is None else args.lookahead
     system = build_system(config)
     rng = np.random.default_rng(0)
     T = config.system.steps
@@ -69,17 +81,13 @@ def main() -> None:
     log_ell = np.log(np.std(X, 0) * 2.0 + 0.3)[None, :].repeat(D, 0)
     gp = GP(X, Y, log_ell, np.log(np.std(Y, 0) + 0.1), np.log(np.std(Y, 0) * 0.05 + 1e-3))
     imap = InputMap(D, len(system.control_names), system.angle_indices)
-    # 2) the box on [x, ẋ, θ̇, θ, sin θ, cos θ] and the guard
-    A = np.zeros((2, D + 2))
-    A[0, 0] = 1.0
-    A[1, D + 1] = -config.cost.length
-    box = BoxConstraints(A, [-0.4, -0.45], [0.4, np.inf], ("x", "tip_y"))
+    # 2) the config's guard, as pilco rollout builds it
+    box = safety_constraints(config, system)
     u_max = np.asarray(system.u_max, dtype=np.float64)
-
-    def backup(x: np.ndarray) -> np.ndarray:  # the braking law of configs/cartpole_track.toml
-        return np.array([-5.0 * x[1]])
-
-    guard = OnlineGuard(gp, imap, box, 0.05, lookahead=args.lookahead, backup=backup, u_max=u_max)
+    backup = backup_controller(config, system)
+    guard = OnlineGuard(
+        gp, imap, box, sg.threshold, lookahead=lookahead, backup=backup, u_max=u_max
+    )
     controller = policy_controller(initial_policy(config, system, rng), u_max, imap.angle_indices)
     # 3) states, timing
     xs = np.random.default_rng(1).normal(size=(args.calls + WARMUP, 4))
@@ -94,10 +102,11 @@ def main() -> None:
     t_guard = latencies_us(lambda i: step(int(i)), np.arange(WARMUP, WARMUP + args.calls))
     t_policy = latencies_us(controller, xs[WARMUP:])
     p = np.array([guard.violation_probability(xs[i], us[i]) for i in range(WARMUP)])
+    law = " ".join(f"-{d.gain:g} {d.state}" for d in sg.damping) or "0"
     print(
-        f"guard on a cart-pole GP of n = {gp.n} training points, E = {gp.E} outputs, "
-        f"D = {gp.D} inputs; box |x| <= 0.4 m, tip height >= -0.45 m; lookahead "
-        f"{args.lookahead} (backup u = -5 x_dot)"
+        f"guard of {args.config.name} on a cart-pole GP of n = {gp.n} training points, "
+        f"E = {gp.E} outputs, D = {gp.D} inputs; box {', '.join(box.names)}, threshold "
+        f"{sg.threshold:g}, lookahead {lookahead}, backup u = {law} (clipped)"
     )
     print(
         f"numpy {np.__version__}, Python {platform.python_version()}, {platform.machine()}, "

@@ -658,3 +658,26 @@ def test_the_propagation_benchmark_takes_the_pseudo_inputs_of_a_sparse_size(caps
         with pytest.raises(SystemExit) as exc:
             prop.main()
         assert exc.value.code == 2 and err in capsys.readouterr().err
+
+
+def test_the_guard_latency_benchmark_times_the_guard_the_track_config_ships(
+    capsys, monkeypatch, tmp_path
+):
+    """benchmarks/guard_latency.py builds the guard of configs/cartpole_track.toml (its box,
+    threshold, look-ahead and backup law), ``--lookahead`` replaces the config's, and a config
+    without a guard is refused."""
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))  # it imports export_latency
+    gl = bench("guard_latency")
+    monkeypatch.setattr(gl, "WARMUP", 5)
+    monkeypatch.setattr(sys, "argv", ["guard_latency.py", "--calls", "5", "--n-train", "40"])
+    gl.main()
+    out = capsys.readouterr().out
+    assert "box x, threshold 0.05, lookahead 3, backup u = -20 x -5 x_dot" in out, out
+    assert "OnlineGuard.unsafe(x, u)  median" in out
+    monkeypatch.setattr(sys, "argv", ["guard_latency.py", "--calls", "5", "--lookahead", "1"])
+    gl.main()
+    assert "lookahead 1," in capsys.readouterr().out
+    plain = REPO / "configs" / "cartpole.toml"
+    monkeypatch.setattr(sys, "argv", ["guard_latency.py", "--config", str(plain)])
+    with pytest.raises(SystemExit, match="safety and safety.guard must be enabled"):
+        gl.main()
