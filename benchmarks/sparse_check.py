@@ -2,7 +2,9 @@
 
 For one iteration of a run whose model is sparse (FITC), rebuilt from the run's files: the
 model's training set, the full GP's hyperparameters that its fit started from
-(``model.json``'s ``fit.sparse.hyp_full``, held fixed here) and the policy the iteration
+(``model.json``'s ``fit.sparse.hyp_full``, held fixed here; a model.json from before pilco
+recorded it is read where its fit trained the pseudo-inputs alone, whose hyperparameters are
+then the full GP's, and refused otherwise) and the policy the iteration
 optimised on it. For each model asked for it prints the FITC NLL per output, their sum, the
 gap to the full GP's NLL at the same hyperparameters (sparse - full, as ``pilco fit``
 records it), and J of that policy predicted by moment matching under the model (the start
