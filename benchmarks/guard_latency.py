@@ -4,7 +4,7 @@ Model: a GP of the cart-pole's shape (4 outputs, inputs [x, ẋ, θ̇, sin θ, c
 with fixed plausible hyperparameters on ``N_TRAIN`` random-control transitions of the MuJoCo
 cart-pole (the size of the training set after about 8 trials of 40 steps; the guard's cost
 grows linearly with it). The guard is the one ``configs/cartpole_track.toml`` ships (``--config``
-another): its box (|x| <= 0.4 m and the tip height -l cos θ >= -0.45 m, built by
+another): its box (``safety.constraints``, there the track |x| <= 0.5 m; built by
 :func:`pilco_cli.build.safety_constraints`), threshold, look-ahead and backup law
 (:func:`pilco_cli.stages.rollout.backup_controller`: u = -20 x - 5 ẋ, clipped), as
 ``pilco rollout`` builds it. One guard step: the GP at the measured state and the policy's

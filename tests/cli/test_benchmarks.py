@@ -660,9 +660,7 @@ def test_the_propagation_benchmark_takes_the_pseudo_inputs_of_a_sparse_size(caps
         assert exc.value.code == 2 and err in capsys.readouterr().err
 
 
-def test_the_guard_latency_benchmark_times_the_guard_the_track_config_ships(
-    capsys, monkeypatch, tmp_path
-):
+def test_the_guard_latency_benchmark_times_the_guard_the_track_config_ships(capsys, monkeypatch):
     """benchmarks/guard_latency.py builds the guard of configs/cartpole_track.toml (its box,
     threshold, look-ahead and backup law), ``--lookahead`` replaces the config's, and a config
     without a guard is refused."""
