@@ -114,7 +114,7 @@ def full_hyperparameters(doc: dict, run_gp: SparseGP, where: Path) -> np.ndarray
     if "hyp_full" in sparse:
         return np.asarray(sparse["hyp_full"], dtype=float)
     if sparse["train"] in ("pseudo_inputs", "none"):
-        return np.column_stack([run_gp.log_ell, run_gp.log_sf, run_gp.log_sn])
+        return run_gp.hyp_matrix()
     raise SystemExit(
         f"{where}: fit.sparse.hyp_full is missing (a model from an older pilco) and its fit "
         f"trained the hyperparameters too ({sparse['train']}), so the full GP's are not known"
@@ -128,6 +128,12 @@ def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str
     config = rd.load_config()
     system = build_system(config)
     folder = rd.iter_dir(iteration)
+    for name in ("model.json", "model.npz", "policy.npz"):
+        if not (folder / name).is_file():
+            raise SystemExit(
+                f"{folder / name} does not exist: iteration {iteration} needs its fit and "
+                f"optimize stages (`pilco status {run}` shows which iterations have them)"
+            )
     doc = json.loads((folder / "model.json").read_text())
     if doc.get("model_kind") != "sparse":
         raise SystemExit(f"{folder / 'model.json'}: not a sparse model")
@@ -142,7 +148,8 @@ def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str
     H = full_hyperparameters(doc, run_gp, folder / "model.json")
     policy = load_policy(folder / "policy.npz")[0]
     trial = rd.ledger.iterations[iteration].figures.get("trial_cost")
-    full_nll = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1]).neg_log_likelihoods()
+    full_gp = GP(X, Y, H[:, :D], H[:, D], H[:, D + 1])  # factorised once, for every row
+    full_nll = full_gp.neg_log_likelihoods()
     header = (
         f"{run}, iteration {iteration}: n = {X.shape[0]}, D = {D}, E = {Y.shape[1]}, "
         f"M = {U_run.shape[0]}; outputs {', '.join(doc['output_names'])}; the full GP's NLL "
@@ -153,7 +160,7 @@ def rows(run: Path, iteration: int, specs: list[str] | None = None) -> tuple[str
     def table() -> Iterator[tuple]:
         for spec in specs or ["run", f"extend:{2 * U_run.shape[0]}", "full"]:
             t0 = time.perf_counter()
-            gp = build(spec, run_gp, H, config.model)
+            gp = full_gp if spec == "full" else build(spec, run_gp, H, config.model)
             nll = gp.neg_log_likelihoods()
             scale = config.optimizer.init_std_scale
             J = policy_problem(config, system, gp, std_scale=scale).predict(policy).J

@@ -387,6 +387,8 @@ def test_sparse_check_rebuilds_the_runs_model_and_its_prediction(auto_run, capsy
     for bad in ("nearest:5", "run+3", "full:10", "train:20+1", "farthest", "extend:15"):
         with pytest.raises(SystemExit, match="expected run|must exceed"):
             next(b.rows(auto_run, 2, [bad])[1])
+    with pytest.raises(SystemExit, match="iter-009/model.json does not exist.*pilco status"):
+        b.rows(auto_run, 9, ["run"])
 
 
 def test_sparse_check_takes_the_full_gps_hyperparameters_of_an_older_model(
