@@ -21,18 +21,21 @@ Numerics
   ``T = Lambda_a^{-1} + Lambda_b^{-1}`` and ``t = T^{1/2}``, ``B_ab = t s t + I`` (so
   ``R = s T + I = t^{-1} B_ab t``, ``R^{-T} = t B_ab^{-1} t^{-1}``, ``R^{-T} T = t B_ab^{-1} t``
   and ``G = R^{-1} s = t^{-1} B_ab^{-1} (t s t) t^{-1}``).
-* ``log Q^{ab}_ij`` is assembled in log space, all exponents combined, and exponentiated once:
-  with ``a_i = Lambda_a^{-1} nu_i`` and ``b_j = Lambda_b^{-1} nu_j`` the separable form of
-  docs/maths.md §separable-evaluation gives
-  ``log Q_ij = kappa^a_i + kappa^b_j + a_i^T G b_j``, i.e. one matrix product
-  of the augmented rows ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``.
+* ``Q^{ab}_ij = r_ai r_bj exp(Delta_ij)`` is evaluated centred (docs/maths.md
+  §centred-evaluation): with ``a_i = Lambda_a^{-1} nu_i`` and ``b_j = Lambda_b^{-1} nu_j`` the
+  separable form of docs/maths.md §separable-evaluation gives
+  ``Delta_ij = kappa^a_i + kappa^b_j + a_i^T G b_j``, i.e. one matrix product of the augmented
+  rows ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``, whose terms are all of the order
+  of ``s``; ``expm1(Delta)`` then gives ``S_ab = w_a^T expm1(Delta) w_b (+ GP variance)``
+  without the cancellation of ``beta_a^T Q beta_b - M_a M_b`` (which loses digits in
+  proportion to the weights: an RBF policy's reach 1e3-1e4).
 
-Cost per output pair: one n x n product and exponential, plus (derivatives only) one or two
-n x n x (D + 1) products (the second only for off-diagonal pairs of the policy's parameter
-derivatives; a diagonal pair of the GP weights Q^{aa} by ``Wv_a = beta_a beta_a^T - iK_a``
-element-wise instead). Nothing of size n x n x D x D is formed. Everything of size n x D per
-pair is computed for all pairs at once, before and after them: only the n x n work is one task
-per pair (for :mod:`core.parallel`).
+Cost per output pair: one n x n product and exponential (expm1) and one or two n x n x (D + 1)
+products (the second only for off-diagonal pairs of the policy's parameter derivatives, and
+for a diagonal pair of the GP, which weights Q^{aa} by ``Wv_a = beta_a beta_a^T - iK_a``
+element-wise and takes ``iK_a diag(r_a) [1, A]`` for ``r_a^T iK_a r_a``). Nothing of size
+n x n x D x D is formed. Everything of size n x D per pair is computed for all pairs at once,
+before and after them: only the n x n work is one task per pair (for :mod:`core.parallel`).
 """
 
 from __future__ import annotations
@@ -169,11 +172,12 @@ def se_moments(
     1) per output: ``P_a``, ``r_a``, ``w_a = beta_a * r_a``, ``M`` and ``C``; per output pair
        ``a <= b``: ``R = s T + I``, ``G`` and (grad) ``R^{-T}``, ``R^{-T} T`` (the inverses
        and log-determinants of the ``B_a`` and of every ``R`` in one batched call);
-    2) for all pairs at once, the separable log-space factors of ``log Q^{ab}`` (the rows
-       ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``) and the right-hand factors
-       of the pairs' n x n products;
-    3) per output pair ``a <= b``, one task each (on ``workers``): ``Q^{ab}`` (one n x n
-       product and exponential), ``sum_ij W_ij`` and, for derivatives, the row/column sums
+    2) for all pairs at once, the separable factors of ``Delta^{ab} = log Q^{ab} - log r_a
+       - log r_b`` (the rows ``[G a_i, kappa^a_i, 1]`` and ``[b_j, 1, kappa^b_j]``,
+       docs/maths.md §centred-evaluation) and the right-hand factors of the pairs' n x n
+       products;
+    3) per output pair ``a <= b``, one task each (on ``workers``): ``expm1(Delta^{ab})`` (one
+       n x n product and exponential), ``S_ab`` centred and, for derivatives, the row/column sums
        ``W 1``, ``W^T 1`` and the products ``W B``, ``W^T A`` of the weight matrix
        ``W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa}``; alongside them, in the
        calling thread, (grad) the input derivatives of M and C per output
@@ -238,30 +242,39 @@ def se_moments(
     wnuP = w[:, :, None] * nuP  # (E, n, D)
     C = wnuP.sum(1).T  # (D, E)  C_a = P_a u_a
     Lnu = nu[None] * lam[:, None, :]  # (E, n, D), rows a_i = Lambda_a^{-1} nu_i
-    half_nLn = 0.5 * np.einsum("eni,ni->en", Lnu, nu)  # (E, n)
 
     nD, En = n * D, E * n
     Ptot = nD + En + E * D
     oB, oL = nD, nD + En
 
-    # 2) per output pair a <= b (docs/maths.md §moment-matching and §separable-evaluation).
-    #    The separable log-space factors of log Q^{ab} for all pairs at once (with R = s T + I
-    #    and G = R^{-1} s from step 1): rows [G a_i, kappa^a_i, 1] and [b_j, 1, kappa^b_j].
+    # 2) per output pair a <= b (docs/maths.md §moment-matching, §separable-evaluation and
+    #    §centred-evaluation). The separable factors of Delta^{ab} = log Q^{ab} - log r_a
+    #    - log r_b for all pairs at once (with R = s T + I and G = R^{-1} s from step 1): rows
+    #    [G a_i, kappa^a_i, 1] and [b_j, 1, kappa^b_j], kappa^a_i = c + 1/2 a_i^T (G - G_a) a_i,
+    #    kappa^b_j = 1/2 b_j^T (G - G_b) b_j, G_a = Lambda_a (s + Lambda_a)^{-1} s and
+    #    c = 1/2 (log |B_a| + log |B_b| - log |R|): every term is of the order of s, so that
+    #    Q^{ab} - r_a r_b^T = r_a r_b^T * expm1(Delta) keeps its digits where Q^{ab} and
+    #    r_a r_b^T agree to many (a narrow input distribution)
     A_p, B_p = Lnu[ia], Lnu[ib]  # (Np, n, D), rows a_i and b_j
     AG = A_p @ G_p  # (Np, n, D), rows G a_i (G symmetric)
     BG = B_p @ G_p  # rows G b_j
-    kap_a = (
-        (log_sf2[ia] + log_sf2[ib] - 0.5 * logdet_R_p)[:, None]
-        - half_nLn[ia]
-        + 0.5 * np.einsum("pni,pni->pn", AG, A_p)
-    )
-    kap_b = -half_nLn[ib] + 0.5 * np.einsum("pni,pni->pn", BG, B_p)
+    Gs = symmetrize((1.0 / lam)[:, :, None] * (P @ s))  # (E, D, D), G_a
+    c_p = 0.5 * (logdet_Ba[ia] + logdet_Ba[ib] - logdet_R_p)
+    kap_a = c_p[:, None] + 0.5 * np.einsum("pni,pni->pn", AG - A_p @ Gs[ia], A_p)
+    kap_b = 0.5 * np.einsum("pni,pni->pn", BG - B_p @ Gs[ib], B_p)
     ones = np.ones((Np, n, 1))
     left = np.concatenate([AG, kap_a[:, :, None], ones], axis=2)
     right = np.concatenate([B_p, ones, kap_b[:, :, None]], axis=2)
-    # the right-hand factors of the n x n products W [1, A] and Q diag(beta_b) [1, B],
-    # zero-padded to a multiple of 4 columns (OpenBLAS is faster at such widths); J alone
-    # takes the same products as J with derivatives, so that both give the same S bit for bit
+    # an upper bound of each pair's Delta (Cauchy-Schwarz on a_i^T G b_j): the pairs whose
+    # Delta may pass 700 are capped there before the exponential (see pair)
+    Delta_max = (
+        kap_a.max(1) + kap_b.max(1) + np.sqrt((AG * AG).sum(2).max(1) * (B_p * B_p).sum(2).max(1))
+    )
+    # the right-hand factors of the n x n products W [1, A] and Q diag(beta_b) [1, B], with
+    # Q = r_a r_b^T * (1 + expm1(Delta)) as diag(r_a) (1 + expm1(Delta)) diag(r_b): scaled by
+    # r_b here (and the product by r_a after), zero-padded to a multiple of 4 columns
+    # (OpenBLAS is faster at such widths); J alone takes the same products as J with
+    # derivatives, so that both give the same S bit for bit
     width = -(-(D + 1) // 4) * 4
     A1 = np.zeros((Np, n, width))
     A1[:, :, 0] = 1.0
@@ -269,40 +282,67 @@ def se_moments(
     bB1 = np.zeros((Np, n, width))
     bB1[:, :, 0] = beta[ib]
     bB1[:, :, 1 : D + 1] = beta[ib][:, :, None] * B_p
+    rA1 = r[ia][:, :, None] * A1  # diag(r_a) [1, A]
+    rbB1 = r[ib][:, :, None] * bB1  # diag(r_b) [beta_b, diag(beta_b) B]; column 0 is w_b
+    rbB1_sum = rbB1.sum(1)  # (Np, width), r_b^T [beta_b, diag(beta_b) B]; [0] is M_b
     if iK is not None and Wv is None and not param_grad:  # (param_grad keeps Q beta_a, below)
         Wv = beta[:, :, None] * beta[:, None, :] - iK
 
     def pair(p: int) -> tuple:
-        # one task: the n x n work of pair p, Q^{ab} (one product and exponential) and the
-        # sums of W^{ab} = beta_a beta_b^T * Q^{ab} - delta_ab iK_a * Q^{aa} that S_ab and
-        # its derivatives need
+        # one task: the n x n work of pair p, expm1(Delta^{ab}) (one product and
+        # exponential), S_ab and the sums of W^{ab} = beta_a beta_b^T * Q^{ab}
+        # - delta_ab iK_a * Q^{aa} that its derivatives need
         a, b = int(ia[p]), int(ib[p])
-        Q = left[p] @ right[p].T  # log Q^{ab}, (n, n)
-        np.exp(Q, out=Q)
+        ra = r[a]
+        X = left[p] @ right[p].T  # Delta^{ab}, (n, n)
+        if Delta_max[p] > 700.0:
+            # Delta > 700 only where r_a,i r_b,j < alpha_a^2 alpha_b^2 e^-700 (Q_ij <= alpha_b^2
+            # r_a,i and <= alpha_a^2 r_b,j): the cap changes nothing but keeps exp finite
+            np.minimum(X, 700.0, out=X)
+        np.expm1(X, out=X)
         var = a == b and iK is not None  # W^{aa} = Q^{aa} * Wv_a
         if var and not param_grad:
-            Q *= Wv[a]  # W^{aa}, symmetric
-            Y = Q @ A1[p]  # [W 1, W A]
+            # W^{aa} = diag(r) (expm1(Delta) * Wv + Wv) diag(r) with Wv diag(r) [1, A]
+            # = beta_a [M_a, w_a^T A] - iK diag(r) [1, A]; S_aa = alpha^2 - r^T iK r
+            # + r^T (expm1(Delta) * Wv) r (as r^T Wv r = M_a^2 - r^T iK r)
+            X *= Wv[a]  # expm1(Delta) * Wv_a, symmetric
+            Y = X @ rA1[p]
+            Z = iK[a] @ rA1[p]  # iK diag(r) [1, A]
+            S_ab = sf2[a] - ra @ Z[:, 0] + ra @ Y[:, 0]
+            Y += beta[a][:, None] * (w[a] @ A1[p]) - Z
+            Y *= ra[:, None]  # [W 1, W A]
             W1 = Y[:, 0]
-            return (W1, W1, Y[:, 1 : D + 1]) if grad else (W1,)
-        Y = Q @ bB1[p]  # [Q beta_b, Q diag(beta_b) B]
+            return (S_ab, W1, W1, Y[:, 1 : D + 1]) if grad else (S_ab, W1)
+        Y0 = X @ rbB1[p]  # expm1(Delta) diag(r_b) [beta_b, diag(beta_b) B]
+        S_ab = w[a] @ Y0[:, 0]  # beta_a^T Q beta_b - M_a M_b = w_a^T expm1(Delta) w_b
+        qc = ra * Y0[:, 0]  # Q beta_b - M_b r_a
+        Y = ra[:, None] * (Y0 + rbB1_sum[p])  # [Q beta_b, Q diag(beta_b) B]
         q = Y[:, 0]  # Q beta_b
         W1 = beta[a] * q  # W 1
+        if var:
+            # (param_grad) - tr(iK Q) = - r^T iK r - r^T (expm1(Delta) * iK) r
+            S_ab = S_ab + sf2[a] - ra @ (iK[a] @ ra) - ra @ ((X * iK[a]) @ ra)
         if not grad:
-            return (W1,)
+            return (S_ab, W1)
         WB = beta[a][:, None] * Y[:, 1 : D + 1]  # W B
         if var:  # (param_grad) the parameter derivatives need Q beta_a itself
-            H = (iK[a] * Q) @ A1[p]
+            H = (iK[a] * ((X + 1.0) * np.outer(ra, ra))) @ A1[p]
             W1 = W1 - H[:, 0]
             WB = WB - H[:, 1 : D + 1]
         if a == b:
-            return W1, W1, WB, q, q  # Q^{aa} is symmetric
+            return S_ab, W1, W1, WB, qc, qc  # Q^{aa} is symmetric
+        rb = r[b]
         if param_grad:
-            Yt = Q.T @ (beta[a][:, None] * A1[p])  # [Q^T beta_a, Q^T diag(beta_a) A]
+            # [Q^T beta_a, Q^T diag(beta_a) A] = diag(r_b) (expm1(Delta)^T diag(r_a) + 1 r_a^T)
+            # [beta_a, diag(beta_a) A]
+            bA1 = beta[a][:, None] * A1[p]
+            Yt0 = X.T @ (ra[:, None] * bA1)
+            Yt = rb[:, None] * (Yt0 + ra @ bA1)
             qt = Yt[:, 0]
-            return W1, beta[b] * qt, WB, q, qt, beta[b][:, None] * Yt[:, 1 : D + 1]
-        qt = Q.T @ beta[a]
-        return W1, beta[b] * qt, WB, q, qt
+            qtc = rb * Yt0[:, 0]  # Q^T beta_a - M_a r_b
+            return S_ab, W1, beta[b] * qt, WB, qc, qtc, beta[b][:, None] * Yt[:, 1 : D + 1]
+        qt = rb * (X.T @ w[a] + M[a])  # Q^T beta_a
+        return S_ab, W1, beta[b] * qt, WB
 
     def mc_derivatives() -> tuple:
         # input (and parameter) derivatives of M and C, docs/maths.md §moment-matching; run
@@ -362,18 +402,16 @@ def se_moments(
             dMdX, dMdl, dMdp, dCdp = dp
 
     # 4) assemble S (and its derivatives) from the pairs
-    W1 = np.stack([rp[0] for rp in res])  # (Np, n), W 1
-    sumW = W1.sum(1)
-    S_p = sumW - M[ia] * M[ib]
-    if iK is not None:
-        S_p = S_p + np.where(ia == ib, sf2[ia], 0.0)
+    S_p = np.array([rp[0] for rp in res])  # (Np,), S_ab (docs/maths.md §centred-evaluation)
     S = np.empty((E, E))
     S[ia, ib] = S_p
     S[ib, ia] = S_p
     if not grad:
         return Moments(M=M, S=S, C=C)
-    Wt1 = np.stack([rp[1] for rp in res])  # W^T 1
-    WB = np.stack([rp[2] for rp in res])  # (Np, n, D), W B
+    W1 = np.stack([rp[1] for rp in res])  # (Np, n), W 1
+    sumW = W1.sum(1)
+    Wt1 = np.stack([rp[2] for rp in res])  # W^T 1
+    WB = np.stack([rp[3] for rp in res])  # (Np, n, D), W B
     # input derivatives of S_ab, all pairs at once: sum_ij W_ij z_ij and
     # Z = sum_ij W_ij z_ij z_ij^T with z_ij = a_i + b_j
     zsum = np.einsum("pn,pni->pi", W1, A_p) + np.einsum("pn,pni->pi", Wt1, B_p)
@@ -410,8 +448,8 @@ def se_moments(
     dSdp = np.empty((E, E, Ptot))
     for p, rp in enumerate(res):
         a, b = int(ia[p]), int(ib[p])
-        q, qt = rp[3], rp[4]
-        WtA = WB[p] if a == b else rp[5]  # W^T A (W^{aa} symmetric)
+        qc, qtc = rp[4], rp[5]  # Q beta_b - M_b r_a and Q^T beta_a - M_a r_b
+        WtA = WB[p] if a == b else rp[6]  # W^T A (W^{aa} symmetric)
         G = G_p[p]
         AGp, BGp = AG[p], BG[p]
         ea = nu - AGp
@@ -428,8 +466,8 @@ def se_moments(
         )
         g = np.zeros(Ptot)
         g[:nD] = (dSX - M[b] * dMdX[a] - M[a] * dMdX[b]).ravel()
-        g[oB + a * n : oB + (a + 1) * n] += q - M[b] * r[a]
-        g[oB + b * n : oB + (b + 1) * n] += qt - M[a] * r[b]
+        g[oB + a * n : oB + (a + 1) * n] += qc
+        g[oB + b * n : oB + (b + 1) * n] += qtc
         g[oL + a * D : oL + (a + 1) * D] += dSla - M[b] * dMdl[a]
         g[oL + b * D : oL + (b + 1) * D] += dSlb - M[a] * dMdl[b]
         dSdp[a, b] = g

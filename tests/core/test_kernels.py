@@ -306,3 +306,94 @@ def test_precomputed_variance_weights_and_paths_agree_exactly(kw):
         plain = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
         for name in ("M", "S", "C"):
             assert np.array_equal(getattr(a, name), getattr(plain, name)), name
+
+
+def _reference_longdouble(X, beta, log_ell, sf2, m, s, iK=None):
+    """S and dS_ab/dbeta_a from the formulas of docs/maths.md §moment-matching in long double
+    (D = 2: closed-form 2 x 2 inverses and determinants), the inputs taken as exact."""
+    LD = np.longdouble
+
+    def inv_det(A):
+        a, b, c, d = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        det = a * d - b * c
+        return np.array([[d, -b], [-c, a]], dtype=LD) / det, det
+
+    X, beta, log_ell, sf2, m, s = (np.asarray(v, LD) for v in (X, beta, log_ell, sf2, m, s))
+    n, D = X.shape
+    assert D == 2
+    E = beta.shape[0]
+    eye = np.eye(2, dtype=LD)
+    nu = X - m
+    lam = np.exp(-2 * log_ell)
+    r = np.empty((E, n), LD)
+    for a in range(E):
+        P = inv_det(s + np.diag(1 / lam[a]))[0]
+        r[a] = (
+            sf2[a]
+            / np.sqrt(inv_det(s * lam[a][None, :] + eye)[1])
+            * np.exp(-0.5 * np.einsum("ni,ij,nj->n", nu, P, nu))
+        )
+    M = np.einsum("en,en->e", beta, r)
+    S = np.empty((E, E), LD)
+    dSdbeta = np.empty((E, E, n), LD)  # dS_ab / dbeta_a (doubled for a = b)
+    for a in range(E):
+        for b in range(E):
+            Rinv, detR = inv_det(s @ np.diag(lam[a] + lam[b]) + eye)
+            za, zb = nu * lam[a], nu * lam[b]
+            z = za[:, None, :] + zb[None, :, :]
+            Q = (
+                sf2[a]
+                * sf2[b]
+                / np.sqrt(detR)
+                * np.exp(
+                    -0.5 * (nu * za).sum(1)[:, None]
+                    - 0.5 * (nu * zb).sum(1)[None, :]
+                    + 0.5 * np.einsum("ijk,kl,ijl->ij", z, Rinv @ s, z)
+                )
+            )
+            S[a, b] = beta[a] @ Q @ beta[b] - M[a] * M[b]
+            dSdbeta[a, b] = (2 if a == b else 1) * (Q @ beta[b] - M[b] * r[a])
+            if iK is not None and a == b:
+                S[a, a] += sf2[a] - np.sum(np.asarray(iK[a], LD) * Q)
+    return np.asarray(S, float), np.asarray(dSdbeta, float)
+
+
+def _ill_conditioned(rng, E, with_iK):
+    """Weights of 1e4 against targets below 1 (40 overlapping points, noise 1e-4, as an RBF
+    policy's pseudo-targets or a GP's nearly noise-free data make them) at a narrow input."""
+    n = 40
+    X = rng.uniform(-0.5, 0.5, (n, 2))
+    log_ell = np.log(rng.uniform(0.6, 1.0, (E, 2)))
+    sf2 = rng.uniform(0.5, 1.5, E)
+    iK = np.stack(
+        [np.linalg.inv(_kern(X, X, log_ell[a], sf2[a]) + 1e-4 * np.eye(n)) for a in range(E)]
+    )
+    beta = np.einsum("eij,ej->ei", iK, rng.uniform(-1, 1, (E, n)))
+    m = 0.1 * rng.normal(size=2)
+    v = rng.normal(size=(2, 2))
+    s = 1e-4 * (v @ v.T + 0.1 * np.eye(2))
+    return X, beta, log_ell, sf2, m, s, (iK if with_iK else None)
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3])
+@pytest.mark.parametrize("E, with_iK", [(1, False), (2, True)])
+def test_centred_covariance_keeps_its_digits(seed, E, with_iK):
+    """Large weights at a narrow input: S = beta^T Q beta - M^2 cancels to a few digits in the
+    textbook form (1.4e-4 to 5.5e-4 relative error here, dS/dbeta 2e-8 to 1e-7); the centred
+    evaluation keeps S within 1e-5 (2e-6 at worst) and dS/dbeta within 1e-9 (1e-10) of a
+    long-double evaluation of the formulas.
+
+    See docs/maths.md §centred-evaluation.
+    """
+    rng = np.random.default_rng(600 + seed)
+    X, beta, log_ell, sf2, m, s, iK = _ill_conditioned(rng, E, with_iK)
+    assert np.abs(beta).max() > 5e3  # the regime the test is about
+    S_ref, dSdbeta_ref = _reference_longdouble(X, beta, log_ell, sf2, m, s, iK)
+    scale = np.sqrt(np.outer(np.diag(S_ref), np.diag(S_ref)))
+    n = X.shape[0]
+    for kw in ({}, {"grad": True}, {"param_grad": True}):
+        mom = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, **kw)
+        assert np.max(np.abs(mom.S - S_ref) / scale) <= 1e-5, kw
+    dSdp = mom.d.dSdp[:, :, X.size : X.size + E * n]  # the beta block
+    got = np.stack([[dSdp[a, b, a * n : (a + 1) * n] for b in range(E)] for a in range(E)])
+    assert np.abs(got - dSdbeta_ref).max() <= 1e-9 * np.abs(dSdbeta_ref).max()
