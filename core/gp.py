@@ -946,25 +946,16 @@ class GPBlock:
     n_params : int
         0 (no parameters).
     params : ndarray of shape (0,)
-    Wv : ndarray of shape (E, n, n) or None
-        ``β_a β_aᵀ - iK_a`` of the model (moment matching only; None otherwise), computed once
-        here for :func:`core.kernels.se_moments`, which weights ``Q^aa`` by it at every step.
     """
 
     gp: SEModel
     mode: str = "moment_matching"
     workers: Workers | None = field(default=None, compare=False, repr=False)
     n_params: int = field(default=0, init=False)
-    Wv: np.ndarray | None = field(default=None, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"GPBlock mode {self.mode!r} is not one of {MODES}")
-        if self.mode == "moment_matching":
-            beta = self.gp.beta
-            Wv = beta[:, :, None] * beta[:, None, :] - self.gp.iK
-            Wv.flags.writeable = False
-            object.__setattr__(self, "Wv", Wv)
 
     @property
     def params(self) -> np.ndarray:
@@ -1002,7 +993,6 @@ class GPBlock:
             m,
             s,
             iK=iK,
-            Wv=self.Wv,
             grad=grad,
             workers=self.workers,
         )

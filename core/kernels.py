@@ -32,8 +32,8 @@ Numerics
 
 Cost per output pair: one n x n product and exponential (expm1) and one or two n x n x (D + 1)
 products (the second only for off-diagonal pairs of the policy's parameter derivatives, and
-for a diagonal pair of the GP, which weights Q^{aa} by ``Wv_a = beta_a beta_a^T - iK_a``
-element-wise and takes ``iK_a diag(r_a) [1, A]`` for ``r_a^T iK_a r_a``). Nothing of size
+for a diagonal pair of the GP: its variance term weights ``Q^{aa}`` by ``iK_a`` element-wise,
+one more n x n pass, and takes the product of that). Nothing of size
 n x n x D x D is formed. Everything of size n x D per pair is computed for all pairs at once,
 before and after them: only the n x n work is one task per pair (for :mod:`core.parallel`).
 """
@@ -111,7 +111,6 @@ def se_moments(
     s: np.ndarray,
     *,
     iK: np.ndarray | None = None,
-    Wv: np.ndarray | None = None,
     grad: bool = False,
     param_grad: bool = False,
     workers: Workers | None = None,
@@ -146,11 +145,6 @@ def se_moments(
         Inverse noisy Gram matrices ``(K_a + sigma_a^2 I)^{-1}``. When given, the GP model
         variance term is included. It is an independent input: parameter derivatives hold it
         fixed.
-    Wv : ndarray of shape (E, n, n), optional
-        ``beta_a beta_a^T - iK_a``, the weights of ``Q^{aa}`` in ``S_aa`` (only with ``iK``).
-        Computed here when not given; a caller that evaluates one model at many inputs passes
-        it once computed (:class:`core.gp.GPBlock` does). It must be computed from the same
-        ``beta`` and ``iK``.
     grad : bool
         Fill ``dMdm`` (E, D), ``dMds`` (E, D, D), ``dSdm`` (E, E, D), ``dSds`` (E, E, D, D),
         ``dCdm`` (D, E, D), ``dCds`` (D, E, D, D).
@@ -206,11 +200,6 @@ def se_moments(
         iK = np.asarray(iK, dtype=float)
         if iK.shape != (E, n, n):
             raise ValueError(f"iK has shape {iK.shape}, expected {(E, n, n)}")
-    if Wv is not None:
-        if iK is None:
-            raise ValueError("Wv (beta beta^T - iK) is given without iK")
-        if Wv.shape != (E, n, n):
-            raise ValueError(f"Wv has shape {Wv.shape}, expected {(E, n, n)}")
     grad = grad or param_grad
     eye = np.eye(D)
     log_sf2 = np.log(sf2)
@@ -285,8 +274,6 @@ def se_moments(
     rA1 = r[ia][:, :, None] * A1  # diag(r_a) [1, A]
     rbB1 = r[ib][:, :, None] * bB1  # diag(r_b) [beta_b, diag(beta_b) B]; column 0 is w_b
     rbB1_sum = rbB1.sum(1)  # (Np, width), r_b^T [beta_b, diag(beta_b) B]; [0] is M_b
-    if iK is not None and Wv is None and not param_grad:  # (param_grad keeps Q beta_a, below)
-        Wv = beta[:, :, None] * beta[:, None, :] - iK
 
     def pair(p: int) -> tuple:
         # one task: the n x n work of pair p, expm1(Delta^{ab}) (one product and
@@ -300,34 +287,25 @@ def se_moments(
             # r_a,i and <= alpha_a^2 r_b,j): the cap changes nothing but keeps exp finite
             np.minimum(X, 700.0, out=X)
         np.expm1(X, out=X)
-        var = a == b and iK is not None  # W^{aa} = Q^{aa} * Wv_a
-        if var and not param_grad:
-            # W^{aa} = diag(r) (expm1(Delta) * Wv + Wv) diag(r) with Wv diag(r) [1, A]
-            # = beta_a [M_a, w_a^T A] - iK diag(r) [1, A]; S_aa = alpha^2 - r^T iK r
-            # + r^T (expm1(Delta) * Wv) r (as r^T Wv r = M_a^2 - r^T iK r)
-            X *= Wv[a]  # expm1(Delta) * Wv_a, symmetric
-            Y = X @ rA1[p]
-            Z = iK[a] @ rA1[p]  # iK diag(r) [1, A]
-            S_ab = sf2[a] - ra @ Z[:, 0] + ra @ Y[:, 0]
-            Y += beta[a][:, None] * (w[a] @ A1[p]) - Z
-            Y *= ra[:, None]  # [W 1, W A]
-            W1 = Y[:, 0]
-            return (S_ab, W1, W1, Y[:, 1 : D + 1]) if grad else (S_ab, W1)
         Y0 = X @ rbB1[p]  # expm1(Delta) diag(r_b) [beta_b, diag(beta_b) B]
         S_ab = w[a] @ Y0[:, 0]  # beta_a^T Q beta_b - M_a M_b = w_a^T expm1(Delta) w_b
         qc = ra * Y0[:, 0]  # Q beta_b - M_b r_a
         Y = ra[:, None] * (Y0 + rbB1_sum[p])  # [Q beta_b, Q diag(beta_b) B]
-        q = Y[:, 0]  # Q beta_b
-        W1 = beta[a] * q  # W 1
+        W1 = beta[a] * Y[:, 0]  # W 1 (without the variance term)
+        var = a == b and iK is not None
         if var:
-            # (param_grad) - tr(iK Q) = - r^T iK r - r^T (expm1(Delta) * iK) r
-            S_ab = S_ab + sf2[a] - ra @ (iK[a] @ ra) - ra @ ((X * iK[a]) @ ra)
+            # the GP variance: alpha^2 - tr(iK Q^{aa}) and (iK * Q^{aa}) [1, A], with
+            # iK * Q^{aa} = diag(r) ((expm1(Delta) + 1) * iK) diag(r)
+            X += 1.0
+            X *= iK[a]
+            H = X @ rA1[p]
+            S_ab = S_ab + sf2[a] - ra @ H[:, 0]
+            H *= ra[:, None]  # (iK * Q^{aa}) [1, A]
+            W1 = W1 - H[:, 0]
         if not grad:
             return (S_ab, W1)
         WB = beta[a][:, None] * Y[:, 1 : D + 1]  # W B
-        if var:  # (param_grad) the parameter derivatives need Q beta_a itself
-            H = (iK[a] * ((X + 1.0) * np.outer(ra, ra))) @ A1[p]
-            W1 = W1 - H[:, 0]
+        if var:
             WB = WB - H[:, 1 : D + 1]
         if a == b:
             return S_ab, W1, W1, WB, qc, qc  # Q^{aa} is symmetric

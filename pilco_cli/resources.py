@@ -108,9 +108,9 @@ _FIT_BUILD_NN = 8
 # M x M arrays per output of the FITC likelihood and of the sparse model.
 _FITC_NM = 8
 _FITC_MM = 8
-# n x n matrices of one moment-matching step beyond the model's 2 E (K̃⁻¹ and GPBlock.Wv = ββᵀ - K̃⁻¹;
-# core.kernels.se_moments: Q^ab and a temporary, per thread), and those of building the model
-# from model.npz (core.gp.GP: K̃, L, temporaries).
+# n x n matrices of one moment-matching step beyond the model's E K̃⁻¹ (core.kernels.se_moments:
+# expm1(Δ^ab) and a temporary, per thread), and those of building the model from model.npz
+# (core.gp.GP: K̃, L, temporaries).
 _MM_STEP_NN = 2
 _GP_BUILD_NN = 6
 # n_b x n_b matrices of the RBF policy: gram and chol of the current and the previous policy,
@@ -276,10 +276,9 @@ def optimize_estimate(
     (E, P, n) kernel arrays of :func:`core.jaxblocks.gp_predict` are recomputed for the
     backward pass.
 
-    Dominant arrays: the model's E = D matrices K̃_a⁻¹ (E, n, n) (and for moment matching E
-    more, :attr:`core.gp.GPBlock.Wv`) with, while it is built from model.npz,
-    :data:`_GP_BUILD_NN` more and, in each moment-matching step
-    (:func:`core.kernels.se_moments`), :data:`_MM_STEP_NN` per thread (Q and a temporary of
+    Dominant arrays: the model's E = D matrices K̃_a⁻¹ (E, n, n) with, while it is built from
+    model.npz, :data:`_GP_BUILD_NN` more and, in each moment-matching step
+    (:func:`core.kernels.se_moments`), :data:`_MM_STEP_NN` per thread (expm1(Δ) and a temporary of
     the output pair each of the ``threads`` threads works on; linearisation and the mean mode
     need none); the RBF policy's n_b x n_b matrices (:func:`_policy_terms`); the
     reverse-mode tape of the prediction (:func:`_tape_floats`: every step's block
@@ -299,7 +298,7 @@ def optimize_estimate(
     N = 2 * D + 2 * A + 1 + 2 * F
     mm = propagation == "moment_matching"
     extra_nn = _MM_STEP_NN if mm else 1
-    model_nn = 2 * E if mm else E
+    model_nn = E
     gp = FLOAT * n * n * (model_nn + max(_GP_BUILD_NN, extra_nn * min(threads, pairs)))
     per_point = FLOAT * n * (pairs * (D_gp + 2) * 12 + E * D_gp * 4 + D_gp + E)
     joint = FLOAT * ((H + 1) * _tape_floats(D, A, F, P, N) + _ADJOINT_NN * N * N * 2)

@@ -433,16 +433,6 @@ def test_mean_mode_monte_carlo():
     assert np.all(np.diag(full.S) > np.diag(mom.S))
 
 
-def test_block_holds_the_variance_weights_for_moment_matching_only():
-    rng = np.random.default_rng(22)
-    gp = _random_gp(rng, n=15, D=3, E=2)
-    block = GPBlock(gp, "moment_matching")
-    np.testing.assert_array_equal(block.Wv, gp.beta[:, :, None] * gp.beta[:, None, :] - gp.iK)
-    with pytest.raises(ValueError):
-        block.Wv[0, 0, 0] = 1.0  # read-only: it must stay the model's
-    assert GPBlock(gp, "mean").Wv is None and GPBlock(gp, "linearization").Wv is None
-
-
 def test_linearization_at_point_mass_is_prediction():
     rng = np.random.default_rng(21)
     gp = _random_gp(rng)

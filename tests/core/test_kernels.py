@@ -279,31 +279,17 @@ def test_shape_errors():
         se_moments(X, beta, log_ell, sf2, np.zeros(3), s)
     with pytest.raises(ValueError, match="iK"):
         se_moments(X, beta, log_ell, sf2, m, s, iK=iK[:1])
-    Wv = beta[:, :, None] * beta[:, None, :] - iK
-    with pytest.raises(ValueError, match="without iK"):
-        se_moments(X, beta, log_ell, sf2, m, s, Wv=Wv)
-    with pytest.raises(ValueError, match="Wv has shape"):
-        se_moments(X, beta, log_ell, sf2, m, s, iK=iK, Wv=Wv[:1])
 
 
-@pytest.mark.parametrize("kw", [{}, {"grad": True}, {"param_grad": True}])
-def test_precomputed_variance_weights_and_paths_agree_exactly(kw):
-    # Wv = beta beta^T - iK given (as GPBlock passes it) or computed inside: the same moments
-    # bit for bit; and with input derivatives (grad, what GPBlock asks), M, S, C are those
-    # without derivatives bit for bit (the J-only path takes the same products)
+@pytest.mark.parametrize("kw", [{"grad": True}, {"param_grad": True}])
+def test_the_moments_with_derivatives_are_those_without_bit_for_bit(kw):
+    # J alone takes the same products as J with derivatives (what GPBlock and the policy
+    # ask), so M, S and C agree exactly, not to a tolerance
     rng = np.random.default_rng(11)
     X, beta, log_ell, sf2, iK, m, s = _problem(rng, 30, 5, 3)
-    Wv = beta[:, :, None] * beta[:, None, :] - iK
-    a = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, **kw)
-    b = se_moments(X, beta, log_ell, sf2, m, s, iK=iK, Wv=Wv, **kw)
-    for name in ("M", "S", "C"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    if a.d is not None:
-        for name in ("dMdm", "dMds", "dSdm", "dSds", "dCdm", "dCds", "dMdp", "dSdp", "dCdp"):
-            x, y = getattr(a.d, name), getattr(b.d, name)
-            assert (x is None and y is None) or np.array_equal(x, y), name
-    if "grad" in kw:
-        plain = se_moments(X, beta, log_ell, sf2, m, s, iK=iK)
+    for K in (iK, None):
+        a = se_moments(X, beta, log_ell, sf2, m, s, iK=K, **kw)
+        plain = se_moments(X, beta, log_ell, sf2, m, s, iK=K)
         for name in ("M", "S", "C"):
             assert np.array_equal(getattr(a, name), getattr(plain, name)), name
 
