@@ -271,7 +271,8 @@ def se_moments(
     bB1 = np.zeros((Np, n, width))
     bB1[:, :, 0] = beta[ib]
     bB1[:, :, 1 : D + 1] = beta[ib][:, :, None] * B_p
-    rA1 = r[ia][:, :, None] * A1  # diag(r_a) [1, A]
+    # diag(r_a) [1, A], for the GP variance term of the diagonal pairs only
+    rA1 = r[ia][:, :, None] * A1 if iK is not None else None
     rbB1 = r[ib][:, :, None] * bB1  # diag(r_b) [beta_b, diag(beta_b) B]; column 0 is w_b
     rbB1_sum = rbB1.sum(1)  # (Np, width), r_b^T [beta_b, diag(beta_b) B]; [0] is M_b
 
