@@ -256,7 +256,8 @@ def adam_policy(
     resample: Callable[[int], ParticleProblem] | None = None,
     decay: str = "constant",
 ) -> tuple[Block, OptimizeResult]:
-    """Minimise J(θ) by Adam on its gradient (DeepPILCO's policy optimisation).
+    """Minimise J(θ) by Adam on its gradient (DeepPILCO's policy optimisation, and MC-PILCO's
+    for the GP particles with ``optimizer.method = "Adam"``).
 
     Parameters
     ----------

@@ -493,8 +493,8 @@ class PolicyConfig(_Section):
     lengthscale_range: list[PosFloat] = Field(
         [0.05, 10.0],
         description="smallest and largest length scale of the RBF policy during optimisation, "
-        "in the unit of each policy input (needs optimizer.method 'L-BFGS-B'; [] leaves "
-        "them free)",
+        "in the unit of each policy input (needs optimizer.method 'L-BFGS-B' or 'Adam', which "
+        "projects each step onto them; [] leaves them free)",
     )
 
     variance_jitter: NonNegFloat = Field(
@@ -591,12 +591,14 @@ class CostConfig(_Section):
 class OptimizerConfig(_Section):
     """[optimizer]: policy optimisation."""
 
-    method: Literal["L-BFGS-B", "CG", "minimize-CG", "minimize-BFGS"] = Field(
+    method: Literal["L-BFGS-B", "CG", "minimize-CG", "minimize-BFGS", "Adam"] = Field(
         "L-BFGS-B",
         description="'L-BFGS-B' or 'CG' (scipy.optimize.minimize), or 'minimize-CG' / "
         "'minimize-BFGS' (our line search in the style of the MATLAB reference's minimize.m "
         "with conjugate-gradient / BFGS directions, core.minimize; they need "
-        "policy.lengthscale_range = [] and ignore tol)",
+        "policy.lengthscale_range = [] and ignore tol), or 'Adam' (GP particles only: "
+        "optimizer.adam_steps steps of optimizer.learning_rate, MC-PILCO's optimiser, "
+        "core.deep.adam_policy; ignores max_iter, max_evals and tol)",
     )
     max_iter: int = Field(
         150,
@@ -630,6 +632,30 @@ class OptimizerConfig(_Section):
         "than the trials' makes it robust to initial states no trial has visited; the "
         "predictions (prediction.npz, the predicted J) stay those of the trials' own "
         "distribution (dimensionless)",
+    )
+    adam_steps: int = Field(
+        1000,
+        ge=1,
+        le=1_000_000,
+        description="Adam steps of one policy optimisation with optimizer.method = 'Adam' "
+        "(J is evaluated adam_steps + 1 times; count)",
+    )
+    learning_rate: PosFloat = Field(
+        1e-2,
+        description="Adam's step size with optimizer.method = 'Adam' (of its first step, with "
+        "optimizer.lr_decay; MC-PILCO's 0.01; in the unit of the policy parameters)",
+    )
+    lr_decay: Literal["constant", "cosine"] = Field(
+        "constant",
+        description="Adam's step-size schedule: 'constant', or 'cosine' from "
+        "optimizer.learning_rate down to 1 % of it by the last step (core.deep.learning_rate_at)",
+    )
+    resample: bool = Field(
+        False,
+        description="with optimizer.method = 'Adam': each step's gradient on its own draw of "
+        "the particles' random numbers (and of the policy-dropout masks), a stochastic gradient "
+        "of the expected J as MC-PILCO takes it, and the last iterate is kept; false: one draw "
+        "for the whole optimisation (a deterministic J), and the best evaluated policy is kept",
     )
     restart_after_success: bool = Field(
         True,
@@ -925,6 +951,26 @@ class Config(_Section):
                 f"model.particle_dropout = {p} drops an RBF policy's basis functions; "
                 f"policy.kind = {self.policy.kind!r} has none (set policy.kind = 'rbf' or "
                 "leave model.particle_dropout unset)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _adam_fits(self) -> Config:
+        if self.optimizer.method != "Adam":
+            return self
+        if self.model.kind == "bnn":
+            raise ValueError(
+                "optimizer.method = 'Adam' is for the GP particles; model.kind = 'bnn' always "
+                "optimises by Adam with its own settings (bnn.policy_steps, "
+                "bnn.policy_learning_rate, bnn.policy_lr_decay, bnn.resample): leave "
+                "optimizer.method unset"
+            )
+        if self.model.propagation != "particles":
+            raise ValueError(
+                "optimizer.method = 'Adam' is the optimiser of the GP particles' sampled J and "
+                "needs model.propagation = 'particles'; with "
+                f"model.propagation = {self.model.propagation!r} use 'L-BFGS-B' (the default), "
+                "'CG', 'minimize-CG' or 'minimize-BFGS'"
             )
         return self
 

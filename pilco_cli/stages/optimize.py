@@ -26,6 +26,11 @@ an uninterrupted one; prediction.npz then holds the particles' per-step sample m
 covariance. With ``model.particle_dropout`` = p > 0 the J optimised (``J0``, ``J``) is that of
 the policy with its basis functions dropped by fixed masks (MC-PILCO's policy dropout,
 :mod:`core.particles`); the prediction and ``predicted_J`` are the policy's own, without.
+With ``optimizer.method = "Adam"`` each optimisation is ``optimizer.adam_steps`` Adam steps
+(:func:`core.deep.adam_policy`, MC-PILCO's optimiser); with ``optimizer.resample`` each
+step's gradient is on its own draw of the particles' numbers and masks
+(:func:`_particle_resample`, seeded by one draw of the stage's generator after the fixed
+numbers).
 
 With ``model.kind = "bnn"`` (DeepPILCO, README "DeepPILCO") J is the mean cost of
 ``bnn.particles`` particles through the dropout network, each with its own mask, the cloud
@@ -175,9 +180,59 @@ def done(ledger: Ledger, stage: str, iteration: int) -> bool:
 
 
 def max_evals(config: Config) -> int:
-    """The evaluation budget: ``optimizer.max_evals``, or 30 per line search when unset."""
+    """The evaluation budget: ``optimizer.max_evals``, or 30 per line search when unset
+    (``optimizer.method = "Adam"``: ``optimizer.adam_steps + 1``)."""
     oc = config.optimizer
+    if oc.method == "Adam":
+        return oc.adam_steps + 1
     return oc.max_evals if oc.max_evals is not None else 30 * oc.max_iter
+
+
+def _adam_settings(config: Config) -> dict[str, Any] | None:
+    """Adam's settings when the stage optimises by Adam, else None.
+
+    DeepPILCO (``model.kind = "bnn"``) always: ``bnn.policy_steps``, ``bnn.policy_learning_rate``,
+    ``bnn.policy_lr_decay``, ``bnn.resample``; the GP particles with ``optimizer.method =
+    "Adam"``: ``optimizer.adam_steps``, ``learning_rate``, ``lr_decay``, ``resample``.
+
+    Returns
+    -------
+    dict or None
+        ``steps``, ``learning_rate``, ``lr_decay``, ``resample``.
+    """
+    if config.model.kind == "bnn":
+        b = config.bnn
+        return {
+            "steps": b.policy_steps,
+            "learning_rate": b.policy_learning_rate,
+            "lr_decay": b.policy_lr_decay,
+            "resample": b.resample,
+        }
+    oc = config.optimizer
+    if oc.method != "Adam":
+        return None
+    return {
+        "steps": oc.adam_steps,
+        "learning_rate": oc.learning_rate,
+        "lr_decay": oc.lr_decay,
+        "resample": oc.resample,
+    }
+
+
+def _particle_resample(config: Config, system: Any, plan: Any, seed: int):
+    """``resample(k)``: the GP particles' plan on the random numbers of Adam step k.
+
+    Step k's numbers are :func:`pilco_cli.build.particle_numbers` from
+    ``numpy.random.default_rng([seed, k])`` (the particles' and, with policy dropout, the
+    masks'), so they depend on the stage's seed and k only, as DeepPILCO's
+    (:func:`core.deep.step_numbers`); the model, cost and x0 are the plan's.
+    """
+
+    def resample(k: int):
+        numbers_k = particle_numbers(config, system, np.random.default_rng([int(seed), int(k)]))
+        return replace(plan, numbers=numbers_k)
+
+    return resample
 
 
 def _start_policy(
@@ -264,10 +319,11 @@ def _check_settings(rd: RunDir, config: Config) -> tuple[float, float] | None:
     lr = config.policy.lengthscale_range
     if config.policy.kind != "rbf" or not lr:
         return None
-    if config.optimizer.method != "L-BFGS-B":
+    if config.optimizer.method not in ("L-BFGS-B", "Adam"):
         raise UserError(
             f"{rd.config_path}: policy.lengthscale_range = {lr} needs optimizer.method = "
-            f"'L-BFGS-B' (the CG methods take no bounds), not {config.optimizer.method!r}; set "
+            f"'L-BFGS-B' or 'Adam' (the CG methods take no bounds), not "
+            f"{config.optimizer.method!r}; set "
             "policy.lengthscale_range = [] or change the method in the source config and run "
             f"`pilco init CONFIG --run {arg(rd.path)} --force` (which deletes the run's trials and "
             "results)"
@@ -498,7 +554,7 @@ def _optimize(
         check_memory(estimate, max_memory)
     oc = config.optimizer
     scale_text = ""
-    resample = None  # DeepPILCO's per-step draws (bnn.resample)
+    resample = None  # Adam's per-step problems (bnn.resample, optimizer.resample)
     if bnn:
         problem, plan, bnn_info, resample = bnn_problems(
             config, system, model_path, rd.rng(STAGE, it)
@@ -506,7 +562,8 @@ def _optimize(
     else:
         gp = load_model(model_path)
         # particles: one set of common random numbers for every optimisation of the stage
-        numbers = particle_numbers(config, system, rd.rng(STAGE, it)) if particles else None
+        stage_rng = rd.rng(STAGE, it)
+        numbers = particle_numbers(config, system, stage_rng) if particles else None
         problem = policy_problem(config, system, gp, numbers=numbers, workers=workers)
         plan = problem
     dropout = particles and config.model.particle_dropout > 0
@@ -520,6 +577,8 @@ def _optimize(
             workers=workers,
             dropout=dropout,
         )
+    if particles and oc.method == "Adam" and oc.resample:
+        resample = _particle_resample(config, system, plan, int(stage_rng.integers(2**63)))
     if oc.init_std_scale != 1.0:
         scale_text = f", for x0 of {oc.init_std_scale:g} x system.init_std"
     if particles:
@@ -530,16 +589,16 @@ def _optimize(
         scale_text += f", BNN, K = {config.bnn.particles} particles"
     budget = max_evals(config)
     method_text = f"{oc.method}, at most {oc.max_iter} iterations and {budget} evaluations"
-    if bnn:
-        from core.deep import COSINE_FLOOR  # JAX is there: bnn_problems required it
+    adam = _adam_settings(config)
+    if adam is not None:
+        from core.deep import COSINE_FLOOR  # JAX is there: check_compatible required it
 
-        budget = config.bnn.policy_steps + 1
-        method_text = (
-            f"Adam, {config.bnn.policy_steps} steps of learning rate "
-            f"{config.bnn.policy_learning_rate:g}"
-        )
-        if config.bnn.policy_lr_decay != "constant":
-            method_text += f", {config.bnn.policy_lr_decay} decay to {COSINE_FLOOR * 100:g} %"
+        budget = adam["steps"] + 1
+        method_text = f"Adam, {adam['steps']} steps of learning rate {adam['learning_rate']:g}"
+        if adam["lr_decay"] != "constant":
+            method_text += f", {adam['lr_decay']} decay to {COSINE_FLOOR * 100:g} %"
+        if adam["resample"]:
+            method_text += ", each step on its own random numbers"
     if processes > 1:
         restart_text += f", in parallel on {processes} processes"
     typer.echo(
@@ -653,14 +712,8 @@ def _optimize(
                 summary["particles"] = pred_extra["particles"] = config.bnn.particles
                 summary["refit"] = pred_extra["refit"] = bnn_info["refit"]
                 summary["resample"] = bnn_info["resample"]
-                summary["optimizer"].update(
-                    method="Adam",
-                    steps=config.bnn.policy_steps,
-                    learning_rate=config.bnn.policy_learning_rate,
-                    lr_decay=config.bnn.policy_lr_decay,
-                    max_iter=None,
-                    tol=None,
-                )
+            if adam is not None:
+                summary["optimizer"].update(method="Adam", max_iter=None, tol=None, **adam)
             if safety is not None:
                 summary["safety"] = safety
                 pred_extra["safety"] = {
@@ -929,8 +982,9 @@ class _Optimizer:
     lengthscale_range : tuple of float or None
         The RBF policy's length-scale bounds.
     resample : callable or None
-        DeepPILCO's problem of each Adam step (``bnn.resample``,
-        :func:`pilco_cli.deepmodel.bnn_problems`).
+        The problem of each Adam step (DeepPILCO's with ``bnn.resample``,
+        :func:`pilco_cli.deepmodel.bnn_problems`; the GP particles' with
+        ``optimizer.resample``, :func:`_particle_resample`).
     """
 
     console: Any
@@ -942,9 +996,8 @@ class _Optimizer:
 
     def __call__(self, problem, policy0: Block) -> tuple[Block, OptimizeResult]:
         """:func:`core.learn.improve_policy` of ``policy0`` on ``problem`` with the trace and,
-        on a terminal, a progress bar (with ``model.kind = "bnn"``:
-        :func:`core.deep.adam_policy`, ``bnn.policy_steps`` Adam steps of
-        ``bnn.policy_learning_rate``)."""
+        on a terminal, a progress bar (with ``model.kind = "bnn"`` or ``optimizer.method =
+        "Adam"``: :func:`core.deep.adam_policy` with the settings of :func:`_adam_settings`)."""
         console, trace, config = self.console, self.trace, self.config
         budget, lengthscale_range = self.budget, self.lengthscale_range
         oc = config.optimizer
@@ -956,19 +1009,20 @@ class _Optimizer:
             lengthscale_range=lengthscale_range,
         )
         optimise = improve_policy
-        if config.model.kind == "bnn":
+        adam = _adam_settings(config)
+        if adam is not None:
             from core.deep import adam_policy
 
             def optimise(problem, policy0, *, callback, **_):
                 return adam_policy(
                     problem,
                     policy0,
-                    steps=config.bnn.policy_steps,
-                    learning_rate=config.bnn.policy_learning_rate,
+                    steps=adam["steps"],
+                    learning_rate=adam["learning_rate"],
                     lengthscale_range=lengthscale_range,
                     callback=callback,
                     resample=self.resample,
-                    decay=config.bnn.policy_lr_decay,
+                    decay=adam["lr_decay"],
                 )
 
         if not console.is_terminal:

@@ -166,7 +166,7 @@ def test_misspelled_section_and_nested_key(write):
         ('[model]\npropagation = "exact"', ["model.propagation", '"exact"', "'moment_matching'"]),
         (
             '[optimizer]\nmethod = "BFGS"',
-            ["optimizer.method", "'L-BFGS-B', 'CG', 'minimize-CG' or 'minimize-BFGS'"],
+            ["optimizer.method", "'L-BFGS-B', 'CG', 'minimize-CG', 'minimize-BFGS' or 'Adam'"],
         ),
         ("[policy]\nn_basis = 0", ["policy.n_basis", "greater than or equal to 1"]),
         ("[loop]\nsuccess = 3", ["loop.success", "must be a table"]),

@@ -3,6 +3,7 @@ sparse GP), resuming it, the report and the recording, and the error without JAX
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -132,6 +133,90 @@ def test_policy_dropout_is_optimised_on_and_not_predicted_with(cli, tmp_path):
     before = (run / "iter-001" / "policy.npz").read_bytes()
     ok(cli("optimize", run, "--iteration", 1, "--force"))
     assert (run / "iter-001" / "policy.npz").read_bytes() == before
+
+
+def test_adam_on_gp_particles_common_numbers_keeps_the_best_and_is_reproducible(cli, tmp_path):
+    """``optimizer.method = "Adam"`` on common random numbers: ``adam_steps + 1`` evaluations
+    traced, the best evaluated policy kept (its J is the trace's lowest, never above J0),
+    recorded in policy.json, and ``optimize --force`` rewrites it bit for bit."""
+    run = tmp_path / "A"
+    sets = (*PARTICLES, "loop.iterations=1", "optimizer.method=Adam", "optimizer.adam_steps=12")
+    ok(cli("run", PENDULUM, "--run", run, *tiny(*sets)))
+    _, pdoc = load_policy(run / "iter-001" / "policy.npz")
+    trace = [json.loads(x) for x in (run / "iter-001" / "optimize.jsonl").read_text().splitlines()]
+    assert pdoc["n_evals"] == len(trace) == 13
+    assert pdoc["J"] == min(t["J"] for t in trace) <= pdoc["J0"] == trace[0]["J"]
+    assert pdoc["J"] < pdoc["J0"]  # 12 steps of 0.01 on a smooth J move it
+    opt = pdoc["optimizer"]
+    assert (opt["method"], opt["steps"], opt["learning_rate"]) == ("Adam", 12, 0.01)
+    assert (opt["lr_decay"], opt["resample"], opt["max_iter"]) == ("constant", False, None)
+    assert pdoc["message"] == "Adam: 12 steps of learning rate 0.01"
+    before = (run / "iter-001" / "policy.npz").read_bytes()
+    out = ok(cli("optimize", run, "--iteration", 1, "--force"))
+    assert "Adam, 12 steps of learning rate 0.01" in out
+    assert (run / "iter-001" / "policy.npz").read_bytes() == before
+
+
+def test_adam_on_gp_particles_with_resampled_numbers_and_dropout(cli, tmp_path):
+    """``optimizer.resample``: each step's gradient on its own draw (MC-PILCO's stochastic
+    gradient, with fresh policy-dropout masks), the last iterate kept, J at the start and at
+    the end on the stage's own numbers; the per-step problems are those of seed and step
+    only, and the stage is reproduced bit for bit."""
+    from pilco_cli.artifacts import load_model
+    from pilco_cli.build import particle_numbers, policy_problem
+    from pilco_cli.stages.optimize import _particle_resample
+    from pilco_cli.systems import build_system
+
+    run = tmp_path / "R"
+    sets = (
+        *PARTICLES,
+        "loop.iterations=1",
+        "optimizer.method=Adam",
+        "optimizer.adam_steps=8",
+        "optimizer.resample=true",
+        "optimizer.lr_decay=cosine",
+        "model.particle_dropout=0.25",
+    )
+    ok(cli("run", PENDULUM, "--run", run, *tiny(*sets)))
+    policy, pdoc = load_policy(run / "iter-001" / "policy.npz")
+    trace = [json.loads(x) for x in (run / "iter-001" / "optimize.jsonl").read_text().splitlines()]
+    assert len(trace) == pdoc["n_evals"] == 9
+    assert pdoc["optimizer"]["resample"] is True and pdoc["optimizer"]["lr_decay"] == "cosine"
+    assert "each on its own random numbers" in pdoc["message"]
+    # the kept policy is the last iterate: its J on the stage's numbers is the trace's last
+    rd = RunDir.open(run)
+    config = rd.load_config()
+    system = build_system(config)
+    gp = load_model(run / "iter-001" / "model.npz")
+    rng = rd.rng("optimize", 1)
+    numbers = particle_numbers(config, system, rng)
+    scale = config.optimizer.init_std_scale
+    plan = policy_problem(config, system, gp, std_scale=scale, numbers=numbers, dropout=True)
+    assert pdoc["J"] == trace[-1]["J"] == plan.predict(policy).J
+    # step k's problem: its own particles and masks, a function of the seed and k
+    resample = _particle_resample(config, system, plan, int(rng.integers(2**63)))
+    p1, p2, again = resample(1), resample(2), resample(1)
+    assert not np.array_equal(p1.numbers.eps, p2.numbers.eps)
+    assert not np.array_equal(p1.numbers.drop, numbers.drop)
+    np.testing.assert_array_equal(p1.numbers.eps, again.numbers.eps)
+    np.testing.assert_array_equal(p1.numbers.drop, again.numbers.drop)
+    assert p1.predict(policy).J == again.predict(policy).J != plan.predict(policy).J
+    before = (run / "iter-001" / "policy.npz").read_bytes()
+    ok(cli("optimize", run, "--iteration", 1, "--force"))
+    assert (run / "iter-001" / "policy.npz").read_bytes() == before
+
+
+def test_adam_outside_the_gp_particles_is_refused(cli, tmp_path):
+    for extra, needle in (
+        ((), "needs model.propagation = 'particles'"),
+        (("model.kind=bnn",), "bnn.policy_steps"),
+    ):
+        args = ["init", PENDULUM, "--run", tmp_path / "X", "--set", "optimizer.method=Adam"]
+        for item in extra:
+            args += ["--set", item]
+        err = user_error(cli(*args), "optimizer.method = 'Adam'", needle)
+        assert len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "X").exists()
 
 
 def test_policy_dropout_without_gp_particles_or_rbf_is_refused(cli, tmp_path):
