@@ -67,6 +67,8 @@ __all__ = [
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
+#: Adam's step-size schedules (core.deep.LR_DECAYS, named here so that the config needs no JAX).
+LrDecay = Literal["constant", "cosine"]
 
 # Relative tolerance for horizon / dt being a whole number of steps.
 _STEPS_RTOL = 1e-9
@@ -645,7 +647,7 @@ class OptimizerConfig(_Section):
         description="Adam's step size with optimizer.method = 'Adam' (of its first step, with "
         "optimizer.lr_decay; MC-PILCO's 0.01; in the unit of the policy parameters)",
     )
-    lr_decay: Literal["constant", "cosine"] = Field(
+    lr_decay: LrDecay = Field(
         "constant",
         description="Adam's step-size schedule: 'constant', or 'cosine' from "
         "optimizer.learning_rate down to 1 % of it by the last step (core.deep.learning_rate_at)",
@@ -908,7 +910,7 @@ class BnnConfig(_Section):
         description="Adam step size of the policy optimisation (of its first step, with "
         "bnn.policy_lr_decay)",
     )
-    policy_lr_decay: Literal["constant", "cosine"] = Field(
+    policy_lr_decay: LrDecay = Field(
         "constant",
         description="the policy optimisation's step-size schedule: 'constant', or 'cosine' "
         "from bnn.policy_learning_rate down to 1 % of it by the last step "

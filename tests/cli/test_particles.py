@@ -270,3 +270,14 @@ def test_moment_matching_never_imports_jax(tmp_path):
     )
     assert r.returncode == 0, (r.stdout, r.stderr)
     assert "stopped after 1 iteration(s)" in r.stdout
+
+
+def test_the_configs_step_size_schedules_are_adams():
+    """``LrDecay`` (the config's, named there so that loading a config needs no JAX) lists
+    exactly the schedules that :func:`core.deep.learning_rate_at` takes."""
+    import typing
+
+    from core.deep import LR_DECAYS
+    from pilco_cli.config import LrDecay
+
+    assert typing.get_args(LrDecay) == LR_DECAYS
