@@ -273,8 +273,9 @@ class OnlineGuard:
 
     Attributes
     ----------
-    gp : GP
-        The dynamics model: inputs ``[augmented state, u]``, one output (the change) per state.
+    gp : GP or SparseGP
+        The dynamics model (:class:`core.gp.SEModel`: a full or a sparse GP): inputs
+        ``[augmented state, u]``, one output (the change) per state.
     imap : InputMap
     box : BoxConstraints
         On the extended state ``[x, sin/cos]`` (N = D + 2 A).
@@ -302,12 +303,14 @@ class OnlineGuard:
         if self.lookahead > 1 and self.backup is None:
             raise ValueError("a lookahead beyond the next state needs the backup controller")
         # derived arrays of the point prediction, computed once per guard (not a cache: a
-        # function of the fields alone): per output the centred training inputs scaled by
-        # the inverse length scales and their squared norms
+        # function of the fields alone): per output the centred support (the training inputs
+        # of a full GP, the pseudo-inputs of a sparse one, as core.gp.predict) scaled by the
+        # inverse length scales, and their squared norms
         gp = self.gp
-        centre = gp.X.mean(axis=0)
+        support = np.asarray(gp.support, dtype=float)  # (n, D); n = M for a sparse GP
+        centre = support.mean(axis=0)
         inv_ell = np.exp(-np.asarray(gp.log_ell, dtype=float))  # (E, D)
-        Xs = (gp.X - centre)[None, :, :] * inv_ell[:, None, :]  # (E, n, D)
+        Xs = (support - centre)[None, :, :] * inv_ell[:, None, :]  # (E, n, D)
         object.__setattr__(self, "_centre", centre)
         object.__setattr__(self, "_inv_ell", inv_ell)
         object.__setattr__(self, "_Xs", Xs)

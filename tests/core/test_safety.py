@@ -326,11 +326,18 @@ def test_guard_lookahead_is_the_largest_one_step_risk_along_the_backups_mean_pat
         OnlineGuard(gp, imap, box, 0.05, lookahead=0, backup=backup)
 
 
-def test_guard_point_prediction_equals_the_gp_prediction():
+@pytest.mark.parametrize("kind", ["full", "sparse"])
+def test_guard_point_prediction_equals_the_gp_prediction(kind):
+    """The guard's batched point prediction is core.gp.predict's, for a full GP and for a
+    sparse one (whose kernel expansion runs over its pseudo-inputs, not its n inputs)."""
     from core.gp import predict
     from core.safety import OnlineGuard
+    from core.sparse import SparseGP
 
     system, imap, gp, cost, policy, mu0, S0 = _problem("cartpole", "rbf", seed=6)
+    if kind == "sparse":
+        gp = SparseGP(gp.X, gp.Y, gp.X[::3], gp.log_ell, gp.log_sf, gp.log_sn)
+        assert len(gp.support) < len(gp.X)
     guard = OnlineGuard(gp, imap, _cartpole_box(imap), 0.1)
     rng = np.random.default_rng(1)
     for q in rng.normal(size=(20, gp.D)):
