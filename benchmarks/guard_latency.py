@@ -11,7 +11,10 @@ another): its box (``safety.constraints``, there the track |x| <= 0.5 m; built b
 control, the next state's Gaussian, its trig moments and the box's log-probability, and with
 look-ahead k the k - 1 states after it along the model's mean path under the backup
 (:meth:`core.safety.OnlineGuard.unsafe`); the policy's own control (the config's initial RBF
-policy, :func:`core.rollout.policy_controller`) is timed beside it.
+policy, :func:`core.rollout.policy_controller`) is timed beside it, and so is the same guard
+as ``pilco export --guard`` writes it for the robot's computer (:class:`core.export.ExportedGuard`,
+numpy only, read back from the file's JSON text), with the largest difference of its violation
+probabilities from the host guard's.
 
 Timing: ``--calls`` steps after ``WARMUP`` untimed ones, each on its own state drawn from
 N(0, diag(0.1, 0.5, 2, 2)²) (fixed seed), each timed alone (``time.perf_counter_ns``);
@@ -28,6 +31,7 @@ step.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 from pathlib import Path
@@ -36,9 +40,11 @@ import numpy as np
 from export_latency import latencies_us, summary  # a sibling script: run from benchmarks/
 
 from core.dataset import InputMap, training_data
+from core.export import ExportedPolicy, export_dict, guard_dict, to_json
 from core.gp import GP
 from core.rollout import policy_controller, random_controller, run_trial
 from core.safety import OnlineGuard
+from pilco_cli.artifacts import policy_arrays
 from pilco_cli.build import initial_policy, safety_constraints
 from pilco_cli.config import load_config
 from pilco_cli.stages.rollout import backup_controller
@@ -88,7 +94,31 @@ def main() -> None:
     guard = OnlineGuard(
         gp, imap, box, sg.threshold, lookahead=lookahead, backup=backup, u_max=u_max
     )
-    controller = policy_controller(initial_policy(config, system, rng), u_max, imap.angle_indices)
+    policy = initial_policy(config, system, rng)
+    controller = policy_controller(policy, u_max, imap.angle_indices)
+    # the same guard as pilco export --guard writes it, read back from the text
+    kind, arrays = policy_arrays(policy)
+    doc = export_dict(
+        kind,
+        {**arrays, "beta": policy.weights},
+        state_names=system.state_names,
+        angle_indices=system.angle_indices,
+        input_names=[f"z{i}" for i in range(imap.D_aug)],
+        control_names=system.control_names,
+        u_max=u_max,
+        dt=config.system.dt,
+        source={},
+        pilco_version="benchmark",
+        created="",
+        guard=guard_dict(
+            gp,
+            box,
+            threshold=sg.threshold,
+            lookahead=lookahead,
+            backup_terms=[(d.state, d.gain) for d in sg.damping],
+        ),
+    )
+    exported = ExportedPolicy.from_dict(json.loads(to_json(doc))).guard
     # 3) states, timing
     xs = np.random.default_rng(1).normal(size=(args.calls + WARMUP, 4))
     xs *= np.array([0.1, 0.5, 2.0, 2.0])
@@ -101,7 +131,11 @@ def main() -> None:
         step(i)
     t_guard = latencies_us(lambda i: step(int(i)), np.arange(WARMUP, WARMUP + args.calls))
     t_policy = latencies_us(controller, xs[WARMUP:])
+    t_export = latencies_us(
+        lambda i: exported.unsafe(xs[int(i)], us[int(i)]), np.arange(WARMUP, WARMUP + args.calls)
+    )
     p = np.array([guard.violation_probability(xs[i], us[i]) for i in range(WARMUP)])
+    pe = np.array([exported.violation_probability(xs[i], us[i]) for i in range(WARMUP)])
     law = " ".join(f"-{d.gain:g} {d.state}" for d in sg.damping) or "0"
     print(
         f"guard of {args.config.name} on a cart-pole GP of n = {gp.n} training points, "
@@ -115,7 +149,11 @@ def main() -> None:
     print(f"{args.calls} steps, each timed alone:")
     print(f"  core.safety.OnlineGuard.unsafe(x, u)  {summary(t_guard)}")
     print(f"  core.rollout.policy_controller(x)     {summary(t_policy)}")
-    print(f"  violation probabilities of the warm-up states: median {np.median(p):.3g}")
+    print(f"  core.export.ExportedGuard.unsafe(x, u) {summary(t_export)}")
+    print(
+        f"  violation probabilities of the warm-up states: median {np.median(p):.3g}; exported "
+        f"guard's largest difference {np.max(np.abs(pe - p)):.3g}"
+    )
 
 
 if __name__ == "__main__":

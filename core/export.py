@@ -27,8 +27,11 @@ Usage::
     policy = load_policy_file("policy.json")
     u = policy(x)            # x: measured state of shape (D,), in policy.state_names order
 
-File format (``kind = "pilco.policy-export"``, :data:`FORMAT_VERSION` 1)
------------------------------------------------------------------------
+    controller = policy.guarded()   # a file with a guard (version 2): one trial under it
+    u = controller(x)               # the backup's control once the guard has objected
+
+File format (``kind = "pilco.policy-export"``, ``format_version`` 1 and 2)
+------------------------------------------------------------------------
 One JSON object; every number a JSON number written with Python's ``repr`` (which parses back
 to the same float64), arrays as nested lists (row-major):
 
@@ -47,12 +50,33 @@ to the same float64), arrays as nested lists (row-major):
 * ``source``: where the policy came from (``run``, ``iteration``, ``policy_file``,
   ``policy_sha256``); ``pilco_version``; ``created`` (ISO 8601 UTC).
 
+Version 2 adds ``guard``, the online guard of the run (README "Safety"), so that the robot's
+computer can run it beside the policy (``pilco export --guard``, :class:`ExportedGuard`):
+
+* ``threshold`` (in (0, 1)) and ``lookahead`` (>= 1), as ``safety.guard``;
+* ``model``: the GP of the iteration, ``support`` (n, D_in) (the training inputs of a full GP,
+  the pseudo-inputs of a sparse one), ``beta`` (E, n), ``iK`` (E, n, n), ``log_ell``
+  (E, D_in), ``sf2`` (E,) and ``sn2`` (E,), with D_in = D_aug + F inputs (the augmented state
+  and the controls) and E = D outputs (the change of each state);
+* ``box``: ``A`` (K, N) on the extended state ``e = [x, sin θ_1, cos θ_1, ...]`` (N = D + 2
+  angles), ``low`` and ``high`` (K,; ``null`` for a missing bound) and ``names`` (K);
+* ``backup``: ``kind`` ``"zero"`` or ``"damping"`` and ``terms``, a list of ``{"state",
+  "gain"}``: ``u = -Σ gain · x[state]`` on every control, clipped to the bounds.
+
+Any array may also be written packed, as ``{"dtype": "<f8", "shape": [...], "base64": ...}``
+(its little-endian float64 bytes in base64: exact, and about a third of the size of decimal
+text); the writer packs the guard's model arrays (the n x n matrices are most of the file).
+A file without a guard is written as version 1, which the evaluators of earlier pilco
+versions read; one with a guard as version 2, which they refuse rather than run the policy
+without its guard.
+
 Loading (:meth:`ExportedPolicy.from_dict`) checks every field and raises a
 :class:`ValueError` that names the first bad one (e.g. ``parameters.beta``).
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -64,16 +88,25 @@ import numpy as np
 __all__ = [
     "EXPORT_KIND",
     "FORMAT_VERSION",
+    "ExportedGuard",
     "ExportedPolicy",
+    "GuardedController",
     "export_dict",
+    "guard_dict",
     "load_policy_file",
+    "packed_array",
+    "point_arrays",
+    "point_prediction",
     "to_json",
 ]
 
 #: The file's ``kind``.
 EXPORT_KIND = "pilco.policy-export"
-#: The format version this module writes and reads.
-FORMAT_VERSION = 1
+#: The newest format version this module writes and reads (2: with a guard; a file without
+#: one is written as version 1).
+FORMAT_VERSION = 2
+#: The versions this module reads.
+_READABLE = (1, 2)
 #: Parameter arrays per policy kind, with their symbolic shapes ("" = a scalar).
 _PARAMETERS: dict[str, dict[str, tuple[str, ...]]] = {
     "rbf": {
@@ -112,6 +145,8 @@ def _numbers(value: Any, ndim: int, name: str) -> np.ndarray:
     ValueError
         Naming ``name``: not a rectangular nest of numbers of that depth, or non-finite.
     """
+    if isinstance(value, Mapping):
+        return _unpack(value, ndim, name)
     if isinstance(value, np.ndarray | np.generic):
         value = value.tolist()
 
@@ -134,6 +169,45 @@ def _numbers(value: Any, ndim: int, name: str) -> np.ndarray:
 
     dims = shape(value, ndim)
     a = np.array(value, dtype=np.float64).reshape(dims)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"policy export: {name} has non-finite values")
+    return a
+
+
+def packed_array(a: np.ndarray) -> dict[str, Any]:
+    """``a`` as a packed array (module docstring): exact, and smaller than decimal text."""
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return {
+        "dtype": "<f8",
+        "shape": list(a.shape),
+        "base64": base64.b64encode(a.tobytes()).decode("ascii"),
+    }
+
+
+def _unpack(value: Mapping[str, Any], ndim: int, name: str) -> np.ndarray:
+    """A packed array of ``ndim`` dimensions and finite values as float64, or a ValueError."""
+    if set(value) != {"dtype", "shape", "base64"} or value["dtype"] != "<f8":
+        raise ValueError(
+            f"policy export: {name} must be a nested list of numbers or a packed array "
+            '{"dtype": "<f8", "shape": [...], "base64": "..."}'
+        )
+    dims = value["shape"]
+    if not (
+        isinstance(dims, list)
+        and len(dims) == ndim
+        and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims)
+    ):
+        raise ValueError(f"policy export: {name}.shape must be {ndim} non-negative integers")
+    try:
+        raw = base64.b64decode(str(value["base64"]), validate=True)
+    except ValueError:
+        raise ValueError(f"policy export: {name}.base64 is not valid base64") from None
+    if len(raw) != 8 * math.prod(dims):
+        raise ValueError(
+            f"policy export: {name} holds {len(raw)} bytes, expected 8 x {math.prod(dims)} "
+            f"for shape {tuple(dims)}"
+        )
+    a = np.frombuffer(raw, dtype="<f8").astype(np.float64).reshape(dims)
     if not np.all(np.isfinite(a)):
         raise ValueError(f"policy export: {name} has non-finite values")
     return a
@@ -207,6 +281,7 @@ class ExportedPolicy:
         2. ``input``, ``control_names``, ``squashing``, ``bounds``, ``dt`` and the metadata.
         3. ``parameters``: the kind's arrays, their shapes against D_aug and F.
         4. Precompute the scaled centres ``C / ell`` and their squared norms (RBF).
+        5. ``guard`` (version 2 only): :class:`ExportedGuard`.
         """
         # 1) header
         kind = _field(doc, "kind", "")
@@ -215,11 +290,11 @@ class ExportedPolicy:
         version = _field(doc, "format_version", "")
         if not (isinstance(version, int) and not isinstance(version, bool)):
             raise ValueError(f"policy export: format_version {version!r} is not an integer")
-        if version != FORMAT_VERSION:
+        if version not in _READABLE:
             newer = " (written by a newer pilco)" if version > FORMAT_VERSION else ""
             raise ValueError(
-                f"policy export: format_version {version}{newer}; this evaluator reads version "
-                f"{FORMAT_VERSION}"
+                f"policy export: format_version {version}{newer}; this evaluator reads versions "
+                f"{' and '.join(map(str, _READABLE))}"
             )
         policy_kind = _field(doc, "policy_kind", "")
         if policy_kind not in _PARAMETERS:
@@ -326,6 +401,39 @@ class ExportedPolicy:
         else:
             self._A = arrays["A"]
             self._b = arrays["b"]
+        # 5) the online guard
+        if (version == 2) != ("guard" in doc):
+            raise ValueError(
+                "policy export: format_version 2 files hold a guard and version 1 files none; "
+                f"this one is version {version} {'without' if version == 2 else 'with'} a guard"
+            )
+        self.guard: ExportedGuard | None = (
+            ExportedGuard(doc["guard"], self) if version == 2 else None
+        )
+
+    def augment(self, x: np.ndarray) -> np.ndarray:
+        """The augmented state ``[x_nonangle, sin θ_1, cos θ_1, ...]`` of shape (D_aug,)."""
+        theta = x[self._angles]
+        z = np.empty(len(self.input_names))
+        z[: self._n0] = x[self._nonangle]
+        z[self._n0 :: 2] = np.sin(theta)
+        z[self._n0 + 1 :: 2] = np.cos(theta)
+        return z
+
+    def guarded(self) -> GuardedController:
+        """A controller for one trial: this policy under its guard (:class:`GuardedController`).
+
+        Raises
+        ------
+        ValueError
+            The file has no guard (exported without ``--guard``).
+        """
+        if self.guard is None:
+            raise ValueError(
+                "this policy export has no guard: export it with `pilco export RUN --guard` "
+                "from a run whose config enables safety.guard"
+            )
+        return GuardedController(self)
 
     @classmethod
     def from_dict(cls, doc: Mapping[str, Any]) -> ExportedPolicy:
@@ -380,20 +488,9 @@ class ExportedPolicy:
            :func:`core.kernels.se_kernel`); linear ``y = z A^T + b``.
         3. Squash ``u = u_max (9 sin y + sin 3y) / 8`` and clip to the bounds.
         """
-        x = np.asarray(x, dtype=np.float64)
-        if x.shape != (len(self.state_names),):
-            raise ValueError(
-                f"state has shape {x.shape}, expected ({len(self.state_names)},) = "
-                f"[{', '.join(self.state_names)}]"
-            )
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"state {x.tolist()} has non-finite entries")
+        x = self.check_state(x)
         # 1) augmented state
-        theta = x[self._angles]
-        z = np.empty((1, len(self.input_names)))
-        z[0, : self._n0] = x[self._nonangle]
-        z[0, self._n0 :: 2] = np.sin(theta)
-        z[0, self._n0 + 1 :: 2] = np.cos(theta)
+        z = self.augment(x)[None, :]
         # 2) pre-squash policy
         if self.policy_kind == "rbf":
             zs = z * self._il
@@ -405,6 +502,366 @@ class ExportedPolicy:
         # 3) squashing and bounds
         u = self.u_max * (9.0 * np.sin(y) + np.sin(3.0 * y)) / 8.0
         return np.clip(u.reshape(-1), self.u_min_bound, self.u_max_bound)
+
+    def check_state(self, x: np.ndarray) -> np.ndarray:
+        """``x`` as a float64 array of shape (D,), or a ValueError (wrong shape, non-finite)."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (len(self.state_names),):
+            raise ValueError(
+                f"state has shape {x.shape}, expected ({len(self.state_names)},) = "
+                f"[{', '.join(self.state_names)}]"
+            )
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"state {x.tolist()} has non-finite entries")
+        return x
+
+
+#: The guard's model arrays with their symbolic shapes (n support points, D_in = D_aug + F
+#: inputs, E = D outputs).
+_GUARD_MODEL: dict[str, tuple[str, ...]] = {
+    "support": ("n", "D_in"),
+    "beta": ("E", "n"),
+    "iK": ("E", "n", "n"),
+    "log_ell": ("E", "D_in"),
+    "sf2": ("E",),
+    "sn2": ("E",),
+}
+_SQRT1_2 = math.sqrt(0.5)
+
+
+def point_arrays(
+    support: np.ndarray, log_ell: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What :func:`point_prediction` needs of a GP's support, computed once per model.
+
+    Parameters
+    ----------
+    support : ndarray of shape (n, D_in)
+    log_ell : ndarray of shape (E, D_in)
+
+    Returns
+    -------
+    centre : ndarray of shape (D_in,)
+        The support's mean (inputs are centred on it, as :func:`core.gp.predict` does).
+    inv_ell : ndarray of shape (E, D_in)
+    Xs : ndarray of shape (E, n, D_in)
+        Per output the centred support over the length scales.
+    sq : ndarray of shape (E, n)
+        Their squared norms.
+    """
+    centre = support.mean(axis=0)
+    inv_ell = np.exp(-np.asarray(log_ell, dtype=float))
+    Xs = (support - centre)[None, :, :] * inv_ell[:, None, :]
+    return centre, inv_ell, Xs, np.einsum("end,end->en", Xs, Xs)
+
+
+def point_prediction(
+    arrays: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    sf2: np.ndarray,
+    beta: np.ndarray,
+    iK: np.ndarray,
+    q: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GP mean and latent variance of every output at one input (docs/maths.md §gp-model).
+
+    ``mean_a = k_a^T β_a``, ``var_a = α_a² - k_a^T iK_a k_a`` with ``k_a`` the SE kernel of
+    ``q`` against the support (squared distances as ``|a|² + |b|² - 2 a·b``, clipped at 0):
+    :func:`core.gp.predict` at a point, batched over the outputs. The host's guard
+    (:class:`core.safety.OnlineGuard`) and the exported one both call it.
+
+    Parameters
+    ----------
+    arrays : tuple
+        :func:`point_arrays` of the model.
+    sf2 : ndarray of shape (E,)
+    beta : ndarray of shape (E, n)
+    iK : ndarray of shape (E, n, n)
+    q : ndarray of shape (D_in,)
+
+    Returns
+    -------
+    mean, var : ndarrays of shape (E,)
+    """
+    centre, inv_ell, Xs, sq = arrays
+    xs = (q - centre)[None, :] * inv_ell  # (E, D_in)
+    d2 = sq - 2.0 * np.einsum("end,ed->en", Xs, xs) + (xs * xs).sum(1)[:, None]
+    k = sf2[:, None] * np.exp(-0.5 * np.maximum(d2, 0.0))  # (E, n)
+    mean = np.einsum("en,en->e", k, beta)
+    ik = np.matmul(iK, k[:, :, None])[:, :, 0]
+    var = np.maximum(sf2 - np.einsum("en,en->e", ik, k), 0.0)
+    return mean, var
+
+
+def _cdf(t: float) -> float:
+    """The standard normal CDF Φ(t), accurate (relatively) in its lower tail."""
+    return 0.5 * math.erfc(-t * _SQRT1_2)
+
+
+def _log_inside(alpha: float, beta: float) -> float:
+    """``log(Φ(β) - Φ(α))`` for ``α < β`` (either infinite), without losing small tails.
+
+    The mass outside, ``Φ(α) + Φ(-β)``, is a sum of two lower tails (each relatively
+    accurate), so ``log1p`` of minus it keeps a small violation probability's digits; where it
+    is above 1/2 the inside mass is formed directly, on the side of the mean where Φ is small.
+    """
+    outside = _cdf(alpha) + _cdf(-beta)
+    if outside < 0.5:
+        return math.log1p(-outside)
+    p = _cdf(-alpha) - _cdf(-beta) if alpha > 0 else _cdf(beta) - _cdf(alpha)
+    return math.log(p) if p > 0 else -math.inf
+
+
+class ExportedGuard:
+    """The online guard of an exported policy, numpy only (README "Safety", module docstring).
+
+    The computation of :class:`core.safety.OnlineGuard` for the policy's own augmentation and
+    bounds: the GP's point prediction at ``[augment(x), u]`` (:func:`point_prediction`, which
+    the host's guard calls too), the next state ``N(x + μ, diag(var + σ_ε²))``, the exact
+    moments of its extended state ``[x', sin θ', cos θ', ...]`` (each angle independent of
+    the others under the diagonal covariance) and the box's probability as the product of the
+    marginals' normal-CDF differences, with ``math.erfc`` in place of scipy's ``log_ndtr``.
+    ``pilco export --guard`` checks the two against each other before it writes the file.
+
+    Attributes
+    ----------
+    threshold : float
+    lookahead : int
+    constraint_names : tuple of str
+    backup_kind : {"zero", "damping"}
+    backup_terms : tuple of (int, float)
+        ``(state index, gain)`` of the damping law.
+    n_support : int
+        Support points of the model (its training inputs, or pseudo-inputs).
+    """
+
+    def __init__(self, doc: Mapping[str, Any], policy: ExportedPolicy) -> None:
+        """Validate the ``guard`` section against ``policy``'s names and sizes.
+
+        Steps
+        -----
+        1. ``threshold``, ``lookahead``.
+        2. ``model``: the arrays and their shapes (E = D outputs, D_in = D_aug + F inputs).
+        3. ``box``: ``A`` on the extended state, the bounds (``null``: infinite), the names.
+        4. ``backup``: the kind and its terms on named states.
+        5. Precompute the scaled, centred support and its squared norms (as the host guard).
+        """
+        where = "guard."
+        # 1) threshold, lookahead
+        thr = _field(doc, "threshold", where)
+        if not (_is_number(thr) and 0 < thr < 1):
+            raise ValueError(f"policy export: guard.threshold must be in (0, 1), got {thr!r}")
+        look = _field(doc, "lookahead", where)
+        if not (isinstance(look, int) and not isinstance(look, bool) and look >= 1):
+            raise ValueError(
+                f"policy export: guard.lookahead must be an integer >= 1, got {look!r}"
+            )
+        self.threshold = float(thr)
+        self.lookahead = int(look)
+        self._policy = policy
+        # 2) the model
+        model = _field(doc, "model", where)
+        if not isinstance(model, Mapping):
+            raise ValueError("policy export: guard.model must be an object")
+        arrays = {
+            key: _numbers(_field(model, key, "guard.model."), len(want), f"guard.model.{key}")
+            for key, want in _GUARD_MODEL.items()
+        }
+        sizes = {"E": policy.D, "D_in": policy.D_aug + policy.F}
+        try:
+            _sizes(arrays, _GUARD_MODEL, sizes)
+        except ValueError as e:
+            raise ValueError(
+                str(e).replace("parameters.", "guard.model.")
+                + " (E: one output per state; D_in: the augmented state and the controls)"
+            ) from None
+        if arrays["support"].shape[0] == 0:
+            raise ValueError("policy export: guard.model.support has no points")
+        if not (np.all(arrays["sf2"] > 0) and np.all(arrays["sn2"] >= 0)):
+            raise ValueError("policy export: guard.model.sf2 must be positive, sn2 non-negative")
+        # 3) the box
+        box = _field(doc, "box", where)
+        N = policy.D + 2 * len(policy.angle_indices)
+        A = _numbers(_field(box, "A", "guard.box."), 2, "guard.box.A")
+        if A.ndim != 2 or A.shape[1] != N or A.shape[0] == 0 or np.any(np.all(A == 0, axis=1)):
+            raise ValueError(
+                f"policy export: guard.box.A must be K >= 1 non-zero rows of N = {N} (the "
+                f"extended state: {policy.D} states, then sin and cos of each angle), got shape "
+                f"{A.shape}"
+            )
+        K = A.shape[0]
+
+        def bound(key: str, missing: float) -> np.ndarray:
+            raw = _field(box, key, "guard.box.")
+            if not (
+                isinstance(raw, list)
+                and len(raw) == K
+                and all(v is None or (_is_number(v) and math.isfinite(v)) for v in raw)
+            ):
+                raise ValueError(
+                    f"policy export: guard.box.{key} must be a list of {K} finite numbers or "
+                    "nulls (null: no bound on that side)"
+                )
+            return np.array([missing if v is None else float(v) for v in raw])
+
+        low, high = bound("low", -math.inf), bound("high", math.inf)
+        if not np.all(low < high):
+            raise ValueError("policy export: guard.box: every low must be below its high")
+        names = _names(_field(box, "names", "guard.box."), "guard.box.names")
+        if len(names) != K:
+            raise ValueError(f"policy export: guard.box.names must have {K} names")
+        # 4) the backup law
+        backup = _field(doc, "backup", where)
+        kind = _field(backup, "kind", "guard.backup.")
+        terms = _field(backup, "terms", "guard.backup.")
+        if kind not in ("zero", "damping") or not isinstance(terms, list):
+            raise ValueError(
+                "policy export: guard.backup must have kind 'zero' or 'damping' and a list of terms"
+            )
+        parsed = []
+        for j, term in enumerate(terms):
+            name = _field(term, "state", f"guard.backup.terms[{j}].")
+            gain = _field(term, "gain", f"guard.backup.terms[{j}].")
+            if name not in policy.state_names or not (_is_number(gain) and math.isfinite(gain)):
+                raise ValueError(
+                    f"policy export: guard.backup.terms[{j}] must name a state of "
+                    f"{list(policy.state_names)} and a finite gain, got {dict(term)!r}"
+                )
+            parsed.append((policy.state_names.index(name), float(gain)))
+        if (kind == "damping") != bool(parsed):
+            raise ValueError("policy export: guard.backup: 'damping' needs terms, 'zero' none")
+        for a in (*arrays.values(), A, low, high):
+            a.setflags(write=False)
+        self.model = arrays
+        self.A, self.low, self.high, self.constraint_names = A, low, high, names
+        self.backup_kind: str = kind
+        self.backup_terms: tuple[tuple[int, float], ...] = tuple(parsed)
+        self.n_support = int(arrays["support"].shape[0])
+        # 5) precomputation of the point prediction
+        self._point_arrays = point_arrays(arrays["support"], arrays["log_ell"])
+
+    def backup(self, x: np.ndarray) -> np.ndarray:
+        """The backup's control at ``x``: ``-Σ gain · x[state]`` on every control, clipped."""
+        F = self._policy.F
+        u = np.full(F, -sum(g * x[i] for i, g in self.backup_terms), dtype=float)
+        return np.clip(u, self._policy.u_min_bound, self._policy.u_max_bound)
+
+    def _point(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GP mean and latent variance of every output at the input ``q`` (D_in,)."""
+        m = self.model
+        return point_prediction(self._point_arrays, m["sf2"], m["beta"], m["iK"], q)
+
+    def _step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """The mean next state from ``x`` under ``u`` and ``1 - P(next state in box)``.
+
+        Steps
+        -----
+        1) the GP at ``[augment(x), u]``: ``x' ~ N(x + μ, diag(var + σ_ε²))``;
+        2) the extended state's mean and covariance: per angle ``θ ~ N(μ, v)``,
+           ``E sin θ = e^{-v/2} sin μ``, ``E cos θ = e^{-v/2} cos μ``,
+           ``E sin² θ = (1 - e^{-2v} cos 2μ)/2``, ``E cos² θ = (1 + e^{-2v} cos 2μ)/2``,
+           ``E sin θ cos θ = e^{-2v} sin 2μ / 2``, ``cov[θ, sin θ] = v e^{-v/2} cos μ``,
+           ``cov[θ, cos θ] = -v e^{-v/2} sin μ`` (docs/maths.md §trig-augmentation);
+        3) per constraint the marginal ``N(a_k^T m_e, a_k^T s_e a_k)``, ``log P_k`` of its
+           interval (:func:`_log_inside`), ``1 - P = -expm1(Σ_k log P_k)``.
+        """
+        # 1) the model at a point
+        q = np.concatenate([self._policy.augment(x), u])
+        mean, var = self._point(q)
+        var = var + self.model["sn2"]
+        m1 = x + mean
+        # 2) the extended state [x', sin/cos of its angles]
+        D = m1.size
+        angles = self._policy.angle_indices
+        m_e = np.concatenate([m1, np.zeros(2 * len(angles))])
+        s_e = np.zeros((m_e.size, m_e.size))
+        s_e[:D, :D] = np.diag(var)
+        for j, i in enumerate(angles):
+            mu, v = m1[i], var[i]
+            e1, e4 = math.exp(-0.5 * v), math.exp(-2.0 * v)
+            si, co = D + 2 * j, D + 2 * j + 1
+            m_e[si], m_e[co] = e1 * math.sin(mu), e1 * math.cos(mu)
+            s_e[si, si] = 0.5 * (1.0 - e4 * math.cos(2.0 * mu)) - m_e[si] ** 2
+            s_e[co, co] = 0.5 * (1.0 + e4 * math.cos(2.0 * mu)) - m_e[co] ** 2
+            s_e[si, co] = s_e[co, si] = 0.5 * e4 * math.sin(2.0 * mu) - m_e[si] * m_e[co]
+            s_e[i, si] = s_e[si, i] = v * e1 * math.cos(mu)
+            s_e[i, co] = s_e[co, i] = -v * e1 * math.sin(mu)
+        # 3) the box, constraint by constraint
+        mu_k = self.A @ m_e
+        sd_k = np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", self.A, s_e, self.A), 0.0))
+        log_p = 0.0
+        for k in range(self.A.shape[0]):
+            lo, hi, mk, sk = self.low[k], self.high[k], mu_k[k], sd_k[k]
+            if sk > 0:
+                log_p += _log_inside((lo - mk) / sk, (hi - mk) / sk)
+            elif not lo <= mk <= hi:
+                log_p = -math.inf
+        return m1, float(-math.expm1(log_p))
+
+    def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The risk of applying the control ``u`` at the measured state ``x``.
+
+        As :meth:`core.safety.OnlineGuard.violation_probability`: ``lookahead`` = 1, the
+        probability that the next state leaves the box; k > 1, the largest such one-step
+        probability along the model's mean path with the backup in control after ``u``.
+
+        Parameters
+        ----------
+        x : ndarray of shape (D,)
+        u : ndarray of shape (F,)
+        """
+        x = self._policy.check_state(x)
+        u = np.asarray(u, dtype=np.float64).reshape(-1)
+        if u.shape != (self._policy.F,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"control {u.tolist()} must be {self._policy.F} finite numbers")
+        x, p = self._step(x, u)
+        for _ in range(self.lookahead - 1):
+            x, pj = self._step(x, self.backup(x))
+            p = max(p, pj)
+        return p
+
+    def unsafe(self, x: np.ndarray, u: np.ndarray) -> tuple[bool, float]:
+        """Whether the violation probability exceeds :attr:`threshold`, and that probability."""
+        p = self.violation_probability(x, u)
+        return p > self.threshold, p
+
+
+class GuardedController:
+    """One trial of an exported policy under its guard: ``u = controller(x)`` step by step.
+
+    Before each control the guard judges the policy's control at the measured state; once it
+    finds it unsafe, the backup gives every control to the end of the trial, as in
+    ``pilco rollout`` (:func:`core.rollout.run_safe_trial`). Call :meth:`reset` (or make a new
+    one with :meth:`ExportedPolicy.guarded`) before the next trial.
+
+    Attributes
+    ----------
+    takeover : tuple of (int, float) or None
+        ``(step, violation probability)`` of the takeover, None while the policy is in control.
+    """
+
+    def __init__(self, policy: ExportedPolicy) -> None:
+        if policy.guard is None:
+            raise ValueError("GuardedController needs a policy export with a guard")
+        self._policy = policy
+        self._guard = policy.guard
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new trial: the policy in control, step 0."""
+        self.takeover: tuple[int, float] | None = None
+        self._t = 0
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """The control to apply at the measured state ``x`` (D,), of shape (F,)."""
+        u = self._policy(x)
+        if self.takeover is None:
+            unsafe, p = self._guard.unsafe(x, u)
+            if unsafe:
+                self.takeover = (self._t, p)
+        if self.takeover is not None:
+            u = self._guard.backup(np.asarray(x, dtype=np.float64))
+        self._t += 1
+        return u
 
 
 def load_policy_file(path: str | Path) -> ExportedPolicy:
@@ -449,6 +906,7 @@ def export_dict(
     pilco_version: str,
     created: str,
     bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+    guard: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The export document of a policy, checked by loading it (:meth:`ExportedPolicy.from_dict`).
 
@@ -469,6 +927,8 @@ def export_dict(
     pilco_version, created : str
     bounds : (u_min, u_max), optional
         Control bounds (default ``(-u_max, u_max)``).
+    guard : mapping, optional
+        The online guard (:func:`guard_dict`); with it the file is format version 2.
 
     Returns
     -------
@@ -479,7 +939,7 @@ def export_dict(
     lo, hi = bounds if bounds is not None else ([-u for u in u_max], u_max)
     doc = {
         "kind": EXPORT_KIND,
-        "format_version": FORMAT_VERSION,
+        "format_version": 1 if guard is None else 2,
         "policy_kind": policy_kind,
         "parameters": {
             key: np.asarray(value, dtype=np.float64).tolist() for key, value in parameters.items()
@@ -497,8 +957,61 @@ def export_dict(
         "pilco_version": pilco_version,
         "created": created,
     }
+    if guard is not None:
+        doc["guard"] = dict(guard)
     ExportedPolicy.from_dict(doc)
     return doc
+
+
+def guard_dict(
+    model: Any,
+    box: Any,
+    *,
+    threshold: float,
+    lookahead: int,
+    backup_terms: Sequence[tuple[str, float]] = (),
+) -> dict[str, Any]:
+    """The ``guard`` section of an export document (module docstring).
+
+    Parameters
+    ----------
+    model : core.gp.SEModel
+        The GP (full or sparse), read through its attributes ``support`` (n, D_in) (training
+        inputs or pseudo-inputs), ``beta`` (E, n), ``iK`` (E, n, n), ``log_ell`` (E, D_in),
+        ``sf2`` and ``sn2`` (E,) (so that this module needs no import of it).
+    box : core.safety.BoxConstraints
+        Read through ``A`` (K, N) on the extended state, ``low``, ``high`` (K,; ``±inf`` for
+        none, written as ``null``) and ``names``.
+    threshold : float
+    lookahead : int
+    backup_terms : sequence of (state name, gain)
+        The damping law ``u = -Σ gain · x[state]``; empty for the zero backup.
+
+    Returns
+    -------
+    dict
+        JSON values; the model's arrays packed (:func:`packed_array`), the rest as lists.
+    """
+    return {
+        "threshold": float(threshold),
+        "lookahead": int(lookahead),
+        "model": {
+            **{key: packed_array(getattr(model, key)) for key in ("support", "beta", "iK")},
+            "log_ell": packed_array(model.log_ell),
+            "sf2": np.asarray(model.sf2, dtype=np.float64).tolist(),
+            "sn2": np.asarray(model.sn2, dtype=np.float64).tolist(),
+        },
+        "box": {
+            "A": np.asarray(box.A, dtype=np.float64).tolist(),
+            "low": [None if math.isinf(v) else float(v) for v in box.low],
+            "high": [None if math.isinf(v) else float(v) for v in box.high],
+            "names": list(box.names),
+        },
+        "backup": {
+            "kind": "damping" if backup_terms else "zero",
+            "terms": [{"state": str(n), "gain": float(g)} for n, g in backup_terms],
+        },
+    }
 
 
 def _dump(value: Any, indent: int) -> str:

@@ -40,6 +40,7 @@ from scipy.special import log_ndtr
 
 from core.chain import Joint, append
 from core.dataset import InputMap, augment
+from core.export import point_arrays, point_prediction
 from core.gp import GP
 from core.trig import TrigBlock
 
@@ -303,30 +304,18 @@ class OnlineGuard:
         if self.lookahead > 1 and self.backup is None:
             raise ValueError("a lookahead beyond the next state needs the backup controller")
         # derived arrays of the point prediction, computed once per guard (not a cache: a
-        # function of the fields alone): per output the centred support (the training inputs
-        # of a full GP, the pseudo-inputs of a sparse one, as core.gp.predict) scaled by the
-        # inverse length scales, and their squared norms
+        # function of the fields alone) on the model's support (the training inputs of a full
+        # GP, the pseudo-inputs of a sparse one, as core.gp.predict)
         gp = self.gp
         support = np.asarray(gp.support, dtype=float)  # (n, D); n = M for a sparse GP
-        centre = support.mean(axis=0)
-        inv_ell = np.exp(-np.asarray(gp.log_ell, dtype=float))  # (E, D)
-        Xs = (support - centre)[None, :, :] * inv_ell[:, None, :]  # (E, n, D)
-        object.__setattr__(self, "_centre", centre)
-        object.__setattr__(self, "_inv_ell", inv_ell)
-        object.__setattr__(self, "_Xs", Xs)
-        object.__setattr__(self, "_sq", np.einsum("end,end->en", Xs, Xs))
+        object.__setattr__(self, "_point_arrays", point_arrays(support, gp.log_ell))
         object.__setattr__(self, "_noise", np.asarray(gp.sn2, dtype=float))
 
     def _point(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """GP mean and latent variance at one input, as :func:`core.gp.predict`, batched."""
+        """GP mean and latent variance at one input, as :func:`core.gp.predict`, batched
+        (:func:`core.export.point_prediction`, which the exported guard calls too)."""
         gp = self.gp
-        xs = (q - self._centre)[None, :] * self._inv_ell  # (E, D)
-        d2 = self._sq - 2.0 * np.einsum("end,ed->en", self._Xs, xs) + (xs * xs).sum(1)[:, None]
-        k = gp.sf2[:, None] * np.exp(-0.5 * np.maximum(d2, 0.0))  # (E, n)
-        mean = np.einsum("en,en->e", k, gp.beta)
-        ik = np.matmul(gp.iK, k[:, :, None])[:, :, 0]
-        var = np.maximum(gp.sf2 - np.einsum("en,en->e", ik, k), 0.0)
-        return mean, var
+        return point_prediction(self._point_arrays, gp.sf2, gp.beta, gp.iK, q)
 
     def _step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
         """The mean next state from ``x`` under ``u`` and ``1 - P(next state in box)``.

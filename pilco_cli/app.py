@@ -549,16 +549,27 @@ def export(
             help="Learning iteration whose policy to export (default: the last optimised one).",
         ),
     ] = None,
+    guard: Annotated[
+        bool | None,
+        typer.Option(
+            "--guard/--no-guard",
+            help="Include the online guard (the iteration's GP model, the safe box, threshold, "
+            "look-ahead and backup) for the robot's computer; default: where the config "
+            "enables safety.guard.",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Write the iteration's policy as one self-contained JSON file for a robot's computer.
 
     The file holds the policy's parameters (RBF weights precomputed), input augmentation,
-    squashing, control bounds, names and dt; core/export.py evaluates it with numpy alone
-    (`load_policy_file(FILE)(x)`). The run directory is not changed.
+    squashing, control bounds, names and dt, and with --guard the online guard;
+    core/export.py evaluates it with numpy alone (`load_policy_file(FILE)(x)`, or
+    `.guarded()` for a trial under the guard). The run directory is not changed.
     """
     from pilco_cli.stages.export import export as export_policy
 
-    export_policy(run, out=out, iteration=iteration)
+    export_policy(run, out=out, iteration=iteration, guard=guard)
 
 
 @app.command("run")

@@ -10,6 +10,16 @@ controller (:func:`core.rollout.policy_controller`) at the iteration's predicted
 (``prediction.npz``); the message reports the largest difference (0 when bit-identical, which
 is what the same operations in the same order give).
 
+With ``--guard`` (the default where the run's config enables ``safety.guard``) the file also
+carries the online guard (format version 2): the iteration's GP model (the one its trial is
+guarded with), the safe box, the threshold, the look-ahead and the backup law, so that the
+robot's computer runs the guard beside the policy (:class:`core.export.GuardedController`).
+Before writing, the exported guard is compared with the host's
+(:class:`core.safety.OnlineGuard`, what ``pilco rollout`` runs) at the predicted mean states
+and the policy's controls there; the message reports the largest difference of the violation
+probability (rounding: the two compute the trig moments and the normal CDFs in different
+ways).
+
 Nothing in the run directory changes, so the command takes no lock; the output file is
 written atomically (complete or not at all).
 """
@@ -22,22 +32,28 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from core.export import ExportedPolicy, export_dict, to_json
+from core.export import ExportedPolicy, export_dict, guard_dict, to_json
 from core.policy import RBFPolicy
 from core.rollout import policy_controller
+from core.safety import OnlineGuard
 from pilco_cli import __version__
-from pilco_cli.artifacts import load_policy, load_prediction, policy_arrays
+from pilco_cli.artifacts import load_model, load_policy, load_prediction, policy_arrays
+from pilco_cli.build import input_map, safety_constraints
+from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.rundir import RunDir, atomic_write_text, now
 from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
-from pilco_cli.systems import scenario_name
+from pilco_cli.systems import build_system, scenario_name
 
 __all__ = ["ExportOutcome", "export"]
 
 #: Largest tolerated difference between the exported evaluator and the rollout controller,
 #: relative to u_max (anything above is a bug, not rounding).
 _CHECK_RTOL = 1e-9
+#: Largest tolerated difference of the exported guard's violation probability from the host
+#: guard's: absolute, plus relative to it (anything above is a bug, not rounding).
+_GUARD_ATOL, _GUARD_RTOL = 1e-12, 1e-9
 
 
 @dataclass(frozen=True)
@@ -51,11 +67,15 @@ class ExportOutcome:
         The file written.
     max_diff : float
         Largest ``|u_export - u_rollout|`` over the checked states (0: bit-identical).
+    guard_max_diff : float or None
+        With the guard: the largest ``|p_export - p_host|`` of the violation probability over
+        the checked states.
     """
 
     iteration: int
     path: Path
     max_diff: float
+    guard_max_diff: float | None = None
 
 
 def _iteration(rd: RunDir, iteration: int | None) -> int:
@@ -91,7 +111,95 @@ def _check_out(out: Path) -> None:
         raise UserError(f"--out {out}: the directory {out.parent} {what}; create it first")
 
 
-def export(run_path: Path, *, out: Path, iteration: int | None = None) -> ExportOutcome:
+def _want_guard(rd: RunDir, config: Config, guard: bool | None) -> bool:
+    """Whether to export the guard: ``--guard`` / ``--no-guard``, else the config's choice."""
+    on = config.safety.enabled and config.safety.guard.enabled
+    if guard is None:
+        return on
+    if guard and not on:
+        which = "safety.enabled" if not config.safety.enabled else "safety.guard.enabled"
+        raise UserError(
+            f"{rd.path}: --guard: the run's config has no online guard ({which} = false); "
+            "export without --guard, or enable the guard in the config of a new run"
+        )
+    return guard
+
+
+def _guard(
+    rd: RunDir,
+    config: Config,
+    it: int,
+    doc: dict,
+    exported: ExportedPolicy,
+    states: np.ndarray,
+) -> tuple[dict, float, str]:
+    """The guard section of iteration ``it`` for the policy document ``doc`` (and its
+    evaluator ``exported``), its check against the host guard, and a summary for the message.
+
+    Steps
+    -----
+    1. The iteration's model, the system's box and the backup terms of the config.
+    2. The section (:func:`core.export.guard_dict`) and the exported guard built from it.
+    3. Both guards at each predicted mean state with the exported policy's control there:
+       the largest difference of the violation probability.
+    """
+    from pilco_cli.stages.fit import MODEL_FILE
+    from pilco_cli.stages.rollout import backup_controller
+
+    sg = config.safety.guard
+    # 1) model, box, backup
+    gp = load_model(rd.iter_dir(it) / MODEL_FILE)
+    system = build_system(config, source=str(rd.config_path))
+    box = safety_constraints(config, system)
+    terms = [(d.state, d.gain) for d in sg.damping] if sg.backup == "damping" else []
+    # 2) the section, the exported guard
+    section = guard_dict(
+        gp,
+        box,
+        threshold=sg.threshold,
+        lookahead=sg.lookahead,
+        backup_terms=terms,
+    )
+    guard = ExportedPolicy.from_dict({**doc, "format_version": 2, "guard": section}).guard
+    # 3) against the host guard
+    host = OnlineGuard(
+        gp,
+        input_map(system),
+        box,
+        sg.threshold,
+        lookahead=sg.lookahead,
+        backup=backup_controller(config, system),
+        u_max=exported.u_max_bound,
+    )
+    diff = 0.0
+    for x in states:
+        u = exported(x)
+        p_host, p = host.violation_probability(x, u), guard.violation_probability(x, u)
+        if abs(p - p_host) > _GUARD_ATOL + _GUARD_RTOL * p_host:
+            raise RuntimeError(
+                f"bug: the exported guard's violation probability {p!r} differs from the host "
+                f"guard's {p_host!r} at the state {x.tolist()}"
+            )
+        diff = max(diff, abs(p - p_host))
+    backup = "zero force"
+    if terms:
+        first, *rest = terms
+        backup = f"u = {-first[1]:g} {first[0]}" + "".join(
+            f" {'-' if g > 0 else '+'} {abs(g):g} {name}" for name, g in rest
+        )
+    kind = "sparse GP" if hasattr(gp, "U") else "GP"
+    summary = (
+        f"with the online guard ({kind} of {len(gp.support)} support points, box on "
+        f"[{', '.join(box.names)}], threshold {sg.threshold:g}, look-ahead {sg.lookahead}, "
+        f"backup {backup}), checked against the host's guard at the same states: largest "
+        f"difference of the violation probability {diff:.3g}"
+    )
+    return section, diff, summary
+
+
+def export(
+    run_path: Path, *, out: Path, iteration: int | None = None, guard: bool | None = None
+) -> ExportOutcome:
     """Write the policy of one iteration as an export file (:mod:`core.export`).
 
     Parameters
@@ -101,6 +209,8 @@ def export(run_path: Path, *, out: Path, iteration: int | None = None) -> Export
         The file to write (its directory must exist).
     iteration : int, optional
         Default: the last iteration whose optimize is done.
+    guard : bool, optional
+        Include the online guard (format version 2); default: where the config enables it.
 
     Returns
     -------
@@ -109,8 +219,8 @@ def export(run_path: Path, *, out: Path, iteration: int | None = None) -> Export
     Raises
     ------
     UserError
-        No optimised policy (naming the stage to run), a bad --out, unusable artifacts, or
-        the file cannot be written.
+        No optimised policy (naming the stage to run), a bad --out, ``--guard`` without a
+        guard in the config, unusable artifacts, or the file cannot be written.
 
     Steps
     -----
@@ -120,13 +230,15 @@ def export(run_path: Path, *, out: Path, iteration: int | None = None) -> Export
        names, squashing, bounds ``±u_max``, ``dt``, the source.
     4. Check the evaluator against :func:`core.rollout.policy_controller` at the predicted
        mean states.
-    5. Write the file atomically and say what was written.
+    5. With the guard: its section, checked against the host's guard (:func:`_guard`).
+    6. Write the file atomically and say what was written.
     """
     # 1) run, config, --out
     rd = RunDir.open(run_path)
     config = rd.load_config()
     out = Path(out)
     _check_out(out)
+    with_guard = _want_guard(rd, config, guard)
     # 2) iteration, policy, prediction
     it = _iteration(rd, iteration)
     policy_path = rd.iter_dir(it) / POLICY_FILE
@@ -170,7 +282,13 @@ def export(run_path: Path, *, out: Path, iteration: int | None = None) -> Export
         raise RuntimeError(
             f"bug: the exported evaluator differs from the rollout controller by {diff:g}"
         )
-    # 5) write
+    # 5) the guard
+    guard_diff, guard_note = None, ""
+    if with_guard:
+        section, guard_diff, summary = _guard(rd, config, it, doc, exported, states)
+        doc = {**doc, "format_version": 2, "guard": section}
+        guard_note = f"; {summary}"
+    # 6) write
     try:
         atomic_write_text(out, to_json(doc))
     except OSError as e:
@@ -188,7 +306,11 @@ def export(run_path: Path, *, out: Path, iteration: int | None = None) -> Export
         f"iteration {it}: wrote {out} (the {policy_kind} policy of {rd.relative(policy_path)}, "
         f"{size} on [{', '.join(pdoc['input_names'])}]; {bounds}; dt {config.system.dt:g} s); "
         f"checked against the rollout's controller at the {len(states)} predicted mean states: "
-        f"{same}. Evaluate it with numpy alone: core/export.py, "
-        "`load_policy_file(PATH)(x)`"
+        f"{same}{guard_note}. Evaluate it with numpy alone: core/export.py, "
+        + (
+            "`load_policy_file(PATH).guarded()` gives a trial's controller under the guard"
+            if with_guard
+            else "`load_policy_file(PATH)(x)`"
+        )
     )
-    return ExportOutcome(it, out, diff)
+    return ExportOutcome(it, out, diff, guard_diff)

@@ -14,7 +14,7 @@ from pilco_cli.app import app
 from pilco_cli.artifacts import load_policy
 from pilco_cli.rundir import RunDir
 from pilco_cli.trials import read_trial
-from tests.cli.conftest import CARTPOLE, user_error
+from tests.cli.conftest import CARTPOLE, REPO, user_error
 
 #: A tiny cart-pole run: 10-step trials, 5 basis functions, a short optimisation.
 FAST = (
@@ -35,16 +35,22 @@ def invoke(*args):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """A cart-pole run after one learning iteration (random trial, fit, optimize, rollout)."""
-    path = tmp_path_factory.mktemp("export") / "R"
-    args = ["init", CARTPOLE, "--run", path]
-    for item in FAST:
+def one_iteration(tmp_path_factory, name, config, sets):
+    """A run of ``config`` with the ``sets`` after one learning iteration (random trial, fit,
+    optimize, rollout)."""
+    path = tmp_path_factory.mktemp(name) / "R"
+    args = ["init", config, "--run", path]
+    for item in sets:
         args += ["--set", item]
     ok(invoke(*args))
     ok(invoke("run", path, "--iterations", "1"))
     return path
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A cart-pole run after one learning iteration."""
+    return one_iteration(tmp_path_factory, "export", CARTPOLE, FAST)
 
 
 def snapshot(path):
@@ -73,9 +79,10 @@ def test_file_contents(run, tmp_path):
     doc = json.loads((tmp_path / "p.json").read_text(encoding="utf-8"))
     assert (doc["kind"], doc["format_version"], doc["policy_kind"]) == (
         "pilco.policy-export",
-        FORMAT_VERSION,
+        1,  # no guard: the version earlier evaluators read
         "rbf",
     )
+    assert "guard" not in doc and FORMAT_VERSION == 2
     policy, pdoc = load_policy(run / "iter-001" / "policy.npz")
     params = doc["parameters"]
     for name in ("centres", "targets", "log_ell"):
@@ -137,3 +144,60 @@ def test_damaged_policy_is_a_user_error(run, tmp_path_factory, tmp_path):
         "policy.npz: cannot be read",
         f"pilco optimize {copy} --iteration 1 --force",
     )
+
+
+# ----------------------------------------------------------------------------- the guard
+
+#: configs/cartpole_track.toml made tiny, with a track of ±0.2 m on which the guard takes over
+#: from the first learned policy at its 4th step (measured), and a low epsilon so that the
+#: policy is applied rather than replaced.
+TRACK = REPO / "configs" / "cartpole_track.toml"
+TRACK_SETS = (
+    *FAST,
+    "safety.epsilon=1e-6",
+    'safety.constraints=[{state = "x", low = -0.2, high = 0.2}]',
+)
+
+
+@pytest.fixture(scope="module")
+def guarded_run(tmp_path_factory):
+    """A track-limited cart-pole run after one iteration whose trial the guard took over."""
+    return one_iteration(tmp_path_factory, "export-guard", TRACK, TRACK_SETS)
+
+
+def test_guarded_export_replays_the_guarded_trial(guarded_run, tmp_path):
+    """The exported policy under its exported guard gives the controls the rollout applied,
+    the policy's up to the takeover and the backup's from it, at the same step."""
+    before = snapshot(guarded_run)
+    out = ok(invoke("export", guarded_run, "--out", tmp_path / "policy.json"))
+    assert snapshot(guarded_run) == before
+    assert "with the online guard (GP of 10 support points, box on [x], threshold 0.05" in out
+    assert "backup u = -20 x - 5 x_dot" in out and ".guarded()" in out
+    rd = RunDir.open(guarded_run)
+    figures = rd.ledger.iterations[1].stages["rollout"].figures
+    assert figures["guarded"] and figures["guard_step"] > 0  # the data make it so
+    exported = load_policy_file(tmp_path / "policy.json")
+    assert exported.guard is not None and exported.guard.lookahead == 3
+    record = next(t for t in rd.ledger.trials if t.source == "policy" and t.iteration == 1)
+    trial = read_trial(guarded_run / record.file)
+    controller = exported.guarded()
+    u = np.array([controller(x) for x in trial.states[: len(trial.controls)]])
+    assert np.array_equal(u, trial.controls)
+    assert controller.takeover[0] == figures["guard_step"]
+    # the policy would have done otherwise after the takeover: the backup was replayed
+    step = figures["guard_step"]
+    assert not np.array_equal(exported(trial.states[step]), trial.controls[step])
+
+
+def test_no_guard_and_guard_options(guarded_run, run, tmp_path):
+    ok(invoke("export", guarded_run, "--no-guard", "--out", tmp_path / "plain.json"))
+    doc = json.loads((tmp_path / "plain.json").read_text(encoding="utf-8"))
+    assert doc["format_version"] == 1 and "guard" not in doc
+    ok(invoke("export", guarded_run, "--guard", "--out", tmp_path / "g.json"))
+    assert json.loads((tmp_path / "g.json").read_text(encoding="utf-8"))["format_version"] == 2
+    user_error(
+        invoke("export", run, "--guard", "--out", tmp_path / "x.json"),
+        "--guard: the run's config has no online guard (safety.enabled = false)",
+        "export without --guard",
+    )
+    assert not (tmp_path / "x.json").exists()

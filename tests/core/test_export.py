@@ -240,21 +240,24 @@ def test_load_policy_file_errors_name_the_file(tmp_path):
         load_policy_file(other)
 
 
-def test_the_file_runs_alone_with_numpy(tmp_path):
-    """core/export.py copied alone into a directory runs without scipy, core or pilco_cli."""
+def run_alone(tmp_path, doc, lines):
+    """Copy core/export.py alone into ``tmp_path`` with ``doc`` as policy.json and run
+    ``lines`` (Python, ``p`` the loaded policy, each printing one JSON value) in a fresh
+    isolated interpreter; return the printed values and the modules of scipy, core or
+    pilco_cli that it imported."""
     src = Path(__file__).resolve().parents[2] / "core" / "export.py"
     (tmp_path / "export.py").write_text(src.read_text(encoding="utf-8"), encoding="utf-8")
-    doc = _valid_doc()
     (tmp_path / "policy.json").write_text(to_json(doc), encoding="utf-8")
-    x = [0.1, -0.2, 0.3, 2.0]
-    script = (
-        "import sys, json\n"
-        "sys.path.insert(0, '.')\n"
-        "from export import load_policy_file\n"
-        "p = load_policy_file('policy.json')\n"
-        f"print(json.dumps(p({x}).tolist()))\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('scipy', 'core', 'pilco_cli')]\n"
-        "print(json.dumps(bad))\n"
+    script = "\n".join(
+        [
+            "import sys, json",
+            "sys.path.insert(0, '.')",
+            "from export import load_policy_file",
+            "p = load_policy_file('policy.json')",
+            *lines,
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('scipy', 'core', 'pilco_cli')]",
+            "print(json.dumps(bad))",
+        ]
     )
     out = subprocess.run(
         [sys.executable, "-I", "-c", script],
@@ -263,6 +266,15 @@ def test_the_file_runs_alone_with_numpy(tmp_path):
         text=True,
         check=True,
     ).stdout.splitlines()
-    assert json.loads(out[1]) == []
-    assert json.loads(out[0]) == ExportedPolicy.from_dict(doc)(np.array(x)).tolist()
+    values = [json.loads(line) for line in out]
+    return values[:-1], values[-1]
+
+
+def test_the_file_runs_alone_with_numpy(tmp_path):
+    """core/export.py copied alone into a directory runs without scipy, core or pilco_cli."""
+    doc = _valid_doc()
+    x = [0.1, -0.2, 0.3, 2.0]
+    (u,), bad = run_alone(tmp_path, doc, [f"print(json.dumps(p({x}).tolist()))"])
+    assert bad == []
+    assert u == ExportedPolicy.from_dict(doc)(np.array(x)).tolist()
     assert doc["kind"] == EXPORT_KIND
