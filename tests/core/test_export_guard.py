@@ -50,13 +50,18 @@ def _model(rng, names, kind):
 
 
 def _box(names):
-    """A two-sided box on the first state and a one-sided one on -0.6 cos of the last angle."""
+    """A two-sided box on the first state, a one-sided one on -0.6 cos of the last angle and
+    one on the first angle mixed with its sine and cosine (so that every entry of the
+    extended state's covariance counts: the angle's variance, sin and cos, their
+    covariance and theirs with the angle)."""
     D = len(names["state_names"])
     N = D + 2 * len(names["angle_indices"])
-    A = np.zeros((2, N))
+    i = names["angle_indices"][0]
+    A = np.zeros((3, N))
     A[0, 0] = 1.0
     A[1, N - 1] = -0.6
-    return BoxConstraints(A, [-0.8, -np.inf], [0.8, 0.3], ("first", "tip_y"))
+    A[2, [i, D, D + 1]] = [1.0, 0.5, -0.3]
+    return BoxConstraints(A, [-0.8, -np.inf, -2.5], [0.8, 0.3, 2.5], ("first", "tip_y", "mix"))
 
 
 def _guards(names, kind, lookahead=1, terms=((0, 2.0), (1, 0.5)), threshold=0.05, box=None):
@@ -220,8 +225,8 @@ _DELETE = object()
         ("guard.model.support.shape", [60, 5], "holds 2880 bytes, expected 8 x 300"),
         ("guard.model.sn2", [0.1, 0.1, -0.1, 0.1], "sn2 non-negative"),
         ("guard.box.A", [[0.0] * 6, [1.0] + [0.0] * 5], "non-zero rows of N = 6"),
-        ("guard.box.low", [-1.0, "x"], "guard.box.low must be a list of 2 finite numbers"),
-        ("guard.box.high", [-1.0, None], "every low must be below its high"),
+        ("guard.box.low", [-1.0, "x", 0.0], "guard.box.low must be a list of 3 finite numbers"),
+        ("guard.box.high", [-1.0, None, 1.0], "every low must be below its high"),
         ("guard.backup.terms.0.state", "y", "guard.backup.terms[0] must name a state"),
         ("guard.backup.kind", "zero", "'damping' needs terms, 'zero' none"),
     ],
