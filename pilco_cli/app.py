@@ -559,6 +559,14 @@ def export(
             show_default=False,
         ),
     ] = None,
+    accept_risk: Annotated[
+        bool,
+        typer.Option(
+            "--accept-risk",
+            help="With safety on: export a policy predicted unsafe (Q <= safety.epsilon) or "
+            "not applied by the optimize stage, which is refused otherwise.",
+        ),
+    ] = False,
 ) -> None:
     """Write the iteration's policy as one self-contained JSON file for a robot's computer.
 
@@ -569,7 +577,7 @@ def export(
     """
     from pilco_cli.stages.export import export as export_policy
 
-    export_policy(run, out=out, iteration=iteration, guard=guard)
+    export_policy(run, out=out, iteration=iteration, guard=guard, accept_risk=accept_risk)
 
 
 @app.command("run")

@@ -20,6 +20,11 @@ and the policy's controls there; the message reports the largest difference of t
 probability (rounding: the two compute the trig moments and the normal CDFs in different
 ways).
 
+With ``safety.enabled`` (and ``safety.enforce``) the export makes the pre-trial check of
+``pilco rollout`` too: a policy whose predicted Q is at most ``safety.epsilon``, or one that
+the optimize stage did not apply (its trial explored with random controls), is not written
+unless ``--accept-risk``; the message names the latest iteration whose policy was safe.
+
 Nothing in the run directory changes, so the command takes no lock; the output file is
 written atomically (complete or not at all).
 """
@@ -111,6 +116,40 @@ def _check_out(out: Path) -> None:
         raise UserError(f"--out {out}: the directory {out.parent} {what}; create it first")
 
 
+def _refuse_unsafe(
+    rd: RunDir, config: Config, it: int, pred_doc: dict, policy_doc: dict, accept_risk: bool
+) -> None:
+    """The pre-trial check for the robot (module docstring): refuse an unsafe policy."""
+    from pilco_cli.stages.rollout import safety_check
+
+    risk = safety_check(rd, config, it, pred_doc, policy_doc)
+    if risk is None or not risk["enforce"] or accept_risk:
+        return
+    random = risk["applied"] == "random"
+    if not (random or risk["Q"] <= risk["epsilon"]):
+        return
+    ledger = rd.ledger
+    safe = [
+        j
+        for j in ledger.iterations
+        if done(ledger, "optimize", j)
+        and ledger.iterations[j].stages["optimize"].figures.get("safe")
+        and ledger.iterations[j].stages["optimize"].figures.get("applied")
+        in ("optimised", "fallback")
+    ]
+    other = (
+        f"`pilco export {arg(rd.path)} --iteration {max(safe)} ...` exports the latest safe one"
+        if safe
+        else "no iteration has a safe policy yet"
+    )
+    what = "; its trial explored with random controls instead" if random else ""
+    raise UserError(
+        f"{rd.path}: the policy of iteration {it} is predicted unsafe: Q = {risk['Q']:.6g} <= "
+        f"safety.epsilon = {risk['epsilon']} (the probability that every state stays inside "
+        f"the safe box){what}; not exported. {other}; --accept-risk exports it anyway"
+    )
+
+
 def _want_guard(rd: RunDir, config: Config, guard: bool | None) -> bool:
     """Whether to export the guard: ``--guard`` / ``--no-guard``, else the config's choice."""
     on = config.safety.enabled and config.safety.guard.enabled
@@ -198,7 +237,12 @@ def _guard(
 
 
 def export(
-    run_path: Path, *, out: Path, iteration: int | None = None, guard: bool | None = None
+    run_path: Path,
+    *,
+    out: Path,
+    iteration: int | None = None,
+    guard: bool | None = None,
+    accept_risk: bool = False,
 ) -> ExportOutcome:
     """Write the policy of one iteration as an export file (:mod:`core.export`).
 
@@ -211,6 +255,8 @@ def export(
         Default: the last iteration whose optimize is done.
     guard : bool, optional
         Include the online guard (format version 2); default: where the config enables it.
+    accept_risk : bool
+        Export a policy that the safety check refuses (module docstring).
 
     Returns
     -------
@@ -220,12 +266,14 @@ def export(
     ------
     UserError
         No optimised policy (naming the stage to run), a bad --out, ``--guard`` without a
-        guard in the config, unusable artifacts, or the file cannot be written.
+        guard in the config, a policy predicted unsafe (without ``accept_risk``), unusable
+        artifacts, or the file cannot be written.
 
     Steps
     -----
     1. Open the run and its config; check --out.
-    2. Choose the iteration; load its policy (and prediction, for the check).
+    2. Choose the iteration; load its policy (and prediction, for the check); with safety,
+       refuse an unsafe policy (:func:`_refuse_unsafe`).
     3. The document: parameters (+ ``beta`` from :attr:`core.policy.RBFPolicy.weights`),
        names, squashing, bounds ``±u_max``, ``dt``, the source.
     4. Check the evaluator against :func:`core.rollout.policy_controller` at the predicted
@@ -243,7 +291,8 @@ def export(
     it = _iteration(rd, iteration)
     policy_path = rd.iter_dir(it) / POLICY_FILE
     policy, pdoc = load_policy(policy_path)
-    pred, _ = load_prediction(rd.iter_dir(it) / PREDICTION_FILE)
+    pred, pred_doc = load_prediction(rd.iter_dir(it) / PREDICTION_FILE)
+    _refuse_unsafe(rd, config, it, pred_doc, pdoc, accept_risk)
     # 3) the document
     policy_kind, arrays = policy_arrays(policy)
     if isinstance(policy, RBFPolicy):

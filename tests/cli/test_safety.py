@@ -183,6 +183,13 @@ def test_an_unsafe_policy_is_not_applied_and_the_rollout_explores_randomly(cli, 
     u_max = np.asarray(json.loads((run / "iter-001" / "policy.json").read_text())["u_max"])
     expected = np.array([np.clip(rng.uniform(-u_max, u_max), -u_max, u_max) for _ in controls])
     assert np.array_equal(controls, expected)
+    # the policy file (the next iteration's warm start) is not exported for a robot
+    msg = user_error(
+        cli("export", run, "--out", tmp_path / "p.json"),
+        "predicted unsafe",
+        "its trial explored with random controls instead; not exported",
+    )
+    assert "no iteration has a safe policy yet" in msg and "--accept-risk" in msg
 
 
 def test_an_unsafe_policy_falls_back_to_the_last_safe_one(cli, tmp_path, monkeypatch):
@@ -194,22 +201,7 @@ def test_an_unsafe_policy_falls_back_to_the_last_safe_one(cli, tmp_path, monkeyp
     assert figures(run, 1)["applied"] == "optimised"
     ok(cli("fit", run))
     safe_params, _ = load_policy(run / "iter-001" / "policy.npz")
-    real = core.learn.PolicyProblem.predict
-
-    def predict(self, policy, *, grad=False):  # every policy but iteration 1's is "unsafe"
-        pred = real(self, policy, grad=grad)
-        if pred.log_q is None or np.array_equal(policy.params, safe_params.params):
-            return pred
-        return dataclasses.replace(pred, log_q=-50.0)
-
-    real_opt = optimize_stage._Optimizer.__call__
-
-    def run_optimizer(self, *args, **kwargs):  # the optimised policy is never iteration 1's
-        policy, result = real_opt(self, *args, **kwargs)
-        return policy.with_params(policy.params + 0.05), result
-
-    monkeypatch.setattr(core.learn.PolicyProblem, "predict", predict)
-    monkeypatch.setattr(optimize_stage._Optimizer, "__call__", run_optimizer)
+    _make_later_policies_unsafe(monkeypatch, safe_params)
     out = ok(cli("optimize", run))
     f = figures(run, 2)
     assert f["applied"] == "fallback" and f["safe"] and f["xi_raises"] == 1
@@ -217,6 +209,8 @@ def test_an_unsafe_policy_falls_back_to_the_last_safe_one(cli, tmp_path, monkeyp
     assert "applies the policy of iteration 1" in out
     applied, _ = load_policy(run / "iter-002" / "policy.npz")
     assert np.array_equal(applied.params, safe_params.params)
+    # the fallback is what the rollout applies, and it is safe: exported without complaint
+    assert "iteration 2: wrote" in ok(cli("export", run, "--out", tmp_path / "p.json"))
 
 
 def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, tmp_path):
@@ -239,6 +233,53 @@ def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, t
     out = ok(cli("rollout", run, "--accept-risk"))
     assert "applied unsafe" in out
     assert figures(run, 1, "rollout")["predicted_Q"] == f["Q"]
+    # the export for a robot's computer makes the same check
+    out_file = tmp_path / "policy.json"
+    msg = user_error(cli("export", run, "--out", out_file), "predicted unsafe", "not exported")
+    assert "no iteration has a safe policy yet" in msg and "--accept-risk" in msg
+    assert not out_file.exists()
+    assert "wrote" in ok(cli("export", run, "--out", out_file, "--accept-risk"))
+
+
+def _make_later_policies_unsafe(monkeypatch, safe_params):
+    """From here on every policy but ``safe_params`` is predicted unsafe (log Q = -50), and
+    the optimiser never returns exactly that one."""
+    real = core.learn.PolicyProblem.predict
+
+    def predict(self, policy, *, grad=False):
+        pred = real(self, policy, grad=grad)
+        if pred.log_q is None or np.array_equal(policy.params, safe_params.params):
+            return pred
+        return dataclasses.replace(pred, log_q=-50.0)
+
+    real_opt = optimize_stage._Optimizer.__call__
+
+    def run_optimizer(self, *args, **kwargs):
+        policy, result = real_opt(self, *args, **kwargs)
+        return policy.with_params(policy.params + 0.05), result
+
+    monkeypatch.setattr(core.learn.PolicyProblem, "predict", predict)
+    monkeypatch.setattr(optimize_stage._Optimizer, "__call__", run_optimizer)
+
+
+def test_export_refuses_an_unsafe_policy_and_names_the_latest_safe_one(cli, tmp_path, monkeypatch):
+    run = tmp_path / "R"
+    wide = 'safety.constraints=[{state = "theta_dot", low = -5.0, high = 5.0}]'
+    init_and_fit(cli, run, wide, "safety.xi_raises=0", 'safety.fallback="none"')
+    ok(cli("optimize", run))
+    ok(cli("rollout", run))
+    ok(cli("fit", run))
+    safe_params, _ = load_policy(run / "iter-001" / "policy.npz")
+    _make_later_policies_unsafe(monkeypatch, safe_params)
+    ok(cli("optimize", run))
+    assert figures(run, 1)["safe"] and figures(run, 2)["applied"] == "unsafe"
+    out_file = tmp_path / "policy.json"
+    msg = user_error(
+        cli("export", run, "--out", out_file), "policy of iteration 2 is predicted unsafe"
+    )
+    assert f"`pilco export {run} --iteration 1 ...` exports the latest safe one" in msg
+    assert not out_file.exists()
+    assert "iteration 1: wrote" in ok(cli("export", run, "--iteration", "1", "--out", out_file))
 
 
 def test_with_enforce_off_the_box_is_only_recorded_and_end_stops(cli, tmp_path):
