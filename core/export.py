@@ -35,7 +35,7 @@ File format (``kind = "pilco.policy-export"``, ``format_version`` 1 and 2)
 One JSON object; every number a JSON number written with Python's ``repr`` (which parses back
 to the same float64), arrays as nested lists (row-major):
 
-* ``kind`` = ``"pilco.policy-export"``; ``format_version`` = 1;
+* ``kind`` = ``"pilco.policy-export"``; ``format_version`` = 1 (2 with ``guard``, below);
 * ``policy_kind``: ``"rbf"`` or ``"linear"``;
 * ``parameters``: for ``"rbf"`` ``centres`` (n_b, D_aug), ``targets`` (n_b, F),
   ``log_ell`` (D_aug,), ``sf2`` (> 0), ``sn2`` (>= 0) and ``beta`` (n_b, F), the weights
@@ -64,7 +64,7 @@ computer can run it beside the policy (``pilco export --guard``, :class:`Exporte
   "gain"}``: ``u = -Σ gain · x[state]`` on every control, clipped to the bounds.
 
 Any array may also be written packed, as ``{"dtype": "<f8", "shape": [...], "base64": ...}``
-(its little-endian float64 bytes in base64: exact, and about a third of the size of decimal
+(its little-endian float64 bytes in base64: exact, and about half the size of decimal
 text); the writer packs the guard's model arrays (the n x n matrices are most of the file).
 A file without a guard is written as version 1, which the evaluators of earlier pilco
 versions read; one with a guard as version 2, which they refuse rather than run the policy
