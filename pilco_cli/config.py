@@ -424,6 +424,15 @@ class ModelConfig(_Section):
     inducing: int = Field(
         300, ge=1, description="number M of pseudo-inputs of the sparse GP (the reference's 300)"
     )
+    inducing_fraction: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="pseudo-inputs that grow with the data: M = max(model.inducing, "
+        "ceil(inducing_fraction x n)) (dimensionless, in [0, 1); 0: M = model.inducing "
+        "whatever n; e.g. 0.5 keeps M at half the training points once n > 2 model.inducing; "
+        "an evaluation of J costs about M^2, README 'Sparse GP')",
+    )
     inducing_train: Literal["pseudo_inputs", "hyperparameters", "joint"] = Field(
         "hyperparameters",
         description="what the FITC likelihood trains: the 'hyperparameters' on all n points "

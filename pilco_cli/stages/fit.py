@@ -20,9 +20,11 @@ uninterrupted one, and refitting with ``--force`` rewrites identical arrays.
 
 Sparse model
 ------------
-``model.kind`` chooses the model: ``"full"`` (default), ``"sparse"`` (FITC on M =
-min(model.inducing, n) pseudo-inputs shared by the outputs, :mod:`core.sparse`) or ``"auto"``
-(the full GP while n <= model.inducing, the sparse one beyond). With n <= model.inducing a
+``model.kind`` chooses the model: ``"full"`` (default), ``"sparse"`` (FITC on M pseudo-inputs
+shared by the outputs, :mod:`core.sparse`; M = min(model.inducing, n), or with
+``model.inducing_fraction`` f > 0 the larger of model.inducing and ceil(f n), at most n:
+:func:`inducing_count`) or ``"auto"`` (the full GP while n <= model.inducing, the sparse one
+beyond). With n <= model.inducing a
 ``"sparse"`` model takes every training input as a pseudo-input, untrained (the full GP up to
 the ridge, :data:`core.sparse.RIDGE`), as the reference does not train FITC then. A sparse fit
 is the reference's two phases: the full GP's hyperparameters as above -- on a random subset of
@@ -54,6 +56,7 @@ model, are refitted, saying why. The warm start's source is recorded in model.js
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -79,7 +82,14 @@ from pilco_cli.rundir import Ledger, RunDir, TrialRecord
 from pilco_cli.systems import build_system
 from pilco_cli.trials import read_trial
 
-__all__ = ["FitResult", "default_iteration", "fit", "last_rollout", "training_trials"]
+__all__ = [
+    "FitResult",
+    "default_iteration",
+    "fit",
+    "inducing_count",
+    "last_rollout",
+    "training_trials",
+]
 
 #: Stage name in run.json and for :meth:`RunDir.rng`.
 STAGE = "fit"
@@ -145,6 +155,17 @@ def training_trials(ledger: Ledger, iteration: int) -> list[TrialRecord]:
         for t in ledger.trials
         if not (t.source in _POLICY_SOURCES and (t.iteration or 0) >= iteration)
     ]
+
+
+def inducing_count(mc: ModelConfig, n: int) -> int:
+    """The number M of pseudo-inputs of a sparse model of ``n`` training points.
+
+    ``M = min(n, max(model.inducing, ceil(model.inducing_fraction * n)))``: the fixed count of
+    the reference (fraction 0), or one that grows with the data beyond it (README "Sparse
+    GP": the sparse model falls behind the full GP as n grows at a fixed M).
+    """
+    grown = math.ceil(mc.inducing_fraction * n) if mc.inducing_fraction > 0 else 0
+    return min(n, max(mc.inducing, grown))
 
 
 def _console() -> Console:
@@ -379,7 +400,7 @@ def fit(
         H0, init, start = None, {"kind": "data_scaled"}, "data-scaled start"
         warm_U = None
     sparse = mc.kind == "sparse" or (mc.kind == "auto" and n > mc.inducing)
-    M = min(mc.inducing, n) if sparse else None
+    M = inducing_count(mc, n) if sparse else None
     subset = mc.hyp_subset if sparse and n > mc.hyp_subset else None
     n_mean = min(n, mc.residual_subset) if sparse and mc.inducing_init == "residual" else None
     check_memory(
@@ -486,6 +507,7 @@ def fit(
                     "model_kind": "sparse" if sparse else "full",
                     "kind_setting": mc.kind,
                     "inducing": mc.inducing,
+                    "inducing_fraction": mc.inducing_fraction,
                     **({"sparse": sparse_doc} if sparse else {}),
                     "init": init,
                     "rng": {"stage": STAGE, "iteration": it, "seed": ledger.seed},

@@ -166,6 +166,49 @@ def test_trained_pseudo_inputs_start_warm(cli, tmp_path):
     assert U2.shape == U1.shape and not np.array_equal(U2, U1)  # started there, then trained
 
 
+@pytest.mark.parametrize(
+    "inducing, fraction, n, M",
+    [(300, 0.0, 2400, 300), (600, 0.5, 1000, 600), (600, 0.5, 1300, 650), (4, 0.5, 3, 3)],
+)
+def test_inducing_count(inducing, fraction, n, M):
+    from pilco_cli.config import ModelConfig
+    from pilco_cli.stages.fit import inducing_count
+
+    mc = ModelConfig(kind="sparse", inducing=inducing, inducing_fraction=fraction)
+    assert inducing_count(mc, n) == M
+
+
+def test_pseudo_inputs_that_grow_with_the_data(cli, tmp_path):
+    """model.inducing_fraction = 0.5: M = 5 of n = 10, then 10 of 20; with trained
+    pseudo-inputs the grown set starts from the previous ones (completed by selection)."""
+    for train in ("hyperparameters", "pseudo_inputs"):
+        run = make_run(
+            cli,
+            tmp_path,
+            "model.kind=sparse",
+            "model.inducing=4",
+            "model.inducing_fraction=0.5",
+            f"model.inducing_train={train}",
+            name=train,
+        )
+        ok(cli("fit", run))
+        doc = model_doc(run, 1)
+        assert (doc["n"], doc["M"]) == (10, 5)
+        assert doc["fit"]["inducing_fraction"] == 0.5
+        add_policy_trial(run, 1)
+        out = ok(cli("fit", run))
+        doc2 = model_doc(run, 2)
+        assert (doc2["n"], doc2["M"]) == (20, 10)
+        assert "M = 10 pseudo-inputs" in out
+        assert load_model(run / "iter-002" / "model.npz").U.shape == (10, 6)
+        expected = "warm" if train == "pseudo_inputs" else "residual"
+        assert doc2["fit"]["sparse"]["init"] == expected
+    with pytest.raises(ValueError, match="inducing_fraction"):
+        from pilco_cli.config import ModelConfig
+
+        ModelConfig(inducing_fraction=1.0)
+
+
 def test_sparse_kind_with_few_points_uses_every_input(cli, tmp_path):
     """kind = sparse with n <= M: M = n pseudo-inputs (starting at the training inputs)."""
     run = make_run(cli, tmp_path, "model.kind=sparse", "model.inducing=50")
