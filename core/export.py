@@ -87,13 +87,16 @@ import numpy as np
 
 __all__ = [
     "EXPORT_KIND",
-    "FORMAT_VERSION",
     "ExportedGuard",
     "ExportedPolicy",
+    "FORMAT_VERSION",
     "GuardedController",
+    "box_risk",
     "export_dict",
+    "extended_moments",
     "guard_dict",
     "load_policy_file",
+    "one_step_risk",
     "packed_array",
     "point_arrays",
     "point_prediction",
@@ -592,6 +595,124 @@ def point_prediction(
     return mean, var
 
 
+def extended_moments(
+    m: np.ndarray, var: np.ndarray, angle_indices: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of ``e = [x, sin θ_1, cos θ_1, ...]`` for ``x ~ N(m, diag(var))``.
+
+    Under a diagonal covariance each angle ``θ ~ N(μ, v)`` is independent of every other entry,
+    and with ``e_1 = e^{-v/2}``, ``e_4 = e^{-2v}`` (docs/maths.md §state-constraints-safepilco,
+    the trig block's formulas at a diagonal input covariance):
+    ``E sin θ = e_1 sin μ``, ``E cos θ = e_1 cos μ``, ``E sin² θ = (1 - e_4 cos 2μ)/2``,
+    ``E cos² θ = (1 + e_4 cos 2μ)/2``, ``E sin θ cos θ = e_4 sin 2μ / 2``,
+    ``cov[θ, sin θ] = v e_1 cos μ``, ``cov[θ, cos θ] = -v e_1 sin μ``.
+
+    Parameters
+    ----------
+    m, var : ndarrays of shape (D,)
+    angle_indices : sequence of int
+
+    Returns
+    -------
+    m_e : ndarray of shape (D + 2 A,)
+    s_e : ndarray of shape (D + 2 A, D + 2 A)
+    """
+    D = m.size
+    m_e = np.concatenate([m, np.zeros(2 * len(angle_indices))])
+    s_e = np.zeros((m_e.size, m_e.size))
+    s_e[:D, :D] = np.diag(var)
+    for j, i in enumerate(angle_indices):
+        mu, v = m[i], var[i]
+        e1, e4 = math.exp(-0.5 * v), math.exp(-2.0 * v)
+        si, co = D + 2 * j, D + 2 * j + 1
+        m_e[si], m_e[co] = e1 * math.sin(mu), e1 * math.cos(mu)
+        s_e[si, si] = 0.5 * (1.0 - e4 * math.cos(2.0 * mu)) - m_e[si] ** 2
+        s_e[co, co] = 0.5 * (1.0 + e4 * math.cos(2.0 * mu)) - m_e[co] ** 2
+        s_e[si, co] = s_e[co, si] = 0.5 * e4 * math.sin(2.0 * mu) - m_e[si] * m_e[co]
+        s_e[i, si] = s_e[si, i] = v * e1 * math.cos(mu)
+        s_e[i, co] = s_e[co, i] = -v * e1 * math.sin(mu)
+    return m_e, s_e
+
+
+def box_risk(
+    A: np.ndarray, low: np.ndarray, high: np.ndarray, m: np.ndarray, s: np.ndarray
+) -> float:
+    """``1 - P(e in box)`` for ``e ~ N(m, s)``, the box ``low_k <= a_k^T e <= high_k`` taken as
+    the product of its marginals (as :class:`core.safety.BoxConstraints`), keeping the digits
+    of a small risk: per constraint :func:`_log_inside` of the marginal's standardised bounds
+    (a zero-variance marginal is an indicator), ``1 - P = -expm1(Σ_k log P_k)``.
+
+    Parameters
+    ----------
+    A : ndarray of shape (K, N)
+    low, high : ndarrays of shape (K,)
+        Bounds (``±inf`` for none).
+    m : ndarray of shape (N,)
+    s : ndarray of shape (N, N)
+    """
+    mu_k = A @ m
+    sd_k = np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", A, s, A), 0.0))
+    log_p = 0.0
+    for k in range(A.shape[0]):
+        lo, hi, mk, sk = low[k], high[k], mu_k[k], sd_k[k]
+        if sk > 0:
+            log_p += _log_inside((lo - mk) / sk, (hi - mk) / sk)
+        elif not lo <= mk <= hi:
+            log_p = -math.inf
+    return float(-math.expm1(log_p))
+
+
+def one_step_risk(
+    point: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    model: Mapping[str, np.ndarray],
+    box: tuple[np.ndarray, np.ndarray, np.ndarray],
+    angle_indices: Sequence[int],
+    x: np.ndarray,
+    q: np.ndarray,
+) -> tuple[np.ndarray, float]:
+    """The online guard's step: the mean next state from ``x`` and its risk of leaving the box.
+
+    Both guards call it (:class:`core.safety.OnlineGuard` on the host, :class:`ExportedGuard`
+    on the robot's computer).
+
+    Parameters
+    ----------
+    point : tuple
+        :func:`point_arrays` of the model's support and length scales.
+    model : mapping
+        ``sf2``, ``sn2`` (E,), ``beta`` (E, n), ``iK`` (E, n, n).
+    box : (A, low, high)
+        The box on the extended state.
+    angle_indices : sequence of int
+    x : ndarray of shape (D,)
+        The (measured or predicted mean) state.
+    q : ndarray of shape (D_in,)
+        The GP input ``[augment(x), u]``.
+
+    Returns
+    -------
+    m1 : ndarray of shape (D,)
+        The mean next state ``x + μ``.
+    p : float
+        ``1 - P(x' in box)`` under ``x' ~ N(x + μ, diag(var + σ_ε²))``.
+
+    Steps
+    -----
+    1) the GP at the point ``q`` (:func:`point_prediction`), plus its noise: independent GPs
+       at a deterministic input give a diagonal covariance;
+    2) the extended state's moments (:func:`extended_moments`);
+    3) the box's risk (:func:`box_risk`).
+    """
+    # 1) the model at a point
+    mean, var = point_prediction(point, model["sf2"], model["beta"], model["iK"], q)
+    var = var + model["sn2"]
+    m1 = x + mean
+    # 2) the extended state
+    m_e, s_e = extended_moments(m1, var, angle_indices)
+    # 3) the box
+    return m1, box_risk(*box, m_e, s_e)
+
+
 def _cdf(t: float) -> float:
     """The standard normal CDF Φ(t), accurate (relatively) in its lower tail."""
     return 0.5 * math.erfc(-t * _SQRT1_2)
@@ -614,13 +735,12 @@ def _log_inside(alpha: float, beta: float) -> float:
 class ExportedGuard:
     """The online guard of an exported policy, numpy only (README "Safety", module docstring).
 
-    The computation of :class:`core.safety.OnlineGuard` for the policy's own augmentation and
-    bounds: the GP's point prediction at ``[augment(x), u]`` (:func:`point_prediction`, which
-    the host's guard calls too), the next state ``N(x + μ, diag(var + σ_ε²))``, the exact
-    moments of its extended state ``[x', sin θ', cos θ', ...]`` (each angle independent of
-    the others under the diagonal covariance) and the box's probability as the product of the
-    marginals' normal-CDF differences, with ``math.erfc`` in place of scipy's ``log_ndtr``.
-    ``pilco export --guard`` checks the two against each other before it writes the file.
+    The computation of :class:`core.safety.OnlineGuard`, from the file's arrays and with the
+    policy's own augmentation and bounds: each step is :func:`one_step_risk` (the GP at
+    ``[augment(x), u]``, the next state ``N(x + μ, diag(var + σ_ε²))``, the exact moments of
+    its extended state and the box's probability as the product of the marginals, with
+    ``math.erfc``), the function the host's guard calls too. ``pilco export --guard`` checks
+    the two against each other before it writes the file (the round trip of the arrays).
 
     Attributes
     ----------
@@ -751,51 +871,17 @@ class ExportedGuard:
         return point_prediction(self._point_arrays, m["sf2"], m["beta"], m["iK"], q)
 
     def _step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
-        """The mean next state from ``x`` under ``u`` and ``1 - P(next state in box)``.
-
-        Steps
-        -----
-        1) the GP at ``[augment(x), u]``: ``x' ~ N(x + μ, diag(var + σ_ε²))``;
-        2) the extended state's mean and covariance: per angle ``θ ~ N(μ, v)``,
-           ``E sin θ = e^{-v/2} sin μ``, ``E cos θ = e^{-v/2} cos μ``,
-           ``E sin² θ = (1 - e^{-2v} cos 2μ)/2``, ``E cos² θ = (1 + e^{-2v} cos 2μ)/2``,
-           ``E sin θ cos θ = e^{-2v} sin 2μ / 2``, ``cov[θ, sin θ] = v e^{-v/2} cos μ``,
-           ``cov[θ, cos θ] = -v e^{-v/2} sin μ`` (docs/maths.md §trig-augmentation);
-        3) per constraint the marginal ``N(a_k^T m_e, a_k^T s_e a_k)``, ``log P_k`` of its
-           interval (:func:`_log_inside`), ``1 - P = -expm1(Σ_k log P_k)``.
-        """
-        # 1) the model at a point
+        """The mean next state from ``x`` under ``u`` and ``1 - P(next state in box)``
+        (:func:`one_step_risk` at ``[augment(x), u]``)."""
         q = np.concatenate([self._policy.augment(x), u])
-        mean, var = self._point(q)
-        var = var + self.model["sn2"]
-        m1 = x + mean
-        # 2) the extended state [x', sin/cos of its angles]
-        D = m1.size
-        angles = self._policy.angle_indices
-        m_e = np.concatenate([m1, np.zeros(2 * len(angles))])
-        s_e = np.zeros((m_e.size, m_e.size))
-        s_e[:D, :D] = np.diag(var)
-        for j, i in enumerate(angles):
-            mu, v = m1[i], var[i]
-            e1, e4 = math.exp(-0.5 * v), math.exp(-2.0 * v)
-            si, co = D + 2 * j, D + 2 * j + 1
-            m_e[si], m_e[co] = e1 * math.sin(mu), e1 * math.cos(mu)
-            s_e[si, si] = 0.5 * (1.0 - e4 * math.cos(2.0 * mu)) - m_e[si] ** 2
-            s_e[co, co] = 0.5 * (1.0 + e4 * math.cos(2.0 * mu)) - m_e[co] ** 2
-            s_e[si, co] = s_e[co, si] = 0.5 * e4 * math.sin(2.0 * mu) - m_e[si] * m_e[co]
-            s_e[i, si] = s_e[si, i] = v * e1 * math.cos(mu)
-            s_e[i, co] = s_e[co, i] = -v * e1 * math.sin(mu)
-        # 3) the box, constraint by constraint
-        mu_k = self.A @ m_e
-        sd_k = np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", self.A, s_e, self.A), 0.0))
-        log_p = 0.0
-        for k in range(self.A.shape[0]):
-            lo, hi, mk, sk = self.low[k], self.high[k], mu_k[k], sd_k[k]
-            if sk > 0:
-                log_p += _log_inside((lo - mk) / sk, (hi - mk) / sk)
-            elif not lo <= mk <= hi:
-                log_p = -math.inf
-        return m1, float(-math.expm1(log_p))
+        return one_step_risk(
+            self._point_arrays,
+            self.model,
+            (self.A, self.low, self.high),
+            self._policy.angle_indices,
+            x,
+            q,
+        )
 
     def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
         """The risk of applying the control ``u`` at the measured state ``x``.

@@ -38,11 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import log_ndtr
 
-from core.chain import Joint, append
 from core.dataset import InputMap, augment
-from core.export import point_arrays, point_prediction
+from core.export import one_step_risk, point_arrays, point_prediction
 from core.gp import GP
-from core.trig import TrigBlock
 
 __all__ = [
     "BoxConstraints",
@@ -308,37 +306,36 @@ class OnlineGuard:
         # GP, the pseudo-inputs of a sparse one, as core.gp.predict)
         gp = self.gp
         support = np.asarray(gp.support, dtype=float)  # (n, D); n = M for a sparse GP
+        model = {
+            key: np.asarray(getattr(gp, key), dtype=float) for key in ("sf2", "sn2", "beta", "iK")
+        }
         object.__setattr__(self, "_point_arrays", point_arrays(support, gp.log_ell))
-        object.__setattr__(self, "_noise", np.asarray(gp.sn2, dtype=float))
+        object.__setattr__(self, "_model", model)
 
     def _point(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """GP mean and latent variance at one input, as :func:`core.gp.predict`, batched
         (:func:`core.export.point_prediction`, which the exported guard calls too)."""
-        gp = self.gp
-        return point_prediction(self._point_arrays, gp.sf2, gp.beta, gp.iK, q)
+        m = self._model
+        return point_prediction(self._point_arrays, m["sf2"], m["beta"], m["iK"], q)
 
     def _step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
         """The mean next state from ``x`` under ``u`` and ``1 - P(next state in box)``.
+
+        :func:`core.export.one_step_risk` (the exported guard's step too):
 
         Steps
         -----
         1) the GP at the deterministic input ``[augment(x), u]``: the change Δ has mean
            ``μ_a`` and variance ``var_a + σ²_ε,a`` per state, independent across states
            (independent GPs at a deterministic input);
-        2) ``x' ~ N(x + μ, diag(var))``; its trig features by exact moments
-           (:class:`core.trig.TrigBlock`);
-        3) ``log P`` of the box (:class:`BoxConstraints`) and ``1 - P = -expm1(log P)``.
+        2) ``x' ~ N(x + μ, diag(var))``; the exact moments of its trig features, in closed
+           form for the diagonal covariance (:func:`core.export.extended_moments`);
+        3) ``1 - P`` of the box, as the product of the marginals, in log space
+           (:func:`core.export.box_risk`).
         """
-        # 1) the model at a point
         q = np.concatenate([augment(x, self.imap.angle_indices), np.asarray(u, float)])
-        mean, var = self._point(q)
-        var = var + self._noise
-        # 2) the next state and its features
-        joint = Joint.start(x + mean, np.diag(var))
-        if self.imap.angle_indices:
-            joint, _ = append(joint, TrigBlock(), np.asarray(self.imap.angle_indices))
-        # 3) the box
-        return x + mean, float(-np.expm1(self.box(joint.m, joint.s).log_p))
+        box = (self.box.A, self.box.low, self.box.high)
+        return one_step_risk(self._point_arrays, self._model, box, self.imap.angle_indices, x, q)
 
     def violation_probability(self, x: np.ndarray, u: np.ndarray) -> float:
         """The risk of applying the control ``u`` at the measured state ``x``.

@@ -1,10 +1,12 @@
-"""The exported online guard (core/export.py, format version 2) against core.safety.OnlineGuard.
+"""The online guard's step (core/export.py) and the exported guard (format version 2).
 
-The exported guard repeats the host guard's point prediction operation for operation and
-replaces the trig block and scipy's ``log_ndtr`` by closed forms and ``math.erfc``, so the
-violation probabilities agree to rounding (relatively, also in the far tails) and the
-takeover decisions agree; the guarded controller hands over to the backup as
-``core.rollout.run_safe_trial`` does.
+Both guards step with ``core.export.one_step_risk``: its closed-form trig moments are checked
+against the trig block through the chain (``core.chain.append`` of ``core.trig.TrigBlock``)
+and its erfc-based box risk against ``core.safety.BoxConstraints`` (scipy's ``log_ndtr``),
+relatively, in the far tails too; the guard's probability itself against Monte Carlo is in
+tests/core/test_safety.py. The exported guard, read back from the file's JSON text, gives the
+host guard's probabilities and decisions, and its guarded controller hands over to the backup
+as ``core.rollout.run_safe_trial`` does.
 """
 
 from __future__ import annotations
@@ -96,6 +98,51 @@ def _guards(names, kind, lookahead=1, terms=((0, 2.0), (1, 0.5)), threshold=0.05
     # through the JSON text, as the robot's computer reads it
     exported = ExportedPolicy.from_dict(json.loads(to_json(doc)))
     return host, exported, backup, doc
+
+
+@pytest.mark.parametrize("angles", [(3,), (1, 3), (0, 2, 4)])
+def test_extended_moments_are_the_trig_blocks_at_a_diagonal_covariance(angles):
+    from core.chain import Joint, append
+    from core.export import extended_moments
+    from core.trig import TrigBlock
+
+    rng = np.random.default_rng(9)
+    D = 5
+    for _ in range(20):
+        m = rng.normal(scale=2.0, size=D)
+        var = rng.uniform(1e-6, 2.0, size=D)
+        m_e, s_e = extended_moments(m, var, angles)
+        joint, _ = append(Joint.start(m, np.diag(var)), TrigBlock(), np.array(angles))
+        assert np.allclose(m_e, joint.m, rtol=1e-12, atol=1e-14)
+        assert np.allclose(s_e, joint.s, rtol=1e-11, atol=1e-14)
+
+
+def test_box_risk_is_the_box_constraints_one_in_the_far_tails_too():
+    from core.export import box_risk
+
+    rng = np.random.default_rng(10)
+    N = 6
+    for shift in (0.0, 3.0, 12.0, 30.0):
+        for _ in range(10):
+            m = rng.normal(size=N)
+            L = rng.normal(scale=0.3, size=(N, N))
+            s = L @ L.T + 1e-3 * np.eye(N)
+            A = rng.normal(size=(3, N))
+            mu = A @ m
+            sd = np.sqrt(np.einsum("ki,ij,kj->k", A, s, A))
+            low = mu - sd * (shift + rng.uniform(0.5, 2.0, size=3))
+            high = mu + sd * (shift + rng.uniform(0.5, 2.0, size=3))
+            low[0] = -np.inf  # one-sided
+            box = BoxConstraints(A, low, high)
+            p_ref = -np.expm1(box(m, s).log_p)
+            p = box_risk(A, low, high, m, s)
+            assert p > 0 and abs(p - p_ref) <= 1e-9 * p_ref, (shift, p, p_ref)
+    # a box beside the mean: nearly certain violation, and a zero-variance indicator
+    A = np.eye(2)
+    assert box_risk(A, np.array([5.0, -1]), np.array([6.0, 1]), np.zeros(2), np.eye(2)) > 0.99
+    s0 = np.diag([0.0, 1.0])
+    assert box_risk(A, np.array([-1.0, -np.inf]), np.array([1.0, np.inf]), np.zeros(2), s0) == 0
+    assert box_risk(A, np.array([1.0, -np.inf]), np.array([2.0, np.inf]), np.zeros(2), s0) == 1
 
 
 @pytest.mark.parametrize("kind", ["full", "sparse"])
