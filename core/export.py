@@ -460,9 +460,15 @@ class ExportedPolicy:
 
     def __repr__(self) -> str:
         n_b = f", n_b={self.parameters['centres'].shape[0]}" if self.policy_kind == "rbf" else ""
+        guard = (
+            ""
+            if self.guard is None
+            else f", guard=(n={self.guard.n_support}, threshold={self.guard.threshold:g}, "
+            f"lookahead={self.guard.lookahead})"
+        )
         return (
             f"ExportedPolicy({self.policy_kind}{n_b}, states={list(self.state_names)}, "
-            f"controls={list(self.control_names)}, dt={self.dt:g})"
+            f"controls={list(self.control_names)}, dt={self.dt:g}{guard})"
         )
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

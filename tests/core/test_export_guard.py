@@ -192,6 +192,15 @@ def test_far_boxes_keep_the_digits_of_tiny_risks():
     assert p_host > 1 - 1e-12  # the last box lies beyond the state: certain violation
 
 
+def test_repr_names_the_guard():
+    _, exported, _, doc = _guards(CARTPOLE, "full", lookahead=3)
+    assert repr(exported).endswith("dt=0.1, guard=(n=60, threshold=0.05, lookahead=3))")
+    plain = ExportedPolicy.from_dict(
+        {k: v for k, v in doc.items() if k != "guard"} | {"format_version": 1}
+    )
+    assert "guard" not in repr(plain)
+
+
 def test_backup_law_is_the_hosts_and_clipped():
     host, exported, backup, _ = _guards(TWO_ANGLES, "full")
     rng = np.random.default_rng(6)
