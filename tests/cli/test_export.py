@@ -189,6 +189,29 @@ def test_guarded_export_replays_the_guarded_trial(guarded_run, tmp_path):
     assert not np.array_equal(exported(trial.states[step]), trial.controls[step])
 
 
+def test_guarded_export_of_a_sparse_model(tmp_path_factory, tmp_path):
+    """A sparse model (M = 6 pseudo-inputs of n = 10 points): the guard of the rollout and the
+    exported one expand the kernel over the pseudo-inputs, and the replay matches."""
+    path = one_iteration(
+        tmp_path_factory,
+        "export-sparse",
+        TRACK,
+        (*TRACK_SETS, "model.kind=sparse", "model.inducing=6"),
+    )
+    out = ok(invoke("export", path, "--out", tmp_path / "policy.json"))
+    assert "with the online guard (sparse GP of 6 support points" in out
+    exported = load_policy_file(tmp_path / "policy.json")
+    rd = RunDir.open(path)
+    record = next(t for t in rd.ledger.trials if t.source == "policy" and t.iteration == 1)
+    trial = read_trial(path / record.file)
+    controller = exported.guarded()
+    u = np.array([controller(x) for x in trial.states[: len(trial.controls)]])
+    assert np.array_equal(u, trial.controls)
+    figures = rd.ledger.iterations[1].stages["rollout"].figures
+    step = controller.takeover[0] if controller.takeover else None
+    assert step == figures["guard_step"]
+
+
 def test_no_guard_and_guard_options(guarded_run, run, tmp_path):
     ok(invoke("export", guarded_run, "--no-guard", "--out", tmp_path / "plain.json"))
     doc = json.loads((tmp_path / "plain.json").read_text(encoding="utf-8"))
