@@ -224,8 +224,15 @@ def _names(value: Any, name: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _sizes(arrays: Mapping[str, np.ndarray], shapes: Mapping[str, tuple[str, ...]], sizes: dict):
-    """Bind the symbols of ``shapes`` (some known in ``sizes``); raise naming the array."""
+def _sizes(
+    arrays: Mapping[str, np.ndarray],
+    shapes: Mapping[str, tuple[str, ...]],
+    sizes: dict,
+    where: str = "parameters.",
+    meaning: str = "",
+):
+    """Bind the symbols of ``shapes`` (some known in ``sizes``); raise naming the array
+    (``where + key``), with ``meaning`` (what the symbols stand for) appended."""
     for key, want in shapes.items():
         got = arrays[key].shape
         for sym, n in zip(want, got, strict=True):
@@ -234,8 +241,8 @@ def _sizes(arrays: Mapping[str, np.ndarray], shapes: Mapping[str, tuple[str, ...
         if got != bound:
             known = ", ".join(f"{s} = {sizes[s]}" for s in want)
             raise ValueError(
-                f"policy export: parameters.{key} has shape {got}, expected "
-                f"({', '.join(want)}) = {bound} ({known})"
+                f"policy export: {where}{key} has shape {got}, expected "
+                f"({', '.join(want)}) = {bound} ({known}){meaning}"
             )
 
 
@@ -793,13 +800,13 @@ class ExportedGuard:
             for key, want in _GUARD_MODEL.items()
         }
         sizes = {"E": policy.D, "D_in": policy.D_aug + policy.F}
-        try:
-            _sizes(arrays, _GUARD_MODEL, sizes)
-        except ValueError as e:
-            raise ValueError(
-                str(e).replace("parameters.", "guard.model.")
-                + " (E: one output per state; D_in: the augmented state and the controls)"
-            ) from None
+        _sizes(
+            arrays,
+            _GUARD_MODEL,
+            sizes,
+            "guard.model.",
+            " (E: one output per state; D_in: the augmented state and the controls)",
+        )
         if arrays["support"].shape[0] == 0:
             raise ValueError("policy export: guard.model.support has no points")
         if not (np.all(arrays["sf2"] > 0) and np.all(arrays["sn2"] >= 0)):

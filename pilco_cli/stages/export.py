@@ -23,7 +23,8 @@ ways).
 With ``safety.enabled`` (and ``safety.enforce``) the export makes the pre-trial check of
 ``pilco rollout`` too: a policy whose predicted Q is at most ``safety.epsilon``, or one that
 the optimize stage did not apply (its trial explored with random controls), is not written
-unless ``--accept-risk``; the message names the latest iteration whose policy was safe.
+unless ``--accept-risk``; the message names the latest earlier iteration whose policy was
+safe (:func:`pilco_cli.stages.optimize.last_safe_policy`, the optimize stage's fallback).
 
 Nothing in the run directory changes, so the command takes no lock; the output file is
 written atomically (complete or not at all).
@@ -41,6 +42,7 @@ from core.export import ExportedPolicy, export_dict, guard_dict, to_json
 from core.policy import RBFPolicy
 from core.rollout import policy_controller
 from core.safety import OnlineGuard
+from core.sparse import SparseGP
 from pilco_cli import __version__
 from pilco_cli.artifacts import load_model, load_policy, load_prediction, policy_arrays
 from pilco_cli.build import input_map, safety_constraints
@@ -48,7 +50,7 @@ from pilco_cli.config import Config
 from pilco_cli.errors import UserError
 from pilco_cli.hints import arg
 from pilco_cli.rundir import RunDir, atomic_write_text, now
-from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done
+from pilco_cli.stages.optimize import POLICY_FILE, PREDICTION_FILE, done, last_safe_policy
 from pilco_cli.systems import build_system, scenario_name
 
 __all__ = ["ExportOutcome", "export"]
@@ -128,19 +130,11 @@ def _refuse_unsafe(
     random = risk["applied"] == "random"
     if not (random or risk["Q"] <= risk["epsilon"]):
         return
-    ledger = rd.ledger
-    safe = [
-        j
-        for j in ledger.iterations
-        if done(ledger, "optimize", j)
-        and ledger.iterations[j].stages["optimize"].figures.get("safe")
-        and ledger.iterations[j].stages["optimize"].figures.get("applied")
-        in ("optimised", "fallback")
-    ]
+    safe = last_safe_policy(rd, it)
     other = (
-        f"`pilco export {arg(rd.path)} --iteration {max(safe)} ...` exports the latest safe one"
-        if safe
-        else "no iteration has a safe policy yet"
+        f"`pilco export {arg(rd.path)} --iteration {safe[0]} ...` exports the latest safe one"
+        if safe is not None
+        else "no earlier iteration has a safe policy"
     )
     what = "; its trial explored with random controls instead" if random else ""
     raise UserError(
@@ -226,7 +220,7 @@ def _guard(
         backup = f"u = {-first[1]:g} {first[0]}" + "".join(
             f" {'-' if g > 0 else '+'} {abs(g):g} {name}" for name, g in rest
         )
-    kind = "sparse GP" if hasattr(gp, "U") else "GP"
+    kind = "sparse GP" if isinstance(gp, SparseGP) else "GP"
     summary = (
         f"with the online guard ({kind} of {len(gp.support)} support points, box on "
         f"[{', '.join(box.names)}], threshold {sg.threshold:g}, look-ahead {sg.lookahead}, "

@@ -164,8 +164,7 @@ def inducing_count(mc: ModelConfig, n: int) -> int:
     the reference (fraction 0), or one that grows with the data beyond it (README "Sparse
     GP": the sparse model falls behind the full GP as n grows at a fixed M).
     """
-    grown = math.ceil(mc.inducing_fraction * n) if mc.inducing_fraction > 0 else 0
-    return min(n, max(mc.inducing, grown))
+    return min(n, max(mc.inducing, math.ceil(mc.inducing_fraction * n)))
 
 
 def _console() -> Console:

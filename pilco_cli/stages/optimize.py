@@ -130,6 +130,7 @@ __all__ = [
     "STAGE",
     "TRACE_FILE",
     "done",
+    "last_safe_policy",
     "max_evals",
     "optimize",
     "partial_trace",
@@ -806,7 +807,7 @@ def _optimize(
     return OptimizeOutcome(it, path, False, result.J0, result.J, result.n_evals)
 
 
-def _last_safe_policy(rd: RunDir, it: int) -> tuple[int, Path] | None:
+def last_safe_policy(rd: RunDir, it: int) -> tuple[int, Path] | None:
     """The latest earlier iteration whose optimize applied a safe policy, and its file."""
     for j in range(it - 1, 0, -1):
         if not done(rd.ledger, STAGE, j):
@@ -928,7 +929,7 @@ def _safe_loop(
                 "applied_text": "the unsafe optimised policy",
             },
         )
-    last = _last_safe_policy(rd, it)
+    last = last_safe_policy(rd, it)
     if last is not None:
         j, path = last
         old, _ = load_policy(path)

@@ -189,7 +189,7 @@ def test_an_unsafe_policy_is_not_applied_and_the_rollout_explores_randomly(cli, 
         "predicted unsafe",
         "its trial explored with random controls instead; not exported",
     )
-    assert "no iteration has a safe policy yet" in msg and "--accept-risk" in msg
+    assert "no earlier iteration has a safe policy" in msg and "--accept-risk" in msg
 
 
 def test_an_unsafe_policy_falls_back_to_the_last_safe_one(cli, tmp_path, monkeypatch):
@@ -236,7 +236,7 @@ def test_the_rollout_refuses_an_unsafe_policy_unless_the_risk_is_accepted(cli, t
     # the export for a robot's computer makes the same check
     out_file = tmp_path / "policy.json"
     msg = user_error(cli("export", run, "--out", out_file), "predicted unsafe", "not exported")
-    assert "no iteration has a safe policy yet" in msg and "--accept-risk" in msg
+    assert "no earlier iteration has a safe policy" in msg and "--accept-risk" in msg
     assert not out_file.exists()
     assert "wrote" in ok(cli("export", run, "--out", out_file, "--accept-risk"))
 
