@@ -197,6 +197,7 @@ def improve_policy(
     tol: float = 1e-9,
     lengthscale_range: tuple[float, float] | None = None,
     callback: Callable[[Evaluation], None] | None = None,
+    Hinv0: np.ndarray | None = None,
 ) -> tuple[Block, OptimizeResult]:
     """Minimise J(θ) (or ``J + ξ (1 - Q)`` with constraints) from ``policy`` (a warm start).
 
@@ -212,12 +213,16 @@ def improve_policy(
         Bounds on an RBF policy's length scales (:func:`policy_bounds`).
     callback : callable, optional
         Called with each evaluation.
+    Hinv0 : ndarray of shape (P, P), optional
+        "minimize-BFGS": the inverse Hessian to start from (the previous iteration's
+        ``result.Hinv``, ``optimizer.warm_curvature``).
 
     Returns
     -------
     policy : Block
         The policy with the best evaluated parameters.
     result : OptimizeResult
+        ``result.Hinv``: the end's inverse Hessian with "minimize-BFGS", else None.
     """
 
     def objective(p: np.ndarray) -> tuple[float, np.ndarray]:
@@ -239,5 +244,6 @@ def improve_policy(
         tol=tol,
         bounds=bounds,
         callback=callback,
+        Hinv0=Hinv0,
     )
     return policy.with_params(result.p), result

@@ -16,6 +16,11 @@ evaluations or of line searches. This module is our own implementation from that
   most ``ratio = 100``;
 * a failed line search is retried once along the steepest descent; two failures in a row stop.
 
+With BFGS directions the inverse Hessian of the end can be handed to the next minimisation of
+a nearby function (``Hinv0``, the policy of the next PILCO iteration on its refitted model), which
+then starts with a quasi-Newton step instead of the steepest descent (README "The policy
+optimiser").
+
 ``f'(a)`` is the directional derivative ``grad f(x + a s) · s``. Nothing here prints, keeps
 state between calls or draws random numbers: the same ``fun`` and ``x0`` give the same
 iterates bit for bit.
@@ -27,6 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from core.moments import symmetrize
 
 __all__ = ["MinimizeResult", "minimize_cg"]
 
@@ -59,6 +66,11 @@ class MinimizeResult:
         Line searches started (accepted or not).
     reason : str
         Why it stopped (one of :data:`REASONS`).
+    Hinv : ndarray of shape (P, P) or None
+        BFGS directions: the last inverse-Hessian approximation an update made (symmetric
+        positive definite; a reset to the identity after it, on a failed line search, does
+        not discard it; ``Hinv0`` or the identity when no update was made); None with CG
+        directions.
     """
 
     x: np.ndarray
@@ -67,6 +79,7 @@ class MinimizeResult:
     n_evals: int = 0
     n_line_searches: int = 0
     reason: str = ""
+    Hinv: np.ndarray | None = None
 
 
 class _Budget(Exception):
@@ -144,6 +157,7 @@ def minimize_cg(
     ratio: float = 100.0,
     callback: Callable[[int, int, float], None] | None = None,
     directions: str = "cg",
+    Hinv0: np.ndarray | None = None,
 ) -> MinimizeResult:
     """Minimise a smooth function by Polak-Ribière CG with a Wolfe-Powell line search.
 
@@ -180,6 +194,12 @@ def minimize_cg(
         ``t·y / y·y`` at its first update; an update is skipped when the curvature ``t·y`` is
         not positive), first step 1; the method the reference's PILCO settings get from the
         newer ``minimize.m`` for fewer than 1000 parameters.
+    Hinv0 : ndarray of shape (P, P), optional
+        BFGS only: the inverse Hessian to start from (a warm start, e.g. ``Hinv`` of an
+        earlier result), symmetric positive definite. The first direction is then
+        ``-Hinv0 grad`` with a first step of 1, and the updates continue from it; a reset (a
+        failed line search, an ascent direction) still goes back to the identity. None: the
+        identity and the steepest descent, as ``minimize.m``.
 
     Returns
     -------
@@ -188,15 +208,17 @@ def minimize_cg(
     Raises
     ------
     ValueError
-        A zero ``length``, a non-positive ``max_evals``, constants out of range, or a
-        non-finite f at ``x0``.
+        A zero ``length``, a non-positive ``max_evals``, constants out of range, a
+        ``Hinv0`` that is not a symmetric positive definite (P, P) matrix or comes with CG
+        directions, or a non-finite f at ``x0``.
     KeyboardInterrupt
         Raised inside ``fun`` before its first evaluation finished.
 
     Steps
     -----
     1) evaluate at x0; the first direction is the steepest descent, the first step
-       ``1 / (1 + |grad|²)`` (a unit reduction of f expected);
+       ``1 / (1 + |grad|²)`` (a unit reduction of f expected); with ``Hinv0``, the
+       quasi-Newton direction ``-Hinv0 grad`` and a first step of 1;
     2) per line search: extrapolate (cubic, at most ``ext`` times the step) until the slope
        is no longer steep or f no longer sufficiently lower; then interpolate inside the
        bracket until the strong Wolfe-Powell conditions hold or the search's evaluations
@@ -221,6 +243,18 @@ def minimize_cg(
         evals_cap = min(evals_cap, max_evals)
     searches_cap = length if length > 0 else 2**62
     x = np.array(x0, dtype=float).reshape(-1)
+    if Hinv0 is not None:
+        if directions != "bfgs":
+            raise ValueError("Hinv0 (a warm inverse Hessian) needs directions='bfgs'")
+        Hinv0 = np.array(Hinv0, dtype=float)
+        if Hinv0.shape != (x.size, x.size):
+            raise ValueError(f"Hinv0 has shape {Hinv0.shape}, expected {(x.size, x.size)}")
+        if not np.all(np.isfinite(Hinv0)) or not np.array_equal(Hinv0, Hinv0.T):
+            raise ValueError("Hinv0 must be finite and symmetric")
+        try:
+            np.linalg.cholesky(Hinv0)
+        except np.linalg.LinAlgError:
+            raise ValueError("Hinv0 must be positive definite") from None
     f = _Counter(fun, evals_cap)
     history: list[tuple[int, float]] = []
     n_ls = 0
@@ -228,9 +262,11 @@ def minimize_cg(
 
     Hinv = np.eye(x.size) if directions == "bfgs" else None
     fresh_H = True
+    H_end = Hinv  # the result's: the last updated (or the start's) inverse Hessian
 
     def result(why: str) -> MinimizeResult:
-        return MinimizeResult(f.best_x.copy(), float(f.best_f), history, f.n, n_ls, why)
+        H = None if H_end is None else symmetrize(H_end)
+        return MinimizeResult(f.best_x.copy(), float(f.best_f), history, f.n, n_ls, why, H)
 
     def steepest(df: np.ndarray) -> tuple[np.ndarray, float]:
         """The steepest-descent direction and its slope; BFGS forgets its curvature."""
@@ -248,6 +284,12 @@ def minimize_cg(
     if d0 == 0.0:
         return result("zero gradient")
     x3 = 1.0 / (1.0 - d0)
+    if Hinv0 is not None:  # the warm curvature: a quasi-Newton first step
+        s_warm = -Hinv0 @ df0
+        d_warm = float(df0 @ s_warm)
+        if d_warm < 0:  # always, for a positive definite Hinv0 and a non-zero gradient
+            Hinv, fresh_H, s, d0, x3 = Hinv0, False, s_warm, d_warm, 1.0
+            H_end = Hinv
     failed = False
     try:
         while n_ls < searches_cap and f.left() > 0:
@@ -308,6 +350,7 @@ def minimize_cg(
                         Hy = Hinv @ y
                         Hinv = Hinv + ((ty + y @ Hy) / ty**2) * np.outer(t, t)
                         Hinv = Hinv - (np.outer(Hy, t) + np.outer(t, Hy)) / ty
+                        H_end = Hinv
                     s = -Hinv @ df3
                 df0 = df3
                 d_prev = d0

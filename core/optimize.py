@@ -56,6 +56,9 @@ class OptimizeResult:
     message : str
         The optimiser's own stopping message.
     trace : list of Evaluation
+    Hinv : ndarray of shape (P, P) or None
+        "minimize-BFGS": the optimiser's inverse-Hessian approximation at its end (the warm
+        curvature of a next optimisation); None with the other methods.
     """
 
     p: np.ndarray
@@ -64,6 +67,7 @@ class OptimizeResult:
     n_evals: int
     message: str
     trace: list[Evaluation] = field(default_factory=list)
+    Hinv: np.ndarray | None = None
 
 
 def minimize_policy(
@@ -76,6 +80,7 @@ def minimize_policy(
     tol: float = 1e-9,
     bounds: np.ndarray | None = None,
     callback: Callable[[Evaluation], None] | None = None,
+    Hinv0: np.ndarray | None = None,
 ) -> OptimizeResult:
     """Minimise J(θ) with scipy's L-BFGS-B (or CG, or :func:`core.minimize.minimize_cg`).
 
@@ -101,11 +106,21 @@ def minimize_policy(
         Lower and upper bound per parameter (``±inf`` for none); L-BFGS-B only.
     callback : callable, optional
         Called with each :class:`Evaluation` (progress bars, traces).
+    Hinv0 : ndarray of shape (P, P), optional
+        "minimize-BFGS" only: the inverse Hessian to start from (warm curvature, e.g. the
+        previous iteration's ``OptimizeResult.Hinv``; :func:`core.minimize.minimize_cg`).
 
     Returns
     -------
     OptimizeResult
         The best evaluated parameters, which is never worse than ``p0``.
+
+    Raises
+    ------
+    ValueError
+        An unknown method, bounds with a method other than "L-BFGS-B", ``Hinv0`` with a
+        method other than "minimize-BFGS" (or not a symmetric positive definite (P, P)
+        matrix).
 
     Raises
     ------
@@ -131,6 +146,10 @@ def minimize_policy(
         if bounds.shape != (p0.size, 2) or np.any(bounds[:, 0] > bounds[:, 1]):
             raise ValueError(f"bounds must be of shape ({p0.size}, 2) with lower <= upper")
         p0 = np.clip(p0, bounds[:, 0], bounds[:, 1])
+    if Hinv0 is not None and method != "minimize-BFGS":
+        raise ValueError(
+            f"a warm inverse Hessian (Hinv0) needs method 'minimize-BFGS', not {method!r}"
+        )
     trace: list[Evaluation] = []
     best = {"J": np.inf, "p": p0.copy()}
 
@@ -154,11 +173,14 @@ def minimize_policy(
         max_evals = 2 * max_iter + 20
     if method in ("minimize-CG", "minimize-BFGS"):
         directions = "cg" if method == "minimize-CG" else "bfgs"
-        res = minimize_cg(fun, p0, max_iter, max_evals=max_evals, directions=directions)
+        res = minimize_cg(
+            fun, p0, max_iter, max_evals=max_evals, directions=directions, Hinv0=Hinv0
+        )
         if res.reason == "interrupted":
             raise KeyboardInterrupt
-        message = res.reason
+        message, Hinv = res.reason, res.Hinv
     else:
+        Hinv = None
         if method == "L-BFGS-B":
             options = {"maxiter": max_iter, "maxfun": max_evals, "ftol": tol, "gtol": 1e-10}
         else:
@@ -172,4 +194,5 @@ def minimize_policy(
         n_evals=len(trace),
         message=str(message),
         trace=trace,
+        Hinv=Hinv,
     )

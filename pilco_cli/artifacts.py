@@ -68,6 +68,13 @@ The rollout, kind ``"pilco.rollout"`` (:data:`ROLLOUT_KIND`)
 immediate cost of each measured state, and the prediction of the same trial copied from
 ``prediction.npz``: ``predicted_mu`` (T+1, D), ``predicted_Sigma`` (T+1, D, D),
 ``predicted_cost_mean`` (T+1,), ``predicted_cost_var`` (T+1,).
+
+The curvature, kind ``"pilco.curvature"`` (:data:`CURVATURE_KIND`)
+------------------------------------------------------------------
+``curvature.npz`` (only with ``optimizer.warm_curvature``): ``Hinv`` (P, P), the BFGS
+inverse-Hessian approximation at the end of the optimisation whose policy was kept, over the
+policy's P parameters in the order of ``policy.params``; the next iteration's warm start
+begins from it. ``curvature.json`` names the iteration and the policy file.
 """
 
 from __future__ import annotations
@@ -94,6 +101,8 @@ from pilco_cli.rundir import atomic_write_bytes, atomic_write_text, now
 __all__ = [
     "BNN_KIND",
     "BNN_VERSION",
+    "CURVATURE_KIND",
+    "CURVATURE_VERSION",
     "MODEL_KIND",
     "MODEL_SHAPES",
     "MODEL_OLDER_VERSIONS",
@@ -113,6 +122,7 @@ __all__ = [
     "bnn_shapes",
     "gp_input_names",
     "load_bnn",
+    "load_curvature",
     "load_model",
     "load_npz_artifact",
     "load_policy",
@@ -123,6 +133,7 @@ __all__ = [
     "read_bnn",
     "read_model",
     "save_bnn",
+    "save_curvature",
     "save_model",
     "save_npz_artifact",
     "save_policy",
@@ -1079,6 +1090,67 @@ def load_prediction(
         expected_shapes=PREDICTION_SHAPES,
         remedy=remedy,
     )
+
+
+# ----------------------------------------------------------------------------- the curvature
+
+CURVATURE_KIND = "pilco.curvature"
+CURVATURE_VERSION = 1
+
+
+def save_curvature(
+    path: str | Path, Hinv: np.ndarray, *, extra: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Write ``curvature.npz`` + ``curvature.json`` (:data:`CURVATURE_KIND`).
+
+    Parameters
+    ----------
+    path : path-like
+    Hinv : ndarray of shape (P, P)
+        The inverse-Hessian approximation (symmetric positive definite).
+    extra : mapping, optional
+        Further summary keys (the iteration, the policy's file).
+    """
+    Hinv = np.asarray(Hinv, dtype=np.float64)
+    summary = {"P": int(Hinv.shape[0]), "created": now(), **dict(extra or {})}
+    return save_npz_artifact(
+        path, {"Hinv": Hinv}, summary, kind=CURVATURE_KIND, version=CURVATURE_VERSION
+    )
+
+
+def load_curvature(
+    path: str | Path, P: int, *, remedy: str | None = None
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The checked ``Hinv`` of shape (P, P) of a ``curvature.npz``, and its JSON document.
+
+    Raises
+    ------
+    UserError
+        Besides :func:`load_npz_artifact`'s problems: not P x P, not symmetric, not positive
+        definite (default remedy: the ``pilco optimize ... --force`` command of its iteration).
+    """
+    path = Path(path)
+    path = path.with_suffix(".npz") if path.suffix == ".json" else path
+    remedy = _iteration_remedy(path, "optimize") if remedy is None else remedy
+    a, doc = load_npz_artifact(
+        path,
+        kind=CURVATURE_KIND,
+        version=CURVATURE_VERSION,
+        expected_shapes={"Hinv": ("P", "P")},
+        remedy=remedy,
+    )
+    Hinv = a["Hinv"]
+    if Hinv.shape[0] != P:
+        raise _bad(
+            path, f"an inverse Hessian of {Hinv.shape[0]} parameters, the policy has {P}", remedy
+        )
+    if not np.array_equal(Hinv, Hinv.T):
+        raise _bad(path, "Hinv is not symmetric", remedy)
+    try:
+        np.linalg.cholesky(Hinv)
+    except np.linalg.LinAlgError:
+        raise _bad(path, "Hinv is not positive definite", remedy) from None
+    return Hinv, doc
 
 
 # ----------------------------------------------------------------------------- the rollout

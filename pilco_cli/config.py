@@ -675,6 +675,14 @@ class OptimizerConfig(_Section):
         "optimisation time of the iterations after a success where a fresh policy seldom "
         "beats the warm start (true/false)",
     )
+    warm_curvature: bool = Field(
+        False,
+        description="with optimizer.method = 'minimize-BFGS': start each iteration's "
+        "optimisation of the warm start from the previous iteration's inverse-Hessian "
+        "approximation (iter-III/curvature.npz, P x P values for P policy parameters) instead "
+        "of the identity, so that its first steps are quasi-Newton steps; the restarts from "
+        "fresh policies start from the identity (true/false)",
+    )
 
 
 class SuccessConfig(_Section):
@@ -962,6 +970,23 @@ class Config(_Section):
                 f"model.particle_dropout = {p} drops an RBF policy's basis functions; "
                 f"policy.kind = {self.policy.kind!r} has none (set policy.kind = 'rbf' or "
                 "leave model.particle_dropout unset)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _warm_curvature_fits(self) -> Config:
+        if not self.optimizer.warm_curvature:
+            return self
+        if self.model.kind == "bnn":
+            raise ValueError(
+                "optimizer.warm_curvature = true is for the BFGS optimiser of the GP models; "
+                "model.kind = 'bnn' optimises by Adam: leave optimizer.warm_curvature unset"
+            )
+        if self.optimizer.method != "minimize-BFGS":
+            raise ValueError(
+                "optimizer.warm_curvature = true carries the BFGS inverse Hessian from one "
+                "iteration to the next and needs optimizer.method = 'minimize-BFGS' (with "
+                f"policy.lengthscale_range = []), not {self.optimizer.method!r}"
             )
         return self
 

@@ -7,7 +7,8 @@ What is checked (:func:`check_run`)
   (``TrialRecord.sha256``), has that hash; without a hash (runs made before hashes were
   recorded) it must read as a trial (:func:`pilco_cli.trials.read_trial`). The trial of a
   rollout that is being redone (its stage not ``done``) is skipped: that stage rewrites it.
-* Every artifact of a ``done`` stage (:data:`STAGE_FILES`): present and, where the stage
+* Every artifact of a ``done`` stage (:data:`STAGE_FILES`, and any further file its record
+  lists, such as the optimize stage's ``curvature.npz``): present and, where the stage
   record has its SHA-256 (``StageRecord.files``), of that hash; without one it must read
   (every array of a ``.npz``, a ``.json`` as JSON, ``optimize.jsonl`` line by line; whether
   the pair belongs together is checked by the stage that loads it).
@@ -235,8 +236,10 @@ def check_run(rd: RunDir, config: Config | None = None) -> list[Problem]:
             rec = itrec.stages.get(stage)
             if rec is None or rec.state != "done":
                 continue
-            for name in names:
-                path = rd.iter_dir(i) / name
+            paths = [rd.iter_dir(i) / name for name in names]
+            listed = {rd.relative(path) for path in paths}
+            paths += [rd.path / rel for rel in sorted(rec.files) if rel not in listed]
+            for path in paths:
                 rel = rd.relative(path)
                 read = {".npz": _read_npz, ".jsonl": _read_jsonl}.get(path.suffix, _read_json)
                 what = _file_problem(path, rec.files.get(rel), read)

@@ -5,7 +5,8 @@ Iterations and inputs
 Iteration III (default: the current one, :func:`pilco_cli.stages.fit.default_iteration`)
 needs its model, ``iter-III/model.npz``, recorded as done by ``pilco fit``. The optimisation
 starts from the policy of iteration III - 1 when run.json records its ``optimize`` as done (a
-warm start; that policy must then load), else from the config's initial policy
+warm start; that policy must then load, and with ``optimizer.warm_curvature`` also its
+``curvature.npz``), else from the config's initial policy
 (:func:`pilco_cli.build.initial_policy` with ``RunDir.rng("policy-init", 1)``). It minimises
 J(θ) with :func:`core.learn.improve_policy` (``[optimizer]``; the RBF length scales bounded by
 ``policy.lengthscale_range``). With ``optimizer.restarts = R`` it then optimises R more times,
@@ -57,6 +58,11 @@ Outputs (each written atomically; run.json records the stage as done only after 
   message and ``inputs`` (the model's and the start policy's array hashes);
 * ``iter-III/prediction.npz`` + ``prediction.json``: the predicted state distribution and
   immediate cost at t = 0..H of the optimised policy under the model, and J;
+* ``iter-III/curvature.npz`` + ``curvature.json``, only with ``optimizer.warm_curvature``
+  (``optimizer.method = "minimize-BFGS"``): the BFGS inverse Hessian at the end of the
+  optimisation whose policy was kept (:func:`pilco_cli.artifacts.save_curvature`). The warm
+  start of iteration III + 1 begins from it instead of the identity (the restarts from fresh
+  policies do not), and its hash is one of that iteration's ``inputs``;
 * ``iter-III/optimize.jsonl``: one JSON object per evaluation of J and dJ/dθ,
   ``{"eval": k, "start": r, "J": ..., "grad_norm": ..., "seconds": ...}``, streamed to
   ``optimize.jsonl.PID.partial`` (PID: the optimising process's, so the run lock never removes
@@ -97,10 +103,12 @@ from core.optimize import Evaluation, OptimizeResult
 from core.parallel import Workers
 from core.policy import LinearPolicy, RBFPolicy
 from pilco_cli.artifacts import (
+    load_curvature,
     load_model,
     load_policy,
     load_prediction,
     read_model,
+    save_curvature,
     save_policy,
     save_prediction,
 )
@@ -122,6 +130,7 @@ from pilco_cli.stages.fit import MODEL_FILE, default_iteration
 from pilco_cli.systems import build_system
 
 __all__ = [
+    "CURVATURE_FILE",
     "EXIT_INTERRUPTED",
     "OptimizeOutcome",
     "PARTIAL_TRACE_FILE",
@@ -141,6 +150,8 @@ STAGE = "optimize"
 POLICY_FILE = "policy.npz"
 PREDICTION_FILE = "prediction.npz"
 TRACE_FILE = "optimize.jsonl"
+#: The BFGS inverse Hessian of the kept optimisation (``optimizer.warm_curvature`` only).
+CURVATURE_FILE = "curvature.npz"
 #: The trace while the optimisation runs, ``.format(pid=...)`` (removed on Ctrl-C, by the run
 #: lock after a kill once its process is gone).
 PARTIAL_TRACE_FILE = "optimize.jsonl.{pid}.partial"
@@ -312,7 +323,31 @@ def _up_to_date(rd: RunDir, it: int, inputs: dict[str, Any]) -> str | None:
         return "its model changed"
     if old.get("start") != inputs["start"]:
         return "its start policy changed"
+    if old.get("curvature") != inputs.get("curvature"):
+        return "its start curvature changed"
+    if "curvature" in inputs and not (d / CURVATURE_FILE).is_file():
+        return f"{rd.relative(d / CURVATURE_FILE)} is missing"
     return None
+
+
+def _warm_curvature(
+    rd: RunDir, config: Config, it: int, start: dict[str, Any], n_params: int
+) -> tuple[np.ndarray | None, dict[str, Any] | None]:
+    """The inverse Hessian the warm start begins from, and its ``inputs`` entry.
+
+    With ``optimizer.warm_curvature`` and a warm start: iteration ``it - 1``'s
+    ``curvature.npz`` (it must load, of ``n_params`` parameters); otherwise (None, None): the
+    identity.
+    """
+    if not config.optimizer.warm_curvature or start["kind"] != "warm":
+        return None, None
+    path = rd.iter_dir(it - 1) / CURVATURE_FILE
+    remedy = (
+        f"the warm start of iteration {it} needs it (optimizer.warm_curvature = true); remake "
+        f"it with `pilco optimize {arg(rd.path)} --iteration {it - 1} --force`"
+    )
+    Hinv, doc = load_curvature(path, n_params, remedy=remedy)
+    return Hinv, {"file": rd.relative(path), "arrays_sha256": doc["arrays_sha256"]}
 
 
 def _check_settings(rd: RunDir, config: Config) -> tuple[float, float] | None:
@@ -498,10 +533,14 @@ def _optimize(
     model_path = rd.iter_dir(it) / MODEL_FILE
     _, model_doc = read_model(model_path)
     policy0, start, start_text = _start_policy(rd, config, system, it)
+    Hinv0, curvature = _warm_curvature(rd, config, it, start, policy0.n_params)
     inputs = {
         "model": {"file": rd.relative(model_path), "arrays_sha256": model_doc["arrays_sha256"]},
         "start": start,
     }
+    if curvature is not None:
+        inputs["curvature"] = curvature
+        start_text += f" and its inverse Hessian ({curvature['file']})"
     path = rd.iter_dir(it) / POLICY_FILE
     rel = rd.relative(path)
     # 4) idempotence
@@ -643,7 +682,7 @@ def _optimize(
                     )
                     for policy_r in fresh
                 ]
-            policy, result = runner(plan, policy0)
+            policy, result = runner(plan, policy0, Hinv0=Hinv0)
             restart_J = []
             for r in range(1, n_restarts + 1):
                 trace.start = r
@@ -698,6 +737,7 @@ def _optimize(
                     "restart_after_success": oc.restart_after_success,
                     "restarts_run": n_restarts,
                     "restart_J": restart_J,
+                    "warm_curvature": oc.warm_curvature,
                 },
                 "propagation": config.model.propagation,
                 "H": problem.H,
@@ -749,17 +789,29 @@ def _optimize(
                     **pred_extra,
                 },
             )
+            if oc.warm_curvature:
+                save_curvature(
+                    rd.iter_dir(it) / CURVATURE_FILE,
+                    result.Hinv,
+                    extra={"iteration": it, "policy": {"file": rel}},
+                )
             trace.commit()
         except BaseException:
             trace.discard()
             raise
         d = rd.iter_dir(it)
+        curvature_files = (
+            (d / CURVATURE_FILE, (d / CURVATURE_FILE).with_suffix(".json"))
+            if oc.warm_curvature
+            else ()
+        )
         rec.files = rd.record_files(
             path,
             path.with_suffix(".json"),
             d / PREDICTION_FILE,
             (d / PREDICTION_FILE).with_suffix(".json"),
             d / TRACE_FILE,
+            *curvature_files,
         )
         rec.figures = {
             "J0": result.J0,
@@ -850,7 +902,8 @@ def _safe_loop(
     1. Q of the optimised policy (the trials' own start distribution, as the prediction);
        with ``safety.enforce = false`` it is only recorded and the policy applied.
     2. While Q <= epsilon and fewer than ``safety.xi_raises`` raises: xi *= xi_factor and
-       re-optimise from the current policy (trace ``start`` continues after the restarts).
+       re-optimise from the current policy (trace ``start`` continues after the restarts;
+       with ``optimizer.warm_curvature``, from the last optimisation's inverse Hessian).
     3. Safe: apply it. Unsafe with fallback 'last_safe': the latest earlier applied safe
        policy if it is safe under this model (it becomes this iteration's policy), else
        random controls ('random': the optimised policy is still written, as the next warm
@@ -890,7 +943,8 @@ def _safe_loop(
         raises += 1
         xi *= sc.xi_factor
         runner.trace.start = n_restarts + raises
-        cand, res = runner(replace(plan, xi=xi), policy)
+        warm = result.Hinv if runner.config.optimizer.warm_curvature else None
+        cand, res = runner(replace(plan, xi=xi), policy, Hinv0=warm)
         policy = cand
         result = replace(res, J0=result.J0, n_evals=result.n_evals + res.n_evals)
         Q = problem.predict(policy).Q
@@ -995,10 +1049,13 @@ class _Optimizer:
     lengthscale_range: tuple[float, float] | None
     resample: Any = None
 
-    def __call__(self, problem, policy0: Block) -> tuple[Block, OptimizeResult]:
+    def __call__(
+        self, problem, policy0: Block, *, Hinv0: np.ndarray | None = None
+    ) -> tuple[Block, OptimizeResult]:
         """:func:`core.learn.improve_policy` of ``policy0`` on ``problem`` with the trace and,
         on a terminal, a progress bar (with ``model.kind = "bnn"`` or ``optimizer.method =
-        "Adam"``: :func:`core.deep.adam_policy` with the settings of :func:`_adam_settings`)."""
+        "Adam"``: :func:`core.deep.adam_policy` with the settings of :func:`_adam_settings`);
+        ``Hinv0``: the inverse Hessian "minimize-BFGS" starts from (None: the identity)."""
         console, trace, config = self.console, self.trace, self.config
         budget, lengthscale_range = self.budget, self.lengthscale_range
         oc = config.optimizer
@@ -1008,6 +1065,7 @@ class _Optimizer:
             max_evals=budget,
             tol=oc.tol,
             lengthscale_range=lengthscale_range,
+            Hinv0=Hinv0,
         )
         optimise = improve_policy
         adam = _adam_settings(config)

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 import pilco_cli.stages.optimize as optimize_stage
+from core.learn import improve_policy
 from core.policy import LinearPolicy, RBFPolicy
-from pilco_cli.artifacts import load_model, load_policy, load_prediction
+from pilco_cli.artifacts import load_curvature, load_model, load_policy, load_prediction
 from pilco_cli.build import initial_policy, policy_problem
+from pilco_cli.health import check_run
 from pilco_cli.rundir import RunDir
 from pilco_cli.systems import build_system
 from tests.cli.conftest import CARTPOLE, user_error
@@ -447,3 +449,95 @@ def test_minimize_methods_keep_their_budget_and_resume_after_ctrl_c_bit_identica
     a, b = arrays(run / "iter-001" / "policy.npz"), arrays(other / "iter-001" / "policy.npz")
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert [t["J"] for t in trace(run)] == [t["J"] for t in trace(other)]
+
+
+WARM = (
+    "optimizer.method=minimize-BFGS",
+    "policy.lengthscale_range=[]",
+    "optimizer.warm_curvature=true",
+    "optimizer.max_evals=12",
+)
+
+
+def test_warm_curvature_carries_the_inverse_hessian_to_the_next_iteration(
+    cli, tmp_path, monkeypatch
+):
+    """optimizer.warm_curvature: iteration 1 writes its BFGS inverse Hessian, iteration 2's
+    warm start begins from it (its inputs name it), a damaged one is refused with the fix,
+    and an interrupted stage redone equals an uninterrupted one bit for bit."""
+    # only with minimize-BFGS: one error naming the fix
+    user_error(
+        cli("init", CARTPOLE, "--run", tmp_path / "X", "--set", "optimizer.warm_curvature=true"),
+        "optimizer.warm_curvature = true",
+        "needs optimizer.method = 'minimize-BFGS'",
+    )
+    assert not (tmp_path / "X").exists()
+    run = make_run(cli, tmp_path, *WARM, max_iter=50)
+    ok(cli("optimize", run))
+    rd = RunDir.open(run)
+    P = load_policy(run / "iter-001" / "policy.npz")[0].n_params
+    H1, cdoc = load_curvature(run / "iter-001" / "curvature.npz", P)
+    assert cdoc["iteration"] == 1 and cdoc["policy"] == {"file": "iter-001/policy.npz"}
+    # iteration 1 starts from the initial policy and the identity
+    assert "curvature" not in doc(run, "policy.json")["inputs"]
+    assert not np.allclose(H1, np.eye(P))  # updated by the optimisation
+    files = rd.ledger.iterations[1].stages["optimize"].files
+    assert {"iter-001/curvature.npz", "iter-001/curvature.json"} <= set(files)
+    ok(cli("rollout", run))
+    ok(cli("fit", run))
+
+    # iteration 2, interrupted at its 4th evaluation, then redone
+    real = optimize_stage.improve_policy
+
+    def interrupted(*args, callback, **kwargs):
+        def cb(ev):
+            callback(ev)
+            if ev.index == 3:
+                raise KeyboardInterrupt
+
+        return real(*args, callback=cb, **kwargs)
+
+    monkeypatch.setattr(optimize_stage, "improve_policy", interrupted)
+    assert cli("optimize", run).exit_code == 130
+    assert not (run / "iter-002" / "curvature.npz").exists()
+    monkeypatch.undo()
+    out = ok(cli("optimize", run))
+    assert "warm start) and its inverse Hessian (iter-001/curvature.npz)" in out
+    d2 = doc(run, "policy.json", 2)
+    assert d2["inputs"]["curvature"] == {
+        "file": "iter-001/curvature.npz",
+        "arrays_sha256": cdoc["arrays_sha256"],
+    }
+    assert d2["optimizer"]["warm_curvature"] is True
+    # the policy is the one improve_policy gives from the iteration-1 policy and H1, and not
+    # the one from the identity
+    config = rd.load_config()
+    system = build_system(config)
+    problem = policy_problem(config, system, load_model(run / "iter-002" / "model.npz"))
+    prev, _ = load_policy(run / "iter-001" / "policy.npz")
+    kw = dict(method="minimize-BFGS", max_iter=50, max_evals=12)
+    warm, res = improve_policy(problem, prev, Hinv0=H1, **kw)
+    cold, _ = improve_policy(problem, prev, **kw)
+    p2 = load_policy(run / "iter-002" / "policy.npz")[0]
+    assert p2.params.tobytes() == warm.params.tobytes() != cold.params.tobytes()
+    H2, _ = load_curvature(run / "iter-002" / "curvature.npz", P)
+    assert H2.tobytes() == res.Hinv.tobytes()
+    # an uninterrupted run of the same seed: the same iteration-2 policy and curvature
+    other = make_run(cli, tmp_path, *WARM, name="S", max_iter=50)
+    for stage in ("optimize", "rollout", "fit", "optimize"):
+        ok(cli(stage, other))
+    for name in ("policy.npz", "curvature.npz"):
+        a, b = arrays(run / "iter-002" / name), arrays(other / "iter-002" / name)
+        assert all(np.array_equal(a[k], b[k]) for k in a), name
+    # up to date; a changed curvature redoes the stage; a damaged one is found and refused
+    assert "is up to date" in ok(cli("optimize", run))
+    assert check_run(RunDir.open(run)) == []
+    (run / "iter-001" / "curvature.json").unlink()
+    problems = check_run(RunDir.open(run))
+    assert [p.path for p in problems] == ["iter-001/curvature.json"]
+    user_error(
+        cli("optimize", run, "--force"),
+        "iter-001/curvature.json",
+        "the warm start of iteration 2 needs it (optimizer.warm_curvature = true)",
+        f"pilco optimize {run} --iteration 1 --force",
+    )

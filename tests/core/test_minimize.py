@@ -199,3 +199,99 @@ def test_callback_after_every_line_search():
     assert [k for k, _, _ in seen] == list(range(1, res.n_line_searches + 1))
     assert [n for _, n, _ in seen] == sorted(n for _, n, _ in seen)
     assert seen[-1][1:] == (res.n_evals, res.f)
+
+
+# ------------------------------------------------------------------ warm curvature (Hinv0)
+
+
+def _quadratic(A, b):
+    return lambda x: (0.5 * x @ A @ x - b @ x, A @ x - b)
+
+
+def _spd(rng, P, shift):
+    Q = rng.standard_normal((P, P))
+    A = Q @ Q.T + shift * np.eye(P)
+    return 0.5 * (A + A.T)
+
+
+def test_the_exact_inverse_hessian_solves_a_quadratic_in_one_line_search():
+    rng = np.random.default_rng(3)
+    A, b = _spd(rng, 12, 1.0), rng.standard_normal(12)
+    Ainv = np.linalg.inv(A)
+    x_star = np.linalg.solve(A, b)
+    res = minimize_cg(
+        _quadratic(A, b), np.zeros(12), 1, directions="bfgs", Hinv0=0.5 * (Ainv + Ainv.T)
+    )
+    # the Newton step itself: accepted at its first evaluation, the minimum to rounding
+    assert res.n_evals == 2 and res.n_line_searches == 1
+    assert np.linalg.norm(res.x - x_star) <= 1e-10 * np.linalg.norm(x_star)
+
+
+def test_the_end_curvature_speeds_up_a_nearby_problem():
+    """The inverse Hessian of one minimisation, handed to the next on a nearby quadratic (a
+    PILCO iteration's refitted model), reaches its minimum in fewer evaluations than the
+    identity start, from the same point."""
+    rng = np.random.default_rng(4)
+    P = 40
+    A = _spd(rng, P, 0.05)  # ill-conditioned: CG/BFGS from the identity need many steps
+    b = rng.standard_normal(P)
+    first = minimize_cg(_quadratic(A, b), np.zeros(P), 300, directions="bfgs")
+    H = first.Hinv
+    # it ran into rounding and stopped after a reset to the identity: H is the last update's
+    assert first.reason == "two line searches in a row failed"
+    assert H.shape == (P, P) and np.array_equal(H, H.T) and not np.allclose(H, np.eye(P))
+    assert np.all(np.linalg.eigvalsh(H) > 0)
+    A2 = A + 0.02 * _spd(rng, P, 0.0) / P  # the nearby problem
+    b2 = b + 0.01 * rng.standard_normal(P)
+    f2 = _quadratic(A2, b2)
+    f_star = -0.5 * b2 @ np.linalg.solve(A2, b2)
+
+    def evals_to(res):  # evaluations until f is within 1e-8 of the minimum
+        return next(k for k, f in res.history if f - f_star <= 1e-8 * abs(f_star))
+
+    cold = minimize_cg(f2, first.x, 300, directions="bfgs")
+    warm = minimize_cg(f2, first.x, 300, directions="bfgs", Hinv0=H)
+    assert warm.f <= cold.f + 1e-12 * abs(f_star)
+    assert evals_to(warm) <= 0.2 * evals_to(cold)  # measured: 4 against 98
+
+
+def test_hinv_is_returned_with_bfgs_only_and_checked_when_given():
+    rng = np.random.default_rng(5)
+    A, b = _spd(rng, 6, 1.0), rng.standard_normal(6)
+    assert minimize_cg(_quadratic(A, b), np.zeros(6), 5).Hinv is None
+    # an identity start with no update yet: the identity
+    res = minimize_cg(_quadratic(A, b), np.zeros(6), -1, directions="bfgs")
+    assert np.array_equal(res.Hinv, np.eye(6))
+    f = _quadratic(A, b)
+    with pytest.raises(ValueError, match="needs directions='bfgs'"):
+        minimize_cg(f, np.zeros(6), 5, Hinv0=np.eye(6))
+    with pytest.raises(ValueError, match="shape"):
+        minimize_cg(f, np.zeros(6), 5, directions="bfgs", Hinv0=np.eye(5))
+    asym = np.eye(6)
+    asym[0, 1] = 0.1
+    with pytest.raises(ValueError, match="symmetric"):
+        minimize_cg(f, np.zeros(6), 5, directions="bfgs", Hinv0=asym)
+    with pytest.raises(ValueError, match="positive definite"):
+        minimize_cg(f, np.zeros(6), 5, directions="bfgs", Hinv0=-np.eye(6))
+    with pytest.raises(ValueError, match="symmetric"):
+        minimize_cg(f, np.zeros(6), 5, directions="bfgs", Hinv0=np.full((6, 6), np.nan))
+
+
+def test_minimize_policy_passes_the_curvature_in_and_out():
+    problem, policy, objective = _policy_objective()
+    a = minimize_policy(objective, policy.params, method="minimize-BFGS", max_iter=4)
+    assert a.Hinv.shape == (policy.n_params,) * 2
+    assert minimize_policy(objective, policy.params, method="L-BFGS-B", max_iter=2).Hinv is None
+    with pytest.raises(ValueError, match="needs method 'minimize-BFGS'"):
+        minimize_policy(objective, policy.params, method="L-BFGS-B", Hinv0=a.Hinv)
+    # warm from a's end (a.p, a.Hinv) is a continuation, not a restart from the identity
+    _, warm = improve_policy(
+        problem, policy.with_params(a.p), method="minimize-BFGS", max_iter=3, Hinv0=a.Hinv
+    )
+    _, cold = improve_policy(problem, policy.with_params(a.p), method="minimize-BFGS", max_iter=3)
+    assert warm.J < warm.J0 and cold.J < cold.J0
+    assert [e.J for e in warm.trace] != [e.J for e in cold.trace]
+    again = improve_policy(
+        problem, policy.with_params(a.p), method="minimize-BFGS", max_iter=3, Hinv0=a.Hinv
+    )[1]
+    assert again.p.tobytes() == warm.p.tobytes() and again.Hinv.tobytes() == warm.Hinv.tobytes()
