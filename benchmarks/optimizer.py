@@ -42,6 +42,13 @@ line searches and 30 evaluations per line search):
 * ``minimize-cg``: :func:`core.minimize.minimize_cg` (no bounds);
 * ``minimize-bfgs``: the same line search with BFGS directions (``directions="bfgs"``, the
   method the MATLAB reference's PILCO runs; no bounds).
+* ``minimize-bfgs-warm`` (``--problem cartpole --init warm`` only): ``minimize-bfgs`` from the
+  inverse Hessian its own optimisation of the previous iteration ended with, as ``pilco
+  optimize`` does with ``optimizer.warm_curvature = true``. The chain starts at iteration 1
+  (``ours`` start of seed 0, the identity) and runs through every iteration up to the largest
+  of ``--iterations``, each from the run's policy of the iteration before (the same warm
+  start as the other optimisers) and the previous link's inverse Hessian; the rows show the
+  listed iterations.
 
 Every evaluation is timed and traced; "J after k line searches" is the lowest J evaluated
 until the end of the k-th iteration (an optimiser that stopped earlier keeps its final J),
@@ -83,6 +90,8 @@ OPTIMIZERS = (
     "minimize-cg",
     "minimize-bfgs",
 )
+#: Chained over a run's iterations (``--problem cartpole --init warm``), not in the default list.
+WARM_CURVATURE = "minimize-bfgs-warm"
 
 
 def cartpole_like_step(X: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -182,6 +191,7 @@ class Trace:
     seconds: list[float]
     ends: list[int]
     wall: float = 0.0  # the whole optimisation, the optimiser's own work included
+    Hinv: np.ndarray | None = None  # minimize-bfgs: the inverse Hessian at its end
 
     def best_after_evals(self, E: int) -> float:
         return min(self.J[:E])
@@ -195,16 +205,23 @@ class Trace:
         return float(sum(self.seconds[:E]))
 
 
-def run_optimizer(name: str, problem: PolicyProblem, policy, searches: int, bounds: bool) -> Trace:
-    """One optimisation of J from ``policy`` with ``searches`` line searches at most, timed."""
+def run_optimizer(
+    name: str, problem: PolicyProblem, policy, searches: int, bounds: bool, Hinv0=None
+) -> Trace:
+    """One optimisation of J from ``policy`` with ``searches`` line searches at most, timed
+    (``Hinv0``: the inverse Hessian ``minimize-bfgs`` starts from, None: the identity)."""
     t0 = time.perf_counter()
-    tr = _optimise(name, problem, policy, searches, bounds)
+    tr = _optimise(name, problem, policy, searches, bounds, Hinv0)
     tr.wall = time.perf_counter() - t0
     return tr
 
 
-def _optimise(name: str, problem: PolicyProblem, policy, searches: int, bounds: bool) -> Trace:
+def _optimise(
+    name: str, problem: PolicyProblem, policy, searches: int, bounds: bool, Hinv0
+) -> Trace:
     tr = Trace([], [], [])
+    if Hinv0 is not None and name != "minimize-bfgs":
+        raise ValueError(f"a start inverse Hessian is for minimize-bfgs, not {name}")
 
     def fun(p):
         t0 = time.perf_counter()
@@ -220,14 +237,16 @@ def _optimise(name: str, problem: PolicyProblem, policy, searches: int, bounds: 
     p0 = policy.params
     max_evals = 30 * searches
     if name in ("minimize-cg", "minimize-bfgs"):
-        minimize_cg(
+        res = minimize_cg(
             fun,
             p0,
             searches,
             max_evals=max_evals,
             callback=lambda k, n, f: tr.ends.append(n),
             directions=name.split("-")[1],
+            Hinv0=Hinv0,
         )
+        tr.Hinv = res.Hinv
         return tr
     if name == "scipy-cg":
         options = {"maxiter": searches, "gtol": 1e-8}
@@ -246,7 +265,8 @@ def _optimise(name: str, problem: PolicyProblem, policy, searches: int, bounds: 
     elif name == "lbfgsb-tight":
         ftol = 1e-15
     elif name != "lbfgsb":
-        raise SystemExit(f"unknown optimiser {name!r}; known: {', '.join(OPTIMIZERS)}, lbfgsb-mK")
+        known = ", ".join(OPTIMIZERS)
+        raise SystemExit(f"unknown optimiser {name!r}; known: {known}, lbfgsb-mK, {WARM_CURVATURE}")
     b = policy_bounds(policy, (0.05, 10.0)) if bounds else None
     if b is not None:
         p0 = np.clip(p0, b[:, 0], b[:, 1])
@@ -267,6 +287,19 @@ def _optimise(name: str, problem: PolicyProblem, policy, searches: int, bounds: 
         callback=lambda xk: tr.ends.append(len(tr.J)),
     )
     return tr
+
+
+def curvature_chain(cases: dict[int, Case], upto: int, searches: int, sn2: float):
+    """The ``minimize-bfgs-warm`` chain (module docstring): yields (iteration, trace) for
+    iterations 1..``upto``, each optimisation starting from the previous one's inverse Hessian
+    (iteration 1 from the ``ours`` start of seed 0 and the identity)."""
+    Hinv = None
+    for it in range(1, upto + 1):
+        case = cases[it]
+        policy = start_policy(case, 0, "ours" if it == 1 else "warm", sn2)
+        tr = run_optimizer("minimize-bfgs", case.problem, policy, searches, False, Hinv)
+        Hinv = tr.Hinv
+        yield it, tr
 
 
 def _med(values: list[float]) -> str:
@@ -305,6 +338,21 @@ def main() -> None:
             for c in cases
         ]
     searches = max(args.line_searches)
+    chain = {}  # minimize-bfgs-warm: iteration -> its trace (one start: the warm start)
+    if WARM_CURVATURE in args.optimizers:
+        if args.problem != "cartpole" or args.init != "warm" or args.starts != 1:
+            raise SystemExit(f"{WARM_CURVATURE} needs --problem cartpole --init warm --starts 1")
+        upto = max(args.iterations)
+        extra = [it for it in range(1, upto + 1) if it not in args.iterations]
+        every = dict(zip(args.iterations, cases, strict=True))
+        every.update(zip(extra, cartpole_cases(args.run, extra), strict=True))
+        for it, tr in curvature_chain(every, upto, searches, args.policy_sn2):
+            chain[it] = tr
+            print(
+                f"  {WARM_CURVATURE} chain, iteration {it}: J {tr.J[0]:.4g} -> {min(tr.J):.4g} "
+                f"in {len(tr.J)} evaluations, {tr.wall:.1f} s",
+                flush=True,
+            )
     print(
         f"problems built in {time.perf_counter() - t0:.1f} s; starts {args.first_seed}.."
         f"{args.first_seed + args.starts - 1} ({args.init} init, policy sn2 {args.policy_sn2:g}), "
@@ -312,12 +360,17 @@ def main() -> None:
         f"{searches} line searches and {30 * searches} evaluations"
     )
     seeds = range(args.first_seed, args.first_seed + args.starts)
-    for case in cases:
+    for i, case in enumerate(cases):
         # 2) the optimisations
         results: dict[str, list[Trace]] = {}
         J0 = []
         for name in args.optimizers:
             results[name] = []
+            if name == WARM_CURVATURE:
+                results[name].append(chain[args.iterations[i]])
+                if name == args.optimizers[0]:
+                    J0.append(chain[args.iterations[i]].J[0])
+                continue
             for seed in seeds:
                 policy = start_policy(case, seed, args.init, args.policy_sn2)
                 tr = run_optimizer(name, case.problem, policy, searches, args.bounds == "on")

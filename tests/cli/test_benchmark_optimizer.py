@@ -49,3 +49,21 @@ def test_every_optimiser_is_traced_from_the_same_start(case, name):
         tr.best_after_searches(1) >= tr.best_after_searches(3) == tr.best_after_evals(tr.ends[-1])
     )
     assert tr.best_after_searches(99) == min(tr.J)
+
+
+def test_warm_curvature_chain_hands_each_inverse_hessian_to_the_next_iteration(case):
+    bo, c = case
+    first = bo.start_policy(c, 0, "ours", 1e-4)
+    warm = bo.run_optimizer("minimize-bfgs", c.problem, first, 3, bounds=False)
+    prev = first.with_params(first.params)  # a stand-in for the run's policy of iteration 1
+    cases = {1: c, 2: replace(c, warm=prev)}
+    chain = dict(bo.curvature_chain(cases, 2, 3, 1e-4))
+    assert sorted(chain) == [1, 2]
+    # link 1 is minimize-bfgs from the ours start of seed 0; link 2 starts from its Hinv
+    assert chain[1].J == warm.J and chain[1].Hinv.tobytes() == warm.Hinv.tobytes()
+    again = bo.run_optimizer("minimize-bfgs", c.problem, prev, 3, False, chain[1].Hinv)
+    assert chain[2].J == again.J
+    cold = bo.run_optimizer("minimize-bfgs", c.problem, prev, 3, bounds=False)
+    assert chain[2].J != cold.J and chain[2].J[0] == cold.J[0]
+    with pytest.raises(ValueError, match="minimize-bfgs"):
+        bo.run_optimizer("lbfgsb", c.problem, prev, 3, True, chain[1].Hinv)
