@@ -308,12 +308,15 @@ def _restarts(ledger: Ledger, config: Config, start: dict[str, Any], it: int) ->
     return oc.restarts, f"; then {oc.restarts} restart(s) from fresh initial policies"
 
 
-def _up_to_date(rd: RunDir, it: int, inputs: dict[str, Any]) -> str | None:
-    """None if the done stage's artifacts load and were made from ``inputs``; else why not."""
+def _up_to_date(rd: RunDir, it: int, inputs: dict[str, Any], warm_curvature: bool) -> str | None:
+    """None if the done stage's artifacts (with ``warm_curvature``, its curvature.npz too)
+    load and were made from ``inputs``; else why not."""
     d = rd.iter_dir(it)
     try:
-        _, doc = load_policy(d / POLICY_FILE)
+        policy, doc = load_policy(d / POLICY_FILE)
         load_prediction(d / PREDICTION_FILE)
+        if warm_curvature:
+            load_curvature(d / CURVATURE_FILE, policy.n_params)
     except UserError as e:
         return f"unusable ({e})"
     if not (d / TRACE_FILE).is_file():
@@ -325,8 +328,6 @@ def _up_to_date(rd: RunDir, it: int, inputs: dict[str, Any]) -> str | None:
         return "its start policy changed"
     if old.get("curvature") != inputs.get("curvature"):
         return "its start curvature changed"
-    if "curvature" in inputs and not (d / CURVATURE_FILE).is_file():
-        return f"{rd.relative(d / CURVATURE_FILE)} is missing"
     return None
 
 
@@ -545,7 +546,7 @@ def _optimize(
     rel = rd.relative(path)
     # 4) idempotence
     if done(ledger, STAGE, it):
-        reason = _up_to_date(rd, it, inputs)
+        reason = _up_to_date(rd, it, inputs, config.optimizer.warm_curvature)
         if reason is None and not force:
             figs = ledger.iterations[it].stages[STAGE].figures
             typer.echo(

@@ -532,6 +532,11 @@ def test_warm_curvature_carries_the_inverse_hessian_to_the_next_iteration(
     # up to date; a changed curvature redoes the stage; a damaged one is found and refused
     assert "is up to date" in ok(cli("optimize", run))
     assert check_run(RunDir.open(run)) == []
+    # its own curvature file lost: the stage is redone, and rewrites the same matrix
+    (run / "iter-002" / "curvature.npz").unlink()
+    out = ok(cli("optimize", run))
+    assert "optimising iter-002/policy.npz again (unusable" in out and "curvature.npz" in out
+    assert load_curvature(run / "iter-002" / "curvature.npz", P)[0].tobytes() == H2.tobytes()
     (run / "iter-001" / "curvature.json").unlink()
     problems = check_run(RunDir.open(run))
     assert [p.path for p in problems] == ["iter-001/curvature.json"]
