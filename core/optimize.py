@@ -121,9 +121,6 @@ def minimize_policy(
         An unknown method, bounds with a method other than "L-BFGS-B", ``Hinv0`` with a
         method other than "minimize-BFGS" (or not a symmetric positive definite (P, P)
         matrix).
-
-    Raises
-    ------
     KeyboardInterrupt
         Ctrl-C inside the objective, with every method (``minimize_cg`` itself stops cleanly
         and keeps its best point; here it is re-raised so that every method behaves alike).

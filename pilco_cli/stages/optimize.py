@@ -71,8 +71,9 @@ Outputs (each written atomically; run.json records the stage as done only after 
 
 Determinism, idempotence, interruption
 --------------------------------------
-The result is a function of the model file, the start policy and the config, so a redone
-stage rewrites identical arrays. If run.json records the stage as done, its policy and
+The result is a function of the model file, the start policy (and, with
+``optimizer.warm_curvature``, its curvature file) and the config, so a redone stage rewrites
+identical arrays. If run.json records the stage as done, its policy and
 prediction load, and the recorded inputs equal the current ones, nothing is done (``--force``
 redoes it); otherwise it is redone, saying why. Ctrl-C leaves the stage pending with no new
 artifact (the partial trace is removed) and exits with code 130; the next call starts again
