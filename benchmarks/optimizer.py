@@ -332,12 +332,23 @@ def main() -> None:
         if args.run is None:
             raise SystemExit("--problem cartpole needs --run DIR (a `pilco run` of the cart-pole)")
         cases = cartpole_cases(args.run, args.iterations)
-    if args.squash == "sine":
-        cases = [
+
+    def squashed(cases: list[Case]) -> list[Case]:
+        if args.squash == "reference":
+            return cases
+        return [
             replace(c, problem=replace(c.problem, squash=SineSquash(c.problem.u_max)))
             for c in cases
         ]
+
+    cases = squashed(cases)
     searches = max(args.line_searches)
+    print(
+        f"problems built in {time.perf_counter() - t0:.1f} s; starts {args.first_seed}.."
+        f"{args.first_seed + args.starts - 1} ({args.init} init, policy sn2 {args.policy_sn2:g}), "
+        f"squash {args.squash}, length-scale bounds {args.bounds} (L-BFGS-B only), at most "
+        f"{searches} line searches and {30 * searches} evaluations"
+    )
     chain = {}  # minimize-bfgs-warm: iteration -> its trace (one start: the warm start)
     if WARM_CURVATURE in args.optimizers:
         if args.problem != "cartpole" or args.init != "warm" or args.starts != 1:
@@ -345,7 +356,7 @@ def main() -> None:
         upto = max(args.iterations)
         extra = [it for it in range(1, upto + 1) if it not in args.iterations]
         every = dict(zip(args.iterations, cases, strict=True))
-        every.update(zip(extra, cartpole_cases(args.run, extra), strict=True))
+        every.update(zip(extra, squashed(cartpole_cases(args.run, extra)), strict=True))
         for it, tr in curvature_chain(every, upto, searches, args.policy_sn2):
             chain[it] = tr
             print(
@@ -353,12 +364,6 @@ def main() -> None:
                 f"in {len(tr.J)} evaluations, {tr.wall:.1f} s",
                 flush=True,
             )
-    print(
-        f"problems built in {time.perf_counter() - t0:.1f} s; starts {args.first_seed}.."
-        f"{args.first_seed + args.starts - 1} ({args.init} init, policy sn2 {args.policy_sn2:g}), "
-        f"squash {args.squash}, length-scale bounds {args.bounds} (L-BFGS-B only), at most "
-        f"{searches} line searches and {30 * searches} evaluations"
-    )
     seeds = range(args.first_seed, args.first_seed + args.starts)
     for i, case in enumerate(cases):
         # 2) the optimisations
