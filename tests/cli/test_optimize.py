@@ -529,7 +529,7 @@ def test_warm_curvature_carries_the_inverse_hessian_to_the_next_iteration(
     for name in ("policy.npz", "curvature.npz"):
         a, b = arrays(run / "iter-002" / name), arrays(other / "iter-002" / name)
         assert all(np.array_equal(a[k], b[k]) for k in a), name
-    # up to date; a changed curvature redoes the stage; a damaged one is found and refused
+    # up to date with nothing changed
     assert "is up to date" in ok(cli("optimize", run))
     assert check_run(RunDir.open(run)) == []
     # its own curvature file lost: the stage is redone, and rewrites the same matrix
@@ -537,6 +537,7 @@ def test_warm_curvature_carries_the_inverse_hessian_to_the_next_iteration(
     out = ok(cli("optimize", run))
     assert "optimising iter-002/policy.npz again (unusable" in out and "curvature.npz" in out
     assert load_curvature(run / "iter-002" / "curvature.npz", P)[0].tobytes() == H2.tobytes()
+    # the previous iteration's file damaged: found by the health check, refused by the stage
     (run / "iter-001" / "curvature.json").unlink()
     problems = check_run(RunDir.open(run))
     assert [p.path for p in problems] == ["iter-001/curvature.json"]
