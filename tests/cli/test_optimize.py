@@ -74,6 +74,21 @@ def improve_kwargs(config, max_iter):
     )
 
 
+def interrupt_at(monkeypatch, index):
+    """Make the optimize stage's optimisation raise Ctrl-C after evaluation ``index``."""
+    real = optimize_stage.improve_policy
+
+    def interrupted(*args, callback, **kwargs):
+        def cb(ev):
+            callback(ev)
+            if ev.index == index:
+                raise KeyboardInterrupt
+
+        return real(*args, callback=cb, **kwargs)
+
+    monkeypatch.setattr(optimize_stage, "improve_policy", interrupted)
+
+
 def problem_and_start(run):
     """The policy problem and the initial policy, rebuilt here from the run's files."""
     rd = RunDir.open(run)
@@ -423,17 +438,7 @@ def test_minimize_methods_keep_their_budget_and_resume_after_ctrl_c_bit_identica
     user_error(cli("optimize", run), "policy.lengthscale_range = [0.05, 10.0] needs optimizer")
     # interrupted at the 6th evaluation
     run = make_run(cli, tmp_path, *CG_SETS, max_iter=50)
-    real = optimize_stage.improve_policy
-
-    def interrupted(*args, callback, **kwargs):
-        def cb(ev):
-            callback(ev)
-            if ev.index == 5:
-                raise KeyboardInterrupt
-
-        return real(*args, callback=cb, **kwargs)
-
-    monkeypatch.setattr(optimize_stage, "improve_policy", interrupted)
+    interrupt_at(monkeypatch, 5)
     r = cli("optimize", run)
     assert r.exit_code == 130 and "Traceback" not in r.output
     assert sorted(p.name for p in (run / "iter-001").iterdir()) == ["model.json", "model.npz"]
@@ -487,17 +492,7 @@ def test_warm_curvature_carries_the_inverse_hessian_to_the_next_iteration(
     ok(cli("fit", run))
 
     # iteration 2, interrupted at its 4th evaluation, then redone
-    real = optimize_stage.improve_policy
-
-    def interrupted(*args, callback, **kwargs):
-        def cb(ev):
-            callback(ev)
-            if ev.index == 3:
-                raise KeyboardInterrupt
-
-        return real(*args, callback=cb, **kwargs)
-
-    monkeypatch.setattr(optimize_stage, "improve_policy", interrupted)
+    interrupt_at(monkeypatch, 3)
     assert cli("optimize", run).exit_code == 130
     assert not (run / "iter-002" / "curvature.npz").exists()
     monkeypatch.undo()
